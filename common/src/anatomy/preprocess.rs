@@ -1,0 +1,348 @@
+//! Anatomy preprocessing (SPEC section 2): goal voxels with the resection margin, the lumen
+//! centerline, the automatic scope pose, and the region-of-interest crop.
+
+use std::cmp::Reverse;
+use std::collections::BinaryHeap;
+
+use nalgebra::{Matrix4, Vector3, Vector4};
+use serde::{Deserialize, Serialize};
+
+use super::scope::{ScopeOverride, ScopePose};
+use super::Anatomy;
+use crate::edt::squared_edt;
+use crate::error::{ModelError, Result};
+use crate::robot::RobotModel;
+use crate::volume::{ClassVolume, Grid, LUMEN, POLYP, WALL, neighbours26};
+
+/// Preprocessing settings. Defaults are SPEC section 2; all are part of the anatomy's hash.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct PreprocessSettings {
+    /// Wall voxels within this distance (mm, centre to centre) of a polyp voxel are target.
+    pub resection_margin: f64,
+    /// The scope sits at most this far (mm) from the central polyp voxel.
+    pub scope_max_distance: f64,
+    /// Exponent of the centerline cost `(EDT_max / EDT)^p`.
+    pub centerline_power: f64,
+    /// Extra margin (mm) kept around the reachable lumen when cropping; must exceed every tube
+    /// radius so clearances that decide a verdict are unaffected by the crop.
+    pub crop_margin: f64,
+    /// Upper bound on the distance of any arm point from the scope origin, mm.
+    pub reach: f64,
+}
+
+impl Default for PreprocessSettings {
+    fn default() -> Self {
+        Self {
+            resection_margin: 5.0,
+            scope_max_distance: 50.0,
+            centerline_power: 2.0,
+            crop_margin: 10.0,
+            reach: RobotModel::default().max_reach(),
+        }
+    }
+}
+
+/// Runs the pipeline on a class volume (already flood-filled from `entry`).
+pub fn preprocess(
+    name: &str,
+    full: &ClassVolume,
+    entry: [i64; 3],
+    scope_override: Option<ScopeOverride>,
+    settings: &PreprocessSettings,
+) -> Result<Anatomy> {
+    let grid = full.grid;
+    let cls = &full.classes;
+    let n = grid.len();
+    // Distance from every voxel centre to the nearest tissue centre (outside counts as tissue).
+    let tissue: Vec<bool> = cls.iter().map(|&c| c != LUMEN).collect();
+    let d2 = squared_edt(grid.dims, grid.spacing, &tissue, true);
+    drop(tissue);
+    // Target surface: polyp plus wall within the resection margin of a polyp voxel.
+    let polyp: Vec<bool> = cls.iter().map(|&c| c == POLYP).collect();
+    let dp2 = squared_edt(grid.dims, grid.spacing, &polyp, false);
+    drop(polyp);
+    let m2 = settings.resection_margin * settings.resection_margin;
+    let target: Vec<bool> = (0..n)
+        .map(|i| cls[i] == POLYP || (cls[i] == WALL && dp2[i] <= m2))
+        .collect();
+    drop(dp2);
+    let offsets: Vec<[i64; 3]> = neighbours26().collect();
+    let adjacent_to = |i: usize, set: &[bool]| {
+        let c = grid.coords(i);
+        offsets.iter().any(|d| {
+            grid.checked_index([c[0] as i64 + d[0], c[1] as i64 + d[1], c[2] as i64 + d[2]])
+                .is_some_and(|j| set[j])
+        })
+    };
+    let goal_idx: Vec<usize> = (0..n)
+        .filter(|&i| cls[i] == LUMEN && adjacent_to(i, &target))
+        .collect();
+    if goal_idx.is_empty() {
+        return Err(ModelError::PolypUnreachable);
+    }
+    let polyp_idx: Vec<usize> = (0..n).filter(|&i| cls[i] == POLYP).collect();
+    let target_count = target.iter().filter(|&&t| t).count();
+    let centroid = |idx: &mut dyn Iterator<Item = usize>| {
+        let (mut s, mut c) = (Vector3::zeros(), 0usize);
+        for i in idx {
+            s += Vector3::from(grid.centre(i));
+            c += 1;
+        }
+        s / c as f64
+    };
+    let polyp_centroid = centroid(&mut polyp_idx.iter().copied());
+    let central_polyp = *polyp_idx
+        .iter()
+        .min_by(|&&a, &&b| {
+            let da = (Vector3::from(grid.centre(a)) - polyp_centroid).norm_squared();
+            let db = (Vector3::from(grid.centre(b)) - polyp_centroid).norm_squared();
+            da.total_cmp(&db).then(a.cmp(&b))
+        })
+        .unwrap();
+    let target_centroid = centroid(&mut (0..n).filter(|&i| target[i]));
+    drop(target);
+
+    let entry_idx = grid.checked_index(entry).ok_or(ModelError::EntryOutside {
+        voxel: entry,
+        dims: grid.dims,
+    })?;
+    let is_goal = {
+        let mut v = vec![false; n];
+        for &g in &goal_idx {
+            v[g] = true;
+        }
+        v
+    };
+    let path = centerline(&grid, cls, &d2, entry_idx, &is_goal, settings.centerline_power);
+    drop(is_goal);
+    let centerline_world: Vec<[f64; 3]> = path.iter().map(|&i| grid.centre(i)).collect();
+
+    let (scope, scope_auto) = match scope_override {
+        Some(o) => (ScopePose::from_direction(o.position, o.direction, o.x_axis)?, false),
+        None => {
+            let cp = Vector3::from(grid.centre(central_polyp));
+            let pos = choose_scope_position(&grid, cls, &centerline_world, cp, settings)?;
+            let dir = target_centroid - Vector3::from(pos);
+            (ScopePose::from_direction(pos, dir.into(), None)?, true)
+        }
+    };
+
+    // Region of interest: all lumen the arms could reach, the goal voxels, plus a margin.
+    let reach = settings.reach + grid.half_diagonal() + 1e-6;
+    let sp = Vector3::from(scope.position);
+    let mut lo = [usize::MAX; 3];
+    let mut hi = [0usize; 3];
+    let mut include = |i: usize| {
+        let c = grid.coords(i);
+        for a in 0..3 {
+            lo[a] = lo[a].min(c[a]);
+            hi[a] = hi[a].max(c[a]);
+        }
+    };
+    for i in 0..n {
+        if cls[i] == LUMEN && (Vector3::from(grid.centre(i)) - sp).norm() <= reach {
+            include(i);
+        }
+    }
+    for &g in &goal_idx {
+        include(g);
+    }
+    let mut offset = [0usize; 3];
+    let mut dims = [0usize; 3];
+    for a in 0..3 {
+        let m = (settings.crop_margin / grid.spacing[a]).ceil() as usize + 1;
+        offset[a] = lo[a].saturating_sub(m);
+        let end = (hi[a] + m).min(grid.dims[a] - 1);
+        dims[a] = end - offset[a] + 1;
+    }
+    let mut crop_affine = grid.affine;
+    let shift = grid.affine * Vector4::new(offset[0] as f64, offset[1] as f64, offset[2] as f64, 1.0);
+    for r in 0..3 {
+        crop_affine[(r, 3)] = shift[r];
+    }
+    let crop_grid = Grid {
+        dims,
+        spacing: grid.spacing,
+        affine: crop_affine,
+    };
+    let mut crop = Vec::with_capacity(crop_grid.len());
+    for k in 0..dims[2] {
+        for j in 0..dims[1] {
+            for i in 0..dims[0] {
+                crop.push(cls[grid.index(i + offset[0], j + offset[1], k + offset[2])]);
+            }
+        }
+    }
+    let goals = goal_idx
+        .iter()
+        .map(|&g| {
+            let c = grid.coords(g);
+            [c[0] as u32, c[1] as u32, c[2] as u32]
+        })
+        .collect();
+    let mut anatomy = Anatomy {
+        name: name.to_string(),
+        source: grid,
+        crop_offset: offset,
+        crop: ClassVolume {
+            grid: crop_grid,
+            classes: crop,
+        },
+        goals,
+        entry,
+        scope,
+        scope_auto,
+        centerline: centerline_world,
+        polyp_voxels: polyp_idx.len(),
+        target_voxels: target_count,
+        settings: *settings,
+        hash: String::new(),
+    };
+    anatomy.hash = anatomy.compute_hash();
+    Ok(anatomy)
+}
+
+/// Minimum-cost 26-connected lumen path from the entry to the nearest goal voxel, with cost per
+/// mm `(EDT_max / EDT)^p` so the path keeps to the middle of the lumen (Wan et al. 2002).
+fn centerline(
+    grid: &Grid,
+    cls: &[u8],
+    d2: &[f64],
+    entry: usize,
+    is_goal: &[bool],
+    power: f64,
+) -> Vec<usize> {
+    let n = grid.len();
+    let edt_max = d2
+        .iter()
+        .zip(cls)
+        .filter(|(_, c)| **c == LUMEN)
+        .map(|(d, _)| *d)
+        .fold(0.0f64, f64::max)
+        .sqrt();
+    let weight = |i: usize| libm::pow(edt_max / d2[i].sqrt(), power);
+    let offsets: Vec<([i64; 3], f64)> = neighbours26()
+        .map(|d| {
+            let l = ((d[0] as f64 * grid.spacing[0]).powi(2)
+                + (d[1] as f64 * grid.spacing[1]).powi(2)
+                + (d[2] as f64 * grid.spacing[2]).powi(2))
+            .sqrt();
+            (d, l)
+        })
+        .collect();
+    let mut dist = vec![f64::INFINITY; n];
+    let mut parent = vec![u32::MAX; n];
+    let mut done = vec![false; n];
+    let mut heap = BinaryHeap::new();
+    dist[entry] = 0.0;
+    heap.push(Reverse((0u64, entry)));
+    let mut reached = entry;
+    while let Some(Reverse((bits, i))) = heap.pop() {
+        if done[i] {
+            continue;
+        }
+        done[i] = true;
+        if is_goal[i] {
+            reached = i;
+            break;
+        }
+        let cost = f64::from_bits(bits);
+        let wi = weight(i);
+        let c = grid.coords(i);
+        for (d, l) in &offsets {
+            let Some(j) =
+                grid.checked_index([c[0] as i64 + d[0], c[1] as i64 + d[1], c[2] as i64 + d[2]])
+            else {
+                continue;
+            };
+            if cls[j] != LUMEN || done[j] {
+                continue;
+            }
+            let nc = cost + l * 0.5 * (wi + weight(j));
+            if nc < dist[j] {
+                dist[j] = nc;
+                parent[j] = i as u32;
+                heap.push(Reverse((nc.to_bits(), j)));
+            }
+        }
+    }
+    let mut path = vec![reached];
+    let mut cur = reached;
+    while parent[cur] != u32::MAX {
+        cur = parent[cur] as usize;
+        path.push(cur);
+    }
+    path.reverse();
+    path
+}
+
+/// The furthest centerline point (not past the polyp) within `scope_max_distance` of the
+/// central polyp voxel that sees it along an unobstructed straight line.
+fn choose_scope_position(
+    grid: &Grid,
+    cls: &[u8],
+    path: &[[f64; 3]],
+    polyp: Vector3<f64>,
+    settings: &PreprocessSettings,
+) -> Result<[f64; 3]> {
+    let dist = |p: &[f64; 3]| (Vector3::from(*p) - polyp).norm();
+    // "Past the polyp": beyond the centerline point closest to it.
+    let mut cut = 0;
+    for (i, p) in path.iter().enumerate() {
+        if dist(p) < dist(&path[cut]) {
+            cut = i;
+        }
+    }
+    let mut cands: Vec<(usize, f64)> = path[..=cut]
+        .iter()
+        .enumerate()
+        .map(|(i, p)| (i, dist(p)))
+        .filter(|(_, d)| *d <= settings.scope_max_distance)
+        .collect();
+    cands.sort_by(|a, b| b.1.total_cmp(&a.1).then(a.0.cmp(&b.0)));
+    let inv = grid
+        .affine
+        .try_inverse()
+        .ok_or_else(|| ModelError::NoScopePose {
+            reason: "the affine is singular".into(),
+        })?;
+    for (i, _) in &cands {
+        if line_of_sight(grid, cls, &inv, Vector3::from(path[*i]), polyp) {
+            return Ok(path[*i]);
+        }
+    }
+    Err(ModelError::NoScopePose {
+        reason: format!(
+            "no centerline point within {} mm of the polyp has a line of sight to it ({} candidates)",
+            settings.scope_max_distance,
+            cands.len()
+        ),
+    })
+}
+
+/// Whether the segment from `from` to `to` passes only through lumen before it first enters a
+/// polyp voxel (sampled every quarter of the smallest spacing).
+pub(crate) fn line_of_sight(
+    grid: &Grid,
+    cls: &[u8],
+    inv: &Matrix4<f64>,
+    from: Vector3<f64>,
+    to: Vector3<f64>,
+) -> bool {
+    let len = (to - from).norm();
+    let step = grid.min_spacing() / 4.0;
+    let steps = (len / step).ceil() as usize;
+    for s in 0..=steps {
+        let t = if steps == 0 { 1.0 } else { s as f64 / steps as f64 };
+        let p = from + (to - from) * t;
+        let v = inv * Vector4::new(p.x, p.y, p.z, 1.0);
+        let idx = [v[0].round() as i64, v[1].round() as i64, v[2].round() as i64];
+        match grid.checked_index(idx).map(|j| cls[j]) {
+            Some(POLYP) => return true,
+            Some(LUMEN) => {}
+            _ => return false,
+        }
+    }
+    true
+}

@@ -1,0 +1,26 @@
+//! The dexopt domain model (SPEC.md sections 1-4).
+//!
+//! * [`robot`], [`kinematics`], [`nullspace`]: the bimanual dexterous-sheaths robot, its
+//!   forward kinematics, analytic Jacobian and the damped-least-squares / self-motion steps.
+//! * [`volume`], [`nifti`], [`nrrd`], [`edt`], [`anatomy`]: label volumes, their file formats,
+//!   the exact Euclidean distance transform and the anatomy preprocessing pipeline.
+//! * [`collision`]: the collision rule of SPEC section 2 (plain and accelerated, same verdict).
+//! * [`icosphere`]: the 320-triangle direction discretisation of SPEC section 3.
+//! * [`rng`]: counter-based random streams, identical on every platform.
+//!
+//! Nothing here knows about transport, storage or async runtimes.
+
+pub mod anatomy;
+pub mod collision;
+pub mod edt;
+pub mod error;
+pub mod icosphere;
+pub mod kinematics;
+pub mod nifti;
+pub mod nrrd;
+pub mod nullspace;
+pub mod rng;
+pub mod robot;
+pub mod volume;
+
+pub use error::{ModelError, Result};

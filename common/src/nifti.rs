@@ -1,0 +1,490 @@
+//! NIfTI-1 label maps (`.nii`, `.nii.gz`): reading with sform / qform / pixdim affines and any
+//! integer or float datatype, and writing (uint8 / int16 / int32, sform and qform).
+
+use std::io::{Read, Write};
+use std::path::Path;
+
+use flate2::Compression;
+use flate2::read::GzDecoder;
+use flate2::write::GzEncoder;
+use nalgebra::{Matrix3, Matrix4};
+
+use crate::error::{ModelError, Result};
+use crate::volume::{Grid, LabelVolume};
+
+const HEADER: usize = 348;
+
+fn malformed(path: &Path, reason: impl Into<String>) -> ModelError {
+    ModelError::Malformed {
+        format: "NIfTI",
+        path: path.to_path_buf(),
+        reason: reason.into(),
+    }
+}
+
+/// Reads a whole file, gunzipping when it starts with the gzip magic.
+pub(crate) fn read_maybe_gz(path: &Path) -> Result<Vec<u8>> {
+    let raw = std::fs::read(path).map_err(|e| ModelError::io(path, e))?;
+    if raw.len() >= 2 && raw[0] == 0x1f && raw[1] == 0x8b {
+        let mut out = Vec::new();
+        GzDecoder::new(&raw[..])
+            .read_to_end(&mut out)
+            .map_err(|e| ModelError::Malformed {
+                format: "gzip",
+                path: path.to_path_buf(),
+                reason: format!("corrupt or truncated gzip stream: {e}"),
+            })?;
+        Ok(out)
+    } else {
+        Ok(raw)
+    }
+}
+
+struct Reader<'a> {
+    b: &'a [u8],
+    big: bool,
+}
+
+impl Reader<'_> {
+    fn i16(&self, o: usize) -> i16 {
+        let a = [self.b[o], self.b[o + 1]];
+        if self.big {
+            i16::from_be_bytes(a)
+        } else {
+            i16::from_le_bytes(a)
+        }
+    }
+    fn i32(&self, o: usize) -> i32 {
+        let a = [self.b[o], self.b[o + 1], self.b[o + 2], self.b[o + 3]];
+        if self.big {
+            i32::from_be_bytes(a)
+        } else {
+            i32::from_le_bytes(a)
+        }
+    }
+    fn f32(&self, o: usize) -> f64 {
+        f64::from(f32::from_bits(self.i32(o) as u32))
+    }
+}
+
+/// Decodes `count` values of a numeric type from bytes.
+pub(crate) fn decode_values(
+    data: &[u8],
+    count: usize,
+    kind: ValueType,
+    big: bool,
+) -> std::result::Result<Vec<i64>, String> {
+    let size = kind.size();
+    if data.len() < count * size {
+        return Err(format!(
+            "truncated: data holds {} bytes, {} voxels of {} bytes need {}",
+            data.len(),
+            count,
+            size,
+            count * size
+        ));
+    }
+    let mut out = Vec::with_capacity(count);
+    for c in data[..count * size].chunks_exact(size) {
+        let mut a = [0u8; 8];
+        a[..size].copy_from_slice(c);
+        if big {
+            a[..size].reverse();
+        }
+        let v = match kind {
+            ValueType::U8 => i64::from(a[0]),
+            ValueType::I8 => i64::from(a[0] as i8),
+            ValueType::I16 => i64::from(i16::from_le_bytes([a[0], a[1]])),
+            ValueType::U16 => i64::from(u16::from_le_bytes([a[0], a[1]])),
+            ValueType::I32 => i64::from(i32::from_le_bytes([a[0], a[1], a[2], a[3]])),
+            ValueType::U32 => i64::from(u32::from_le_bytes([a[0], a[1], a[2], a[3]])),
+            ValueType::I64 => i64::from_le_bytes(a),
+            ValueType::U64 => {
+                let u = u64::from_le_bytes(a);
+                i64::try_from(u).map_err(|_| format!("label {u} does not fit in 63 bits"))?
+            }
+            ValueType::F32 => float_label(f64::from(f32::from_le_bytes([a[0], a[1], a[2], a[3]])))?,
+            ValueType::F64 => float_label(f64::from_le_bytes(a))?,
+        };
+        out.push(v);
+    }
+    Ok(out)
+}
+
+fn float_label(v: f64) -> std::result::Result<i64, String> {
+    if v.is_finite() && v.fract() == 0.0 && v.abs() < 9e15 {
+        Ok(v as i64)
+    } else {
+        Err(format!("label value {v} is not an integer"))
+    }
+}
+
+/// Numeric voxel types shared by NIfTI and NRRD.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum ValueType {
+    U8,
+    I8,
+    I16,
+    U16,
+    I32,
+    U32,
+    I64,
+    U64,
+    F32,
+    F64,
+}
+
+impl ValueType {
+    pub fn size(self) -> usize {
+        match self {
+            ValueType::U8 | ValueType::I8 => 1,
+            ValueType::I16 | ValueType::U16 => 2,
+            ValueType::I32 | ValueType::U32 | ValueType::F32 => 4,
+            ValueType::I64 | ValueType::U64 | ValueType::F64 => 8,
+        }
+    }
+
+    fn from_nifti(code: i16) -> Option<Self> {
+        Some(match code {
+            2 => ValueType::U8,
+            4 => ValueType::I16,
+            8 => ValueType::I32,
+            16 => ValueType::F32,
+            64 => ValueType::F64,
+            256 => ValueType::I8,
+            512 => ValueType::U16,
+            768 => ValueType::U32,
+            1024 => ValueType::I64,
+            1280 => ValueType::U64,
+            _ => return None,
+        })
+    }
+}
+
+/// Reads a NIfTI-1 label map.
+pub fn read(path: &Path) -> Result<LabelVolume> {
+    let bytes = read_maybe_gz(path)?;
+    if bytes.len() < HEADER {
+        return Err(malformed(
+            path,
+            format!("file is {} bytes, shorter than the 348-byte header", bytes.len()),
+        ));
+    }
+    let le = i32::from_le_bytes([bytes[0], bytes[1], bytes[2], bytes[3]]);
+    let be = i32::from_be_bytes([bytes[0], bytes[1], bytes[2], bytes[3]]);
+    let big = if le == 348 {
+        false
+    } else if be == 348 {
+        true
+    } else if le == 540 || be == 540 {
+        return Err(ModelError::Unsupported {
+            format: "NIfTI",
+            path: path.to_path_buf(),
+            reason: "NIfTI-2 is not supported; save as NIfTI-1".into(),
+        });
+    } else {
+        return Err(malformed(path, "sizeof_hdr is not 348 (not a NIfTI-1 file)"));
+    };
+    let r = Reader { b: &bytes, big };
+    let magic = &bytes[344..348];
+    if magic == b"ni1\0" {
+        return Err(ModelError::Unsupported {
+            format: "NIfTI",
+            path: path.to_path_buf(),
+            reason: "two-file (.hdr/.img) NIfTI is not supported; save as a single .nii".into(),
+        });
+    }
+    if magic != b"n+1\0" {
+        return Err(malformed(path, "bad magic (expected 'n+1')"));
+    }
+    let ndim = r.i16(40);
+    if !(3..=7).contains(&ndim) {
+        return Err(malformed(path, format!("dim[0] = {ndim}, a label map needs 3 dimensions")));
+    }
+    let mut dims = [0usize; 3];
+    for (a, d) in dims.iter_mut().enumerate() {
+        let v = r.i16(42 + 2 * a);
+        if v <= 0 {
+            return Err(malformed(path, format!("dim[{}] = {v} is not positive", a + 1)));
+        }
+        *d = v as usize;
+    }
+    for a in 3..ndim as usize {
+        let v = r.i16(42 + 2 * a);
+        if v > 1 {
+            return Err(malformed(
+                path,
+                format!("dim[{}] = {v}: a label map must be 3D (extra dimensions of size 1 only)", a + 1),
+            ));
+        }
+    }
+    let code = r.i16(70);
+    let kind = ValueType::from_nifti(code).ok_or_else(|| ModelError::Unsupported {
+        format: "NIfTI",
+        path: path.to_path_buf(),
+        reason: format!("datatype {code} is not a supported integer or real type"),
+    })?;
+    let pixdim: Vec<f64> = (0..8).map(|i| r.f32(76 + 4 * i)).collect();
+    let spacing = [pixdim[1].abs(), pixdim[2].abs(), pixdim[3].abs()];
+    let vox_offset = r.f32(108);
+    if !(vox_offset >= HEADER as f64) || vox_offset.fract() != 0.0 {
+        return Err(malformed(path, format!("vox_offset {vox_offset} is invalid")));
+    }
+    let slope = r.f32(112);
+    let inter = r.f32(116);
+    let qform_code = r.i16(252);
+    let sform_code = r.i16(254);
+    let affine = if sform_code > 0 {
+        let mut m = Matrix4::identity();
+        for row in 0..3 {
+            for c in 0..4 {
+                m[(row, c)] = r.f32(280 + 16 * row + 4 * c);
+            }
+        }
+        m
+    } else if qform_code > 0 {
+        let (b, c, d) = (r.f32(256), r.f32(260), r.f32(264));
+        let a = (1.0 - (b * b + c * c + d * d)).max(0.0).sqrt();
+        let rot = Matrix3::new(
+            a * a + b * b - c * c - d * d,
+            2.0 * (b * c - a * d),
+            2.0 * (b * d + a * c),
+            2.0 * (b * c + a * d),
+            a * a + c * c - b * b - d * d,
+            2.0 * (c * d - a * b),
+            2.0 * (b * d - a * c),
+            2.0 * (c * d + a * b),
+            a * a + d * d - c * c - b * b,
+        );
+        let qfac = if pixdim[0] < 0.0 { -1.0 } else { 1.0 };
+        let scale = Matrix3::from_diagonal(&nalgebra::Vector3::new(
+            spacing[0],
+            spacing[1],
+            qfac * spacing[2],
+        ));
+        let mut m = Matrix4::identity();
+        m.fixed_view_mut::<3, 3>(0, 0).copy_from(&(rot * scale));
+        m[(0, 3)] = r.f32(268);
+        m[(1, 3)] = r.f32(272);
+        m[(2, 3)] = r.f32(276);
+        m
+    } else {
+        Matrix4::from_diagonal(&nalgebra::Vector4::new(spacing[0], spacing[1], spacing[2], 1.0))
+    };
+    let grid = Grid {
+        dims,
+        spacing,
+        affine,
+    };
+    grid.validate().map_err(|e| malformed(path, e))?;
+    let off = vox_offset as usize;
+    if off > bytes.len() {
+        return Err(malformed(path, "truncated: no voxel data after the header"));
+    }
+    let mut labels =
+        decode_values(&bytes[off..], grid.len(), kind, big).map_err(|e| malformed(path, e))?;
+    if slope != 0.0 && (slope != 1.0 || inter != 0.0) {
+        for v in &mut labels {
+            let s = slope * *v as f64 + inter;
+            *v = float_label(s).map_err(|e| malformed(path, format!("after scl_slope: {e}")))?;
+        }
+    }
+    Ok(LabelVolume { grid, labels })
+}
+
+/// Writes a NIfTI-1 label map; gzip-compressed when the path ends in `.gz`.
+pub fn write(path: &Path, vol: &LabelVolume) -> Result<()> {
+    let (min, max) = vol
+        .labels
+        .iter()
+        .fold((i64::MAX, i64::MIN), |(a, b), &v| (a.min(v), b.max(v)));
+    let (code, bitpix, size): (i16, i16, usize) = if min >= 0 && max <= 255 {
+        (2, 8, 1)
+    } else if min >= i64::from(i16::MIN) && max <= i64::from(i16::MAX) {
+        (4, 16, 2)
+    } else if min >= i64::from(i32::MIN) && max <= i64::from(i32::MAX) {
+        (8, 32, 4)
+    } else {
+        return Err(ModelError::Write {
+            path: path.to_path_buf(),
+            reason: "labels do not fit in 32 bits".into(),
+        });
+    };
+    let g = &vol.grid;
+    let mut h = vec![0u8; 352];
+    let put_i16 = |h: &mut Vec<u8>, o: usize, v: i16| h[o..o + 2].copy_from_slice(&v.to_le_bytes());
+    let put_f32 = |h: &mut Vec<u8>, o: usize, v: f64| {
+        h[o..o + 4].copy_from_slice(&(v as f32).to_le_bytes());
+    };
+    h[0..4].copy_from_slice(&348i32.to_le_bytes());
+    put_i16(&mut h, 40, 3);
+    for a in 0..3 {
+        let d = i16::try_from(g.dims[a]).map_err(|_| ModelError::Write {
+            path: path.to_path_buf(),
+            reason: format!("dimension {} exceeds NIfTI-1's 32767", g.dims[a]),
+        })?;
+        put_i16(&mut h, 42 + 2 * a, d);
+    }
+    for a in 3..7 {
+        put_i16(&mut h, 42 + 2 * a, 1);
+    }
+    put_i16(&mut h, 70, code);
+    put_i16(&mut h, 72, bitpix);
+    put_f32(&mut h, 76, 1.0);
+    for a in 0..3 {
+        put_f32(&mut h, 80 + 4 * a, g.spacing[a]);
+    }
+    put_f32(&mut h, 108, 352.0);
+    h[123] = 2; // xyzt_units: mm
+    let desc = b"dexopt label map";
+    h[148..148 + desc.len()].copy_from_slice(desc);
+    // qform only for axis-aligned positive-diagonal affines (identity rotation).
+    let lin = g.affine.fixed_view::<3, 3>(0, 0);
+    let axis_aligned = (0..3).all(|r| (0..3).all(|c| r == c || lin[(r, c)] == 0.0))
+        && (0..3).all(|a| lin[(a, a)] > 0.0);
+    if axis_aligned {
+        put_i16(&mut h, 252, 2);
+        put_f32(&mut h, 268, g.affine[(0, 3)]);
+        put_f32(&mut h, 272, g.affine[(1, 3)]);
+        put_f32(&mut h, 276, g.affine[(2, 3)]);
+    }
+    put_i16(&mut h, 254, 2);
+    for r in 0..3 {
+        for c in 0..4 {
+            put_f32(&mut h, 280 + 16 * r + 4 * c, g.affine[(r, c)]);
+        }
+    }
+    h[344..348].copy_from_slice(b"n+1\0");
+    let mut data = Vec::with_capacity(vol.labels.len() * size);
+    for &v in &vol.labels {
+        match size {
+            1 => data.push(v as u8),
+            2 => data.extend_from_slice(&(v as i16).to_le_bytes()),
+            _ => data.extend_from_slice(&(v as i32).to_le_bytes()),
+        }
+    }
+    h.extend_from_slice(&data);
+    write_maybe_gz(path, &h)
+}
+
+pub(crate) fn write_maybe_gz(path: &Path, bytes: &[u8]) -> Result<()> {
+    let werr = |e: std::io::Error| ModelError::Write {
+        path: path.to_path_buf(),
+        reason: e.to_string(),
+    };
+    let out = if path.extension().is_some_and(|e| e == "gz") {
+        let mut enc = GzEncoder::new(Vec::new(), Compression::new(6));
+        enc.write_all(bytes).map_err(werr)?;
+        enc.finish().map_err(werr)?
+    } else {
+        bytes.to_vec()
+    };
+    std::fs::write(path, out).map_err(werr)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn sample() -> LabelVolume {
+        let dims = [5, 4, 3];
+        let mut affine = Matrix4::identity();
+        affine[(0, 0)] = 0.5;
+        affine[(1, 1)] = 0.75;
+        affine[(2, 2)] = 2.0;
+        affine[(0, 3)] = -10.0;
+        affine[(2, 3)] = 3.5;
+        LabelVolume {
+            grid: Grid {
+                dims,
+                spacing: [0.5, 0.75, 2.0],
+                affine,
+            },
+            labels: (0..60).map(|i| (i % 7) as i64).collect(),
+        }
+    }
+
+    #[test]
+    fn round_trip_plain_and_gzip() {
+        let dir = std::env::temp_dir().join(format!("dexopt-nifti-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        for name in ["a.nii", "a.nii.gz"] {
+            let p = dir.join(name);
+            let v = sample();
+            write(&p, &v).unwrap();
+            assert_eq!(read(&p).unwrap(), v);
+        }
+        let mut v = sample();
+        v.labels[3] = 1000;
+        let p = dir.join("wide.nii");
+        write(&p, &v).unwrap();
+        assert_eq!(read(&p).unwrap(), v);
+    }
+
+    #[test]
+    fn truncated_and_garbage_files_are_errors() {
+        let dir = std::env::temp_dir().join(format!("dexopt-nifti-bad-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let p = dir.join("t.nii");
+        write(&p, &sample()).unwrap();
+        let full = std::fs::read(&p).unwrap();
+        for cut in [0, 10, 347, 352, full.len() - 1] {
+            std::fs::write(&p, &full[..cut]).unwrap();
+            let e = read(&p).unwrap_err().to_string();
+            assert!(e.contains("NIfTI") || e.contains("truncated"), "{cut}: {e}");
+        }
+        // A truncated gzip stream.
+        let pz = dir.join("t.nii.gz");
+        write(&pz, &sample()).unwrap();
+        let z = std::fs::read(&pz).unwrap();
+        std::fs::write(&pz, &z[..z.len() / 2]).unwrap();
+        assert!(read(&pz).is_err());
+        // A 4D volume is refused.
+        let mut bad = full.clone();
+        bad[40..42].copy_from_slice(&4i16.to_le_bytes());
+        bad[48..50].copy_from_slice(&2i16.to_le_bytes());
+        std::fs::write(&p, &bad).unwrap();
+        assert!(read(&p).unwrap_err().to_string().contains("3D"));
+        // Non-integer float labels are refused.
+        let mut f = full[..352].to_vec();
+        f[70..72].copy_from_slice(&16i16.to_le_bytes());
+        f.extend((0..60).flat_map(|i| (i as f32 * 0.5).to_le_bytes()));
+        std::fs::write(&p, &f).unwrap();
+        assert!(read(&p).unwrap_err().to_string().contains("not an integer"));
+        assert!(read(&dir.join("missing.nii")).unwrap_err().to_string().contains("cannot read"));
+    }
+
+    #[test]
+    fn big_endian_and_qform_are_read() {
+        let dir = std::env::temp_dir().join(format!("dexopt-nifti-be-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        // Build a big-endian int16 header by hand with only a qform (90 degrees about z).
+        let mut h = vec![0u8; 352];
+        h[0..4].copy_from_slice(&348i32.to_be_bytes());
+        for (i, d) in [3i16, 2, 3, 1, 1, 1, 1, 1].iter().enumerate() {
+            h[40 + 2 * i..42 + 2 * i].copy_from_slice(&d.to_be_bytes());
+        }
+        h[70..72].copy_from_slice(&4i16.to_be_bytes());
+        h[72..74].copy_from_slice(&16i16.to_be_bytes());
+        for (i, p) in [1.0f32, 2.0, 3.0, 1.0].iter().enumerate() {
+            h[76 + 4 * i..80 + 4 * i].copy_from_slice(&p.to_be_bytes());
+        }
+        h[108..112].copy_from_slice(&352f32.to_be_bytes());
+        h[252..254].copy_from_slice(&1i16.to_be_bytes());
+        let s = std::f32::consts::FRAC_1_SQRT_2;
+        h[264..268].copy_from_slice(&s.to_be_bytes()); // quatern_d: rotation about z by 90 deg
+        h[268..272].copy_from_slice(&5f32.to_be_bytes());
+        h[344..348].copy_from_slice(b"n+1\0");
+        for v in 0..6i16 {
+            h.extend_from_slice(&(v - 2).to_be_bytes());
+        }
+        let p = dir.join("be.nii");
+        std::fs::write(&p, &h).unwrap();
+        let v = read(&p).unwrap();
+        assert_eq!(v.labels, vec![-2, -1, 0, 1, 2, 3]);
+        assert_eq!(v.grid.dims, [2, 3, 1]);
+        // index (1,0,0) -> x axis rotated onto +y, scaled by pixdim[1] = 2.
+        let w = v.grid.to_world([1.0, 0.0, 0.0]);
+        assert!((w[0] - 5.0).abs() < 1e-6 && (w[1] - 2.0).abs() < 1e-6, "{w:?}");
+    }
+}

@@ -1,0 +1,319 @@
+//! The bimanual dexterous-sheaths robot (SPEC section 1): designs, arms, joint limits.
+
+use std::f64::consts::{PI, TAU};
+use std::fmt;
+use std::str::FromStr;
+
+use serde::{Deserialize, Serialize};
+
+use crate::error::{ModelError, Result};
+
+/// Lower bound of every design parameter, mm.
+pub const DESIGN_MIN: f64 = 0.0;
+/// Upper bound of every design parameter, mm.
+pub const DESIGN_MAX: f64 = 50.0;
+
+/// A geometric design `d = (d1, d2, d3)`, shared by both arms, validated to `[0, 50]^3`.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Design {
+    /// Outer-pair bending section length, mm.
+    pub d1: f64,
+    /// Outer-pair straight section length, mm.
+    pub d2: f64,
+    /// Inner-pair length, mm.
+    pub d3: f64,
+}
+
+impl Design {
+    /// A validated design: every value finite and within `[0, 50]`.
+    pub fn new(d: [f64; 3]) -> Result<Self> {
+        for (i, &v) in d.iter().enumerate() {
+            if !v.is_finite() {
+                return Err(ModelError::NotFinite {
+                    what: "design",
+                    index: i + 1,
+                    value: v,
+                });
+            }
+            if !(DESIGN_MIN..=DESIGN_MAX).contains(&v) {
+                return Err(ModelError::DesignOutOfRange {
+                    index: i + 1,
+                    value: v,
+                    min: DESIGN_MIN,
+                    max: DESIGN_MAX,
+                });
+            }
+        }
+        Ok(Self {
+            d1: d[0],
+            d2: d[1],
+            d3: d[2],
+        })
+    }
+
+    /// Parses `D1,D2,D3`.
+    pub fn parse(text: &str) -> Result<Self> {
+        Self::new(crate::error::parse_list::<3>("design", text)?)
+    }
+
+    pub fn to_array(self) -> [f64; 3] {
+        [self.d1, self.d2, self.d3]
+    }
+}
+
+impl fmt::Display for Design {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        write!(f, "({:.3}, {:.3}, {:.3})", self.d1, self.d2, self.d3)
+    }
+}
+
+/// Which arm.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, PartialOrd, Ord, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Arm {
+    Left,
+    Right,
+}
+
+impl Arm {
+    pub const BOTH: [Arm; 2] = [Arm::Left, Arm::Right];
+
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Arm::Left => "left",
+            Arm::Right => "right",
+        }
+    }
+
+    /// A stable small integer (used to key random streams).
+    pub fn index(self) -> u64 {
+        match self {
+            Arm::Left => 0,
+            Arm::Right => 1,
+        }
+    }
+}
+
+impl fmt::Display for Arm {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(self.as_str())
+    }
+}
+
+impl FromStr for Arm {
+    type Err = ModelError;
+    fn from_str(s: &str) -> Result<Self> {
+        match s.to_ascii_lowercase().as_str() {
+            "left" | "l" => Ok(Arm::Left),
+            "right" | "r" => Ok(Arm::Right),
+            _ => Err(ModelError::UnknownArm(s.to_string())),
+        }
+    }
+}
+
+/// The physical parameters of one arm. Defaults are SPEC section 1; all are settings.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+pub struct ArmParams {
+    /// Outer-pair curvature limit `k1`, 1/mm.
+    pub outer_curvature_max: f64,
+    /// Inner-pair curvature limit `k2`, 1/mm.
+    pub inner_curvature_max: f64,
+    /// Outer tube radius, mm (segments A and B).
+    pub outer_radius: f64,
+    /// Inner tube radius, mm (segment C).
+    pub inner_radius: f64,
+    /// Working-channel centre on the scope face, scope frame (x, y), mm.
+    pub channel: [f64; 2],
+}
+
+impl ArmParams {
+    /// The SPEC defaults for an arm.
+    pub fn default_for(arm: Arm) -> Self {
+        match arm {
+            Arm::Left => Self {
+                outer_curvature_max: 0.0758,
+                inner_curvature_max: 0.1033,
+                outer_radius: 3.298 / 2.0,
+                inner_radius: 2.420 / 2.0,
+                channel: [-3.5, 0.0],
+            },
+            Arm::Right => Self {
+                outer_curvature_max: 0.0880,
+                inner_curvature_max: 0.1225,
+                outer_radius: 2.841 / 2.0,
+                inner_radius: 2.041 / 2.0,
+                channel: [3.5, 0.0],
+            },
+        }
+    }
+}
+
+/// The whole robot model: both arms plus the shared insertion range.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+pub struct RobotModel {
+    pub left: ArmParams,
+    pub right: ArmParams,
+    /// Outer-pair insertion range `[0, insertion_max]`; `r1 = insertion_max - q1`. SPEC: 28 mm.
+    pub insertion_max: f64,
+}
+
+impl Default for RobotModel {
+    fn default() -> Self {
+        Self {
+            left: ArmParams::default_for(Arm::Left),
+            right: ArmParams::default_for(Arm::Right),
+            insertion_max: 28.0,
+        }
+    }
+}
+
+impl RobotModel {
+    pub fn arm(&self, arm: Arm) -> &ArmParams {
+        match arm {
+            Arm::Left => &self.left,
+            Arm::Right => &self.right,
+        }
+    }
+
+    /// An upper bound on the distance from the scope-frame origin of any point of either arm,
+    /// for any design in `[0, 50]^3`: the exposed arc is at most `d1 + d2 + d3` long and a chord
+    /// is never longer than its arc.
+    pub fn max_reach(&self) -> f64 {
+        let ch = |a: &ArmParams| (a.channel[0] * a.channel[0] + a.channel[1] * a.channel[1]).sqrt();
+        3.0 * DESIGN_MAX + ch(&self.left).max(ch(&self.right))
+    }
+}
+
+/// A configuration `q = (q1..q6)` of one arm.
+pub type Config = [f64; 6];
+
+/// Joint limits of one arm under one design.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct JointLimits {
+    pub lo: [f64; 6],
+    pub hi: [f64; 6],
+}
+
+impl JointLimits {
+    pub fn new(params: &ArmParams, design: &Design, insertion_max: f64) -> Self {
+        let k1 = params.outer_curvature_max;
+        let k2 = params.inner_curvature_max;
+        Self {
+            lo: [0.0, -PI, -k1, 0.0, -PI, -k2],
+            hi: [insertion_max, PI, k1, design.d2, PI, k2],
+        }
+    }
+
+    /// Clamps insertions and curvatures to their limits and wraps rotations to `(-pi, pi]`.
+    #[inline]
+    pub fn clamp(&self, q: &mut Config) {
+        for i in [0, 2, 3, 5] {
+            q[i] = q[i].clamp(self.lo[i], self.hi[i]);
+        }
+        q[1] = wrap_angle(q[1]);
+        q[4] = wrap_angle(q[4]);
+    }
+
+    /// Checks that a user-given configuration is finite and within limits (rotations may be
+    /// any finite angle).
+    pub fn validate(&self, q: &Config) -> Result<()> {
+        for (i, &v) in q.iter().enumerate() {
+            if !v.is_finite() {
+                return Err(ModelError::NotFinite {
+                    what: "configuration",
+                    index: i + 1,
+                    value: v,
+                });
+            }
+            if (i == 1 || i == 4) || (self.lo[i]..=self.hi[i]).contains(&v) {
+                continue;
+            }
+            return Err(ModelError::ConfigOutOfRange {
+                index: i + 1,
+                value: v,
+                min: self.lo[i],
+                max: self.hi[i],
+            });
+        }
+        Ok(())
+    }
+
+    /// A uniformly random configuration within the limits.
+    #[inline]
+    pub fn sample(&self, rng: &mut crate::rng::Stream) -> Config {
+        let mut q = [0.0; 6];
+        for i in 0..6 {
+            q[i] = rng.range(self.lo[i], self.hi[i]);
+        }
+        // `range` may round onto `hi`; wrapping keeps rotations in (-pi, pi].
+        q[1] = wrap_angle(q[1]);
+        q[4] = wrap_angle(q[4]);
+        q
+    }
+}
+
+/// Wraps an angle to `(-pi, pi]`. Exact `fmod`, then at most one correction, so the result is
+/// bit-identical on every platform.
+#[inline]
+pub fn wrap_angle(a: f64) -> f64 {
+    if a > -PI && a <= PI {
+        return a;
+    }
+    let mut r = a % TAU; // exact, in (-2pi, 2pi)
+    if r > PI {
+        r -= TAU;
+    } else if r <= -PI {
+        r += TAU;
+    }
+    // Rounding of the correction can land exactly on -pi.
+    if r <= -PI { PI } else { r }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use proptest::prelude::*;
+
+    #[test]
+    fn design_validation() {
+        assert!(Design::new([0.0, 50.0, 25.0]).is_ok());
+        assert!(matches!(
+            Design::new([0.0, 50.1, 25.0]),
+            Err(ModelError::DesignOutOfRange { index: 2, .. })
+        ));
+        assert!(matches!(
+            Design::new([f64::NAN, 1.0, 1.0]),
+            Err(ModelError::NotFinite { index: 1, .. })
+        ));
+        assert!(matches!(
+            Design::parse("1,2"),
+            Err(ModelError::WrongCount { got: 2, .. })
+        ));
+        assert!(Design::parse("1, 2, x").is_err());
+        assert!(Design::parse("1,2,inf").is_err());
+    }
+
+    proptest! {
+        #[test]
+        fn wrap_is_in_range_and_congruent(a in -1e4f64..1e4) {
+            let w = wrap_angle(a);
+            prop_assert!(w > -PI && w <= PI);
+            let k = ((a - w) / TAU).round();
+            prop_assert!((a - w - k * TAU).abs() < 1e-9);
+        }
+
+        #[test]
+        fn clamp_is_idempotent_and_within_limits(q in proptest::array::uniform6(-100f64..100.0),
+                                                 d2 in 0f64..50.0) {
+            let design = Design::new([10.0, d2, 20.0]).unwrap();
+            let lim = JointLimits::new(&ArmParams::default_for(Arm::Left), &design, 28.0);
+            let mut c = q;
+            lim.clamp(&mut c);
+            prop_assert!(lim.validate(&c).is_ok());
+            prop_assert!(c[3] <= d2);
+            let mut c2 = c;
+            lim.clamp(&mut c2);
+            prop_assert_eq!(c, c2);
+        }
+    }
+}

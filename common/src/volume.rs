@@ -1,0 +1,142 @@
+//! Label volumes: a 3D grid of integer labels with voxel spacing and a voxel-index-to-world
+//! affine (mm). Index order is x fastest (NIfTI / NRRD order).
+
+use nalgebra::{Matrix4, Vector4};
+
+/// Internal class of a preprocessed voxel: free lumen connected to the entry voxel.
+pub const LUMEN: u8 = 0;
+/// Internal class: tissue that is not polyp (wall, body, sealed cavities).
+pub const WALL: u8 = 1;
+/// Internal class: polyp tissue.
+pub const POLYP: u8 = 2;
+
+/// Grid geometry shared by label volumes and derived grids.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Grid {
+    pub dims: [usize; 3],
+    /// Voxel size along each index axis, mm.
+    pub spacing: [f64; 3],
+    /// Voxel index (i, j, k, 1) to world (mm).
+    pub affine: Matrix4<f64>,
+}
+
+impl Grid {
+    pub fn len(&self) -> usize {
+        self.dims[0] * self.dims[1] * self.dims[2]
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+
+    #[inline]
+    pub fn index(&self, i: usize, j: usize, k: usize) -> usize {
+        i + self.dims[0] * (j + self.dims[1] * k)
+    }
+
+    #[inline]
+    pub fn coords(&self, idx: usize) -> [usize; 3] {
+        let i = idx % self.dims[0];
+        let r = idx / self.dims[0];
+        [i, r % self.dims[1], r / self.dims[1]]
+    }
+
+    /// The linear index of `(i, j, k)` if it lies inside the grid.
+    #[inline]
+    pub fn checked_index(&self, v: [i64; 3]) -> Option<usize> {
+        if v[0] < 0
+            || v[1] < 0
+            || v[2] < 0
+            || v[0] as usize >= self.dims[0]
+            || v[1] as usize >= self.dims[1]
+            || v[2] as usize >= self.dims[2]
+        {
+            None
+        } else {
+            Some(self.index(v[0] as usize, v[1] as usize, v[2] as usize))
+        }
+    }
+
+    /// World position (mm) of a (possibly fractional) voxel index.
+    pub fn to_world(&self, v: [f64; 3]) -> [f64; 3] {
+        let w = self.affine * Vector4::new(v[0], v[1], v[2], 1.0);
+        [w[0], w[1], w[2]]
+    }
+
+    /// World position of the centre of voxel `idx`.
+    pub fn centre(&self, idx: usize) -> [f64; 3] {
+        let c = self.coords(idx);
+        self.to_world([c[0] as f64, c[1] as f64, c[2] as f64])
+    }
+
+    /// The smallest voxel spacing.
+    pub fn min_spacing(&self) -> f64 {
+        self.spacing[0].min(self.spacing[1]).min(self.spacing[2])
+    }
+
+    /// Half the voxel diagonal: the largest distance from a point to its nearest voxel centre.
+    pub fn half_diagonal(&self) -> f64 {
+        let s = self.spacing;
+        0.5 * (s[0] * s[0] + s[1] * s[1] + s[2] * s[2]).sqrt()
+    }
+
+    /// Checks dims, spacing and affine for sanity.
+    pub fn validate(&self) -> Result<(), String> {
+        if self.dims.contains(&0) {
+            return Err(format!("empty dimensions {:?}", self.dims));
+        }
+        if self.len() > 1 << 31 {
+            return Err(format!("volume of {:?} voxels is too large", self.dims));
+        }
+        if self.spacing.iter().any(|s| !s.is_finite() || *s <= 0.0) {
+            return Err(format!("invalid voxel spacing {:?}", self.spacing));
+        }
+        if self.affine.iter().any(|a| !a.is_finite()) {
+            return Err("affine has non-finite entries".into());
+        }
+        let lin = self.affine.fixed_view::<3, 3>(0, 0);
+        if lin.determinant().abs() < 1e-12 {
+            return Err("affine is singular".into());
+        }
+        Ok(())
+    }
+}
+
+/// A raw label map as read from a file (labels are the file's values).
+#[derive(Clone, Debug, PartialEq)]
+pub struct LabelVolume {
+    pub grid: Grid,
+    pub labels: Vec<i64>,
+}
+
+/// A class volume: one of [`LUMEN`], [`WALL`], [`POLYP`] per voxel.
+#[derive(Clone, Debug, PartialEq)]
+pub struct ClassVolume {
+    pub grid: Grid,
+    pub classes: Vec<u8>,
+}
+
+/// The 26 neighbour offsets.
+pub fn neighbours26() -> impl Iterator<Item = [i64; 3]> {
+    (-1..=1).flat_map(|dz| {
+        (-1..=1).flat_map(move |dy| {
+            (-1..=1).filter_map(move |dx| {
+                if dx == 0 && dy == 0 && dz == 0 {
+                    None
+                } else {
+                    Some([dx, dy, dz])
+                }
+            })
+        })
+    })
+}
+
+/// The 6 face-neighbour offsets.
+pub const NEIGHBOURS6: [[i64; 3]; 6] = [
+    [-1, 0, 0],
+    [1, 0, 0],
+    [0, -1, 0],
+    [0, 1, 0],
+    [0, 0, -1],
+    [0, 0, 1],
+];

@@ -1,0 +1,1 @@
+//! The coordinator (issue 4).

@@ -1,0 +1,1 @@
+//! The evaluator (issue 3).
