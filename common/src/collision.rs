@@ -46,7 +46,10 @@ impl ClearanceGrid {
             .into_iter()
             .map(|d| d.sqrt() as f32)
             .collect();
-        let inv = g.affine.try_inverse().expect("validated affine is invertible");
+        let inv = g
+            .affine
+            .try_inverse()
+            .expect("validated affine is invertible");
         let lin = inv.fixed_view::<3, 3>(0, 0).into_owned();
         let r = anatomy.scope.matrix();
         let p = Vector3::from(anatomy.scope.position);
@@ -96,17 +99,11 @@ impl ClearanceGrid {
 }
 
 /// Collision settings (SPEC section 2).
-#[derive(Clone, Copy, Debug, PartialEq)]
+#[derive(Clone, Copy, Debug, PartialEq, Default)]
 pub struct CollisionRule {
     /// Points within this arc length of the tip need only be in lumen. SPEC default: the
     /// arm's inner radius; `None` selects that default.
     pub tip_contact: Option<f64>,
-}
-
-impl Default for CollisionRule {
-    fn default() -> Self {
-        Self { tip_contact: None }
-    }
 }
 
 /// The verdict test shared by both checks (one expression, so both round identically).
@@ -136,7 +133,11 @@ impl ClearanceGrid {
                 break;
             }
             let p = shape.point_at(s);
-            if !passes(self.edt_at(&p), self.half_spacing, self.required(shape, rule, s)) {
+            if !passes(
+                self.edt_at(&p),
+                self.half_spacing,
+                self.required(shape, rule, s),
+            ) {
                 return true;
             }
             i += 1;

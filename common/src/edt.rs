@@ -182,7 +182,11 @@ mod tests {
             let sp = if iso {
                 [1.0; 3]
             } else {
-                [rng.range(0.3, 2.0), rng.range(0.3, 2.0), rng.range(0.3, 2.0)]
+                [
+                    rng.range(0.3, 2.0),
+                    rng.range(0.3, 2.0),
+                    rng.range(0.3, 2.0),
+                ]
             };
             let density = [0.0, 0.02, 0.1, 0.5][case % 4];
             let site: Vec<bool> = (0..dims[0] * dims[1] * dims[2])

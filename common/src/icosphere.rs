@@ -300,7 +300,10 @@ mod tests {
         }
         for t in 0..TRIANGLES {
             let est = 4.0 * PI * counts[t] as f64 / n as f64;
-            assert!((est - ico.areas[t]).abs() < 0.1 * ico.areas[t], "triangle {t}");
+            assert!(
+                (est - ico.areas[t]).abs() < 0.1 * ico.areas[t],
+                "triangle {t}"
+            );
         }
     }
 
@@ -311,7 +314,11 @@ mod tests {
         let mut d = [0.0; 3];
         for _ in 0..300_000 {
             rng.unit_vector(&mut d);
-            assert_eq!(ico.lookup(&d), ico.lookup_brute_force(&d), "seed 32, d={d:?}");
+            assert_eq!(
+                ico.lookup(&d),
+                ico.lookup_brute_force(&d),
+                "seed 32, d={d:?}"
+            );
         }
     }
 
@@ -351,7 +358,10 @@ mod tests {
         // A vertex is shared by 5 or 6 triangles; it must land in one of them.
         for (vi, v) in ico.vertices.iter().enumerate() {
             let t = ico.lookup(v);
-            assert!(ico.triangles[t].contains(&(vi as u32)), "vertex {vi} -> {t}");
+            assert!(
+                ico.triangles[t].contains(&(vi as u32)),
+                "vertex {vi} -> {t}"
+            );
         }
     }
 

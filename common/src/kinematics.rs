@@ -495,8 +495,16 @@ mod tests {
         let mut rng = Stream::new(&[13]);
         let mut checked = 0;
         for trial in 0..400 {
-            let arm = if trial % 2 == 0 { Arm::Left } else { Arm::Right };
-            let d = [rng.range(0.0, 50.0), rng.range(0.0, 50.0), rng.range(0.0, 50.0)];
+            let arm = if trial % 2 == 0 {
+                Arm::Left
+            } else {
+                Arm::Right
+            };
+            let d = [
+                rng.range(0.0, 50.0),
+                rng.range(0.0, 50.0),
+                rng.range(0.0, 50.0),
+            ];
             let k = kin(arm, d);
             let q = k.limits.sample(&mut rng);
             let h = 1e-6;

@@ -167,7 +167,10 @@ pub fn read(path: &Path) -> Result<LabelVolume> {
     if bytes.len() < HEADER {
         return Err(malformed(
             path,
-            format!("file is {} bytes, shorter than the 348-byte header", bytes.len()),
+            format!(
+                "file is {} bytes, shorter than the 348-byte header",
+                bytes.len()
+            ),
         ));
     }
     let le = i32::from_le_bytes([bytes[0], bytes[1], bytes[2], bytes[3]]);
@@ -183,7 +186,10 @@ pub fn read(path: &Path) -> Result<LabelVolume> {
             reason: "NIfTI-2 is not supported; save as NIfTI-1".into(),
         });
     } else {
-        return Err(malformed(path, "sizeof_hdr is not 348 (not a NIfTI-1 file)"));
+        return Err(malformed(
+            path,
+            "sizeof_hdr is not 348 (not a NIfTI-1 file)",
+        ));
     };
     let r = Reader { b: &bytes, big };
     let magic = &bytes[344..348];
@@ -199,13 +205,19 @@ pub fn read(path: &Path) -> Result<LabelVolume> {
     }
     let ndim = r.i16(40);
     if !(3..=7).contains(&ndim) {
-        return Err(malformed(path, format!("dim[0] = {ndim}, a label map needs 3 dimensions")));
+        return Err(malformed(
+            path,
+            format!("dim[0] = {ndim}, a label map needs 3 dimensions"),
+        ));
     }
     let mut dims = [0usize; 3];
     for (a, d) in dims.iter_mut().enumerate() {
         let v = r.i16(42 + 2 * a);
         if v <= 0 {
-            return Err(malformed(path, format!("dim[{}] = {v} is not positive", a + 1)));
+            return Err(malformed(
+                path,
+                format!("dim[{}] = {v} is not positive", a + 1),
+            ));
         }
         *d = v as usize;
     }
@@ -214,7 +226,10 @@ pub fn read(path: &Path) -> Result<LabelVolume> {
         if v > 1 {
             return Err(malformed(
                 path,
-                format!("dim[{}] = {v}: a label map must be 3D (extra dimensions of size 1 only)", a + 1),
+                format!(
+                    "dim[{}] = {v}: a label map must be 3D (extra dimensions of size 1 only)",
+                    a + 1
+                ),
             ));
         }
     }
@@ -227,8 +242,11 @@ pub fn read(path: &Path) -> Result<LabelVolume> {
     let pixdim: Vec<f64> = (0..8).map(|i| r.f32(76 + 4 * i)).collect();
     let spacing = [pixdim[1].abs(), pixdim[2].abs(), pixdim[3].abs()];
     let vox_offset = r.f32(108);
-    if !(vox_offset >= HEADER as f64) || vox_offset.fract() != 0.0 {
-        return Err(malformed(path, format!("vox_offset {vox_offset} is invalid")));
+    if vox_offset.is_nan() || vox_offset < HEADER as f64 || vox_offset.fract() != 0.0 {
+        return Err(malformed(
+            path,
+            format!("vox_offset {vox_offset} is invalid"),
+        ));
     }
     let slope = r.f32(112);
     let inter = r.f32(116);
@@ -269,7 +287,9 @@ pub fn read(path: &Path) -> Result<LabelVolume> {
         m[(2, 3)] = r.f32(276);
         m
     } else {
-        Matrix4::from_diagonal(&nalgebra::Vector4::new(spacing[0], spacing[1], spacing[2], 1.0))
+        Matrix4::from_diagonal(&nalgebra::Vector4::new(
+            spacing[0], spacing[1], spacing[2], 1.0,
+        ))
     };
     let grid = Grid {
         dims,
@@ -451,7 +471,12 @@ mod tests {
         f.extend((0..60).flat_map(|i| (i as f32 * 0.5).to_le_bytes()));
         std::fs::write(&p, &f).unwrap();
         assert!(read(&p).unwrap_err().to_string().contains("not an integer"));
-        assert!(read(&dir.join("missing.nii")).unwrap_err().to_string().contains("cannot read"));
+        assert!(
+            read(&dir.join("missing.nii"))
+                .unwrap_err()
+                .to_string()
+                .contains("cannot read")
+        );
     }
 
     #[test]
@@ -485,6 +510,9 @@ mod tests {
         assert_eq!(v.grid.dims, [2, 3, 1]);
         // index (1,0,0) -> x axis rotated onto +y, scaled by pixdim[1] = 2.
         let w = v.grid.to_world([1.0, 0.0, 0.0]);
-        assert!((w[0] - 5.0).abs() < 1e-6 && (w[1] - 2.0).abs() < 1e-6, "{w:?}");
+        assert!(
+            (w[0] - 5.0).abs() < 1e-6 && (w[1] - 2.0).abs() < 1e-6,
+            "{w:?}"
+        );
     }
 }

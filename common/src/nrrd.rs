@@ -42,8 +42,13 @@ fn value_type(s: &str) -> Option<ValueType> {
         }
         "int" | "signed int" | "int32" | "int32_t" => ValueType::I32,
         "uint" | "unsigned int" | "uint32" | "uint32_t" => ValueType::U32,
-        "longlong" | "long long" | "long long int" | "signed long long"
-        | "signed long long int" | "int64" | "int64_t" => ValueType::I64,
+        "longlong"
+        | "long long"
+        | "long long int"
+        | "signed long long"
+        | "signed long long int"
+        | "int64"
+        | "int64_t" => ValueType::I64,
         "ulonglong" | "unsigned long long" | "unsigned long long int" | "uint64" | "uint64_t" => {
             ValueType::U64
         }
@@ -230,13 +235,19 @@ pub fn read(path: &Path) -> Result<LabelVolume> {
                         .ok()
                         .filter(|v| v.fract() == 0.0)
                         .map(|v| v as i64)
-                        .ok_or_else(|| malformed(path, format!("ascii value '{t}' is not an integer")))
+                        .ok_or_else(|| {
+                            malformed(path, format!("ascii value '{t}' is not an integer"))
+                        })
                 })
                 .collect::<Result<_>>()?;
             if labels.len() < grid.len() {
                 return Err(malformed(
                     path,
-                    format!("truncated: {} ascii values, {} voxels", labels.len(), grid.len()),
+                    format!(
+                        "truncated: {} ascii values, {} voxels",
+                        labels.len(),
+                        grid.len()
+                    ),
                 ));
             }
             return Ok(LabelVolume {
@@ -272,7 +283,14 @@ pub fn write(path: &Path, vol: &LabelVolume) -> Result<()> {
             reason: "labels do not fit in 32 bits".into(),
         });
     }
-    let col = |a: usize| format!("({},{},{})", g.affine[(0, a)], g.affine[(1, a)], g.affine[(2, a)]);
+    let col = |a: usize| {
+        format!(
+            "({},{},{})",
+            g.affine[(0, a)],
+            g.affine[(1, a)],
+            g.affine[(2, a)]
+        )
+    };
     let header = format!(
         "NRRD0004\n# written by dexopt\ntype: {}\ndimension: 3\nspace: right-anterior-superior\nsizes: {} {} {}\nspace directions: {} {} {}\nkinds: domain domain domain\nendian: little\nencoding: gzip\nspace origin: ({},{},{})\n\n",
         if small { "uint8" } else { "int32" },
@@ -363,14 +381,35 @@ mod tests {
             "NRRD0004\ntype: uchar\ndimension: 3\nsizes: 2 2 2\nspacings: 1 1 1\nencoding: ascii\ndata file: x.raw\n",
         )
         .unwrap();
-        assert_eq!(read(&d.join("x.nhdr")).unwrap().labels, (0..8).collect::<Vec<_>>());
+        assert_eq!(
+            read(&d.join("x.nhdr")).unwrap().labels,
+            (0..8).collect::<Vec<_>>()
+        );
         let bad = [
-            ("NRRD0004\ntype: uchar\ndimension: 4\nsizes: 1 2 2 2\nencoding: raw\n\n", "3D"),
-            ("NRRD0004\ntype: uchar\ndimension: 3\nsizes: 2 2 2\nencoding: raw\n\n\x01", "truncated"),
-            ("NRRD0004\ntype: quux\ndimension: 3\nsizes: 2 2 2\nencoding: raw\n\n", "type"),
-            ("NRRD0004\ntype: uchar\ndimension: 3\nsizes: 2 2\nencoding: raw\n\n", "sizes"),
-            ("NRRD0004\ntype: uchar\ndimension: 3\nsizes: 1 1 1\nencoding: gzip\n\nxx", "gzip"),
-            ("NRRD0004\ntype: uchar\ndimension: 3\nsizes: 1 1 1\nencoding: bzip2\n\nx", "encoding"),
+            (
+                "NRRD0004\ntype: uchar\ndimension: 4\nsizes: 1 2 2 2\nencoding: raw\n\n",
+                "3D",
+            ),
+            (
+                "NRRD0004\ntype: uchar\ndimension: 3\nsizes: 2 2 2\nencoding: raw\n\n\x01",
+                "truncated",
+            ),
+            (
+                "NRRD0004\ntype: quux\ndimension: 3\nsizes: 2 2 2\nencoding: raw\n\n",
+                "type",
+            ),
+            (
+                "NRRD0004\ntype: uchar\ndimension: 3\nsizes: 2 2\nencoding: raw\n\n",
+                "sizes",
+            ),
+            (
+                "NRRD0004\ntype: uchar\ndimension: 3\nsizes: 1 1 1\nencoding: gzip\n\nxx",
+                "gzip",
+            ),
+            (
+                "NRRD0004\ntype: uchar\ndimension: 3\nsizes: 1 1 1\nencoding: bzip2\n\nx",
+                "encoding",
+            ),
             ("hello", "magic"),
         ];
         for (i, (text, want)) in bad.iter().enumerate() {

@@ -262,7 +262,11 @@ mod tests {
     fn dls_matches_the_normal_equations() {
         let mut rng = Stream::new(&[23]);
         for j in random_jacobians(24, 300) {
-            let dx = Vector3::new(rng.range(-5.0, 5.0), rng.range(-5.0, 5.0), rng.range(-5.0, 5.0));
+            let dx = Vector3::new(
+                rng.range(-5.0, 5.0),
+                rng.range(-5.0, 5.0),
+                rng.range(-5.0, 5.0),
+            );
             let dq = dls_step(&j, &dx, 1.0);
             let jtj = j.transpose() * j + Matrix6::identity();
             let want = jtj.lu().solve(&(j.transpose() * dx)).unwrap();

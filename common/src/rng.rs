@@ -129,7 +129,11 @@ mod tests {
         assert_eq!(GOLDEN.len(), 3);
         assert_eq!(v, GOLDEN, "rng golden values changed");
     }
-    const GOLDEN: [u64; 3] = [16067735861147219400, 8066374777901908360, 5856135729238199205];
+    const GOLDEN: [u64; 3] = [
+        16067735861147219400,
+        8066374777901908360,
+        5856135729238199205,
+    ];
 
     #[test]
     fn uniform_moments_and_below_bounds() {

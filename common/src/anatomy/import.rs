@@ -32,7 +32,10 @@ impl LabelSpec {
         };
         if list.contains(&self.polyp) {
             return Err(ModelError::LabelMap {
-                reason: format!("polyp label {} is also listed as a {what} label", self.polyp),
+                reason: format!(
+                    "polyp label {} is also listed as a {what} label",
+                    self.polyp
+                ),
             });
         }
         if matches!(self.rule, LabelRule::Free(_)) && list.is_empty() {
@@ -108,11 +111,11 @@ pub fn classify(vol: &LabelVolume, spec: &LabelSpec, entry: [i64; 3]) -> Result<
         let c = grid.coords(i);
         for d in NEIGHBOURS6 {
             let n = [c[0] as i64 + d[0], c[1] as i64 + d[1], c[2] as i64 + d[2]];
-            if let Some(j) = grid.checked_index(n) {
-                if raw[j] == LUMEN {
-                    raw[j] = SEEN;
-                    stack.push(j);
-                }
+            if let Some(j) = grid.checked_index(n)
+                && raw[j] == LUMEN
+            {
+                raw[j] = SEEN;
+                stack.push(j);
             }
         }
     }
@@ -167,7 +170,6 @@ mod tests {
         // A box wall (label 5) enclosing a cavity, body (label 0) outside, polyp (7) inside.
         let v = vol([9, 9, 9], |i, j, k| {
             let edge = |x| x == 1 || x == 7;
-            let inside = |x| (2..=6).contains(&x);
             if (i, j, k) == (4, 4, 2) {
                 7
             } else if (edge(i) && (1..=7).contains(&j) && (1..=7).contains(&k))
@@ -175,8 +177,6 @@ mod tests {
                 || (edge(k) && (1..=7).contains(&i) && (1..=7).contains(&j))
             {
                 5
-            } else if inside(i) && inside(j) && inside(k) {
-                0
             } else {
                 0
             }
@@ -186,7 +186,11 @@ mod tests {
             polyp: 7,
         };
         let c = classify(&v, &spec, [4, 4, 4]).unwrap();
-        assert_eq!(c.classes[c.grid.index(0, 0, 0)], WALL, "body must become tissue");
+        assert_eq!(
+            c.classes[c.grid.index(0, 0, 0)],
+            WALL,
+            "body must become tissue"
+        );
         assert_eq!(c.classes[c.grid.index(4, 4, 4)], LUMEN);
         assert_eq!(c.classes[c.grid.index(4, 4, 2)], POLYP);
         // The same map read with free labels.

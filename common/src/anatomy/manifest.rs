@@ -21,7 +21,9 @@ use std::path::{Path, PathBuf};
 
 use serde::{Deserialize, Serialize};
 
-use super::{Anatomy, LabelRule, LabelSpec, PreprocessSettings, ScopeOverride, classify, preprocess};
+use super::{
+    Anatomy, LabelRule, LabelSpec, PreprocessSettings, ScopeOverride, classify, preprocess,
+};
 use crate::error::{ModelError, Result};
 use crate::volume::LabelVolume;
 
@@ -65,7 +67,11 @@ impl Manifest {
         let text = std::fs::read_to_string(path).map_err(|e| ModelError::io(path, e))?;
         toml::from_str(&text).map_err(|e| ModelError::Manifest {
             path: path.to_path_buf(),
-            reason: e.to_string().split_whitespace().collect::<Vec<_>>().join(" "),
+            reason: e
+                .to_string()
+                .split_whitespace()
+                .collect::<Vec<_>>()
+                .join(" "),
         })
     }
 

@@ -129,7 +129,13 @@ impl Anatomy {
             f(v);
         }
         h.update(b"dexopt-anatomy-v1");
-        for v in self.source.dims.iter().chain(&self.crop_offset).chain(&self.crop.grid.dims) {
+        for v in self
+            .source
+            .dims
+            .iter()
+            .chain(&self.crop_offset)
+            .chain(&self.crop.grid.dims)
+        {
             h.update((*v as u64).to_le_bytes());
         }
         for v in self.entry {
@@ -272,7 +278,9 @@ impl Anatomy {
             let p = self.scope.position;
             self.centerline
                 .last()
-                .map(|c| ((c[0] - p[0]).powi(2) + (c[1] - p[1]).powi(2) + (c[2] - p[2]).powi(2)).sqrt())
+                .map(|c| {
+                    ((c[0] - p[0]).powi(2) + (c[1] - p[1]).powi(2) + (c[2] - p[2]).powi(2)).sqrt()
+                })
                 .unwrap_or(0.0)
         };
         AnatomyInfo {

@@ -7,8 +7,8 @@ use std::collections::BinaryHeap;
 use nalgebra::{Matrix4, Vector3, Vector4};
 use serde::{Deserialize, Serialize};
 
-use super::scope::{ScopeOverride, ScopePose};
 use super::Anatomy;
+use super::scope::{ScopeOverride, ScopePose};
 use crate::edt::squared_edt;
 use crate::error::{ModelError, Result};
 use crate::robot::RobotModel;
@@ -114,12 +114,22 @@ pub fn preprocess(
         }
         v
     };
-    let path = centerline(&grid, cls, &d2, entry_idx, &is_goal, settings.centerline_power);
+    let path = centerline(
+        &grid,
+        cls,
+        &d2,
+        entry_idx,
+        &is_goal,
+        settings.centerline_power,
+    );
     drop(is_goal);
     let centerline_world: Vec<[f64; 3]> = path.iter().map(|&i| grid.centre(i)).collect();
 
     let (scope, scope_auto) = match scope_override {
-        Some(o) => (ScopePose::from_direction(o.position, o.direction, o.x_axis)?, false),
+        Some(o) => (
+            ScopePose::from_direction(o.position, o.direction, o.x_axis)?,
+            false,
+        ),
         None => {
             let cp = Vector3::from(grid.centre(central_polyp));
             let pos = choose_scope_position(&grid, cls, &centerline_world, cp, settings)?;
@@ -157,7 +167,8 @@ pub fn preprocess(
         dims[a] = end - offset[a] + 1;
     }
     let mut crop_affine = grid.affine;
-    let shift = grid.affine * Vector4::new(offset[0] as f64, offset[1] as f64, offset[2] as f64, 1.0);
+    let shift =
+        grid.affine * Vector4::new(offset[0] as f64, offset[1] as f64, offset[2] as f64, 1.0);
     for r in 0..3 {
         crop_affine[(r, 3)] = shift[r];
     }
@@ -334,10 +345,18 @@ pub(crate) fn line_of_sight(
     let step = grid.min_spacing() / 4.0;
     let steps = (len / step).ceil() as usize;
     for s in 0..=steps {
-        let t = if steps == 0 { 1.0 } else { s as f64 / steps as f64 };
+        let t = if steps == 0 {
+            1.0
+        } else {
+            s as f64 / steps as f64
+        };
         let p = from + (to - from) * t;
         let v = inv * Vector4::new(p.x, p.y, p.z, 1.0);
-        let idx = [v[0].round() as i64, v[1].round() as i64, v[2].round() as i64];
+        let idx = [
+            v[0].round() as i64,
+            v[1].round() as i64,
+            v[2].round() as i64,
+        ];
         match grid.checked_index(idx).map(|j| cls[j]) {
             Some(POLYP) => return true,
             Some(LUMEN) => {}

@@ -47,7 +47,11 @@ pub fn render_png(anatomy: &Anatomy, path: &Path) -> Result<()> {
     let g = &anatomy.crop.grid;
     let cls = &anatomy.crop.classes;
     let d = g.dims;
-    let scale = if d.iter().max().copied().unwrap_or(1) < 300 { 2 } else { 1 };
+    let scale = if d.iter().max().copied().unwrap_or(1) < 300 {
+        2
+    } else {
+        1
+    };
     // Panels: (horizontal axis, vertical axis, projected axis).
     let panels = [(0usize, 1usize, 2usize), (0, 2, 1), (1, 2, 0)];
     let gap = 8;
@@ -64,13 +68,10 @@ pub fn render_png(anatomy: &Anatomy, path: &Path) -> Result<()> {
             goal[i] = true;
         }
     }
-    let inv = g
-        .affine
-        .try_inverse()
-        .ok_or_else(|| ModelError::Write {
-            path: path.to_path_buf(),
-            reason: "singular affine".into(),
-        })?;
+    let inv = g.affine.try_inverse().ok_or_else(|| ModelError::Write {
+        path: path.to_path_buf(),
+        reason: "singular affine".into(),
+    })?;
     let to_index = |w: [f64; 3]| {
         let v = inv * Vector4::new(w[0], w[1], w[2], 1.0);
         [v[0], v[1], v[2]]

@@ -36,7 +36,11 @@ impl ScopePose {
         let bad = |reason: &str| ModelError::BadScopePose {
             reason: reason.to_string(),
         };
-        if position.iter().chain(direction.iter()).any(|v| !v.is_finite()) {
+        if position
+            .iter()
+            .chain(direction.iter())
+            .any(|v| !v.is_finite())
+        {
             return Err(bad("position and direction must be finite"));
         }
         let d = Vector3::from(direction);
@@ -89,7 +93,11 @@ impl ScopePose {
 
     /// The scope axis (z) in world.
     pub fn direction(&self) -> [f64; 3] {
-        [self.rotation[0][2], self.rotation[1][2], self.rotation[2][2]]
+        [
+            self.rotation[0][2],
+            self.rotation[1][2],
+            self.rotation[2][2],
+        ]
     }
 
     /// A scope-frame point in world coordinates.
@@ -111,7 +119,12 @@ mod tests {
 
     #[test]
     fn frame_is_right_handed_and_orthonormal() {
-        for dir in [[0.0, 0.0, 1.0], [1.0, 2.0, -3.0], [0.0, -1.0, 0.0], [1.0, 1.0, 1.0]] {
+        for dir in [
+            [0.0, 0.0, 1.0],
+            [1.0, 2.0, -3.0],
+            [0.0, -1.0, 0.0],
+            [1.0, 1.0, 1.0],
+        ] {
             let p = ScopePose::from_direction([1.0, 2.0, 3.0], dir, None).unwrap();
             let m = p.matrix();
             assert!((m.transpose() * m - Matrix3::identity()).norm() < 1e-12);
@@ -125,6 +138,8 @@ mod tests {
         let p = ScopePose::from_direction([0.0; 3], [0.0, 0.0, 2.0], None).unwrap();
         assert_eq!(p.matrix().column(0), Vector3::new(0.0, 1.0, 0.0));
         assert!(ScopePose::from_direction([0.0; 3], [0.0; 3], None).is_err());
-        assert!(ScopePose::from_direction([0.0; 3], [0.0, 0.0, 1.0], Some([0.0, 0.0, 5.0])).is_err());
+        assert!(
+            ScopePose::from_direction([0.0; 3], [0.0, 0.0, 1.0], Some([0.0, 0.0, 5.0])).is_err()
+        );
     }
 }

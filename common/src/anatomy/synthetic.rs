@@ -8,7 +8,7 @@
 //! found by Newton's method on the exact curve, so walls are smooth at any curvature.
 
 use std::collections::HashMap;
-use std::f64::consts::TAU;
+use std::f64::consts::{PI, TAU};
 use std::sync::{Arc, Mutex, OnceLock};
 
 use nalgebra::{Matrix4, Vector3};
@@ -76,11 +76,66 @@ impl SyntheticParams {
         };
         // (radius, bend x, bend y, fold depth, period, width, polyp kind, radius, t, angle)
         let p = match i {
-            0 => (25.0, b(15.0, 260.0, 0.3), b(8.0, 300.0, 1.1), 4.0, 30.0, 3.0, PolypKind::Sessile, 8.0, 130.0, 0.5),
-            1 => (21.0, b(22.0, 220.0, -0.7), b(12.0, 280.0, 2.0), 5.0, 26.0, 2.5, PolypKind::Pedunculated, 6.0, 125.0, 2.4),
-            2 => (29.0, b(10.0, 320.0, 1.9), b(18.0, 240.0, -0.4), 3.0, 34.0, 3.5, PolypKind::Sessile, 11.0, 135.0, -1.2),
-            3 => (23.0, b(18.0, 200.0, 0.0), b(16.0, 260.0, 0.8), 6.0, 24.0, 2.5, PolypKind::Sessile, 5.0, 120.0, 3.0),
-            4 => (27.0, b(6.0, 300.0, 2.6), b(25.0, 230.0, -1.5), 4.5, 28.0, 3.0, PolypKind::Pedunculated, 9.0, 140.0, -2.5),
+            0 => (
+                25.0,
+                b(15.0, 260.0, 0.3),
+                b(8.0, 300.0, 1.1),
+                4.0,
+                30.0,
+                3.0,
+                PolypKind::Sessile,
+                8.0,
+                130.0,
+                0.5,
+            ),
+            1 => (
+                21.0,
+                b(22.0, 220.0, -0.7),
+                b(12.0, 280.0, 2.0),
+                5.0,
+                26.0,
+                2.5,
+                PolypKind::Pedunculated,
+                6.0,
+                125.0,
+                2.4,
+            ),
+            2 => (
+                29.0,
+                b(10.0, 320.0, 1.9),
+                b(18.0, 240.0, -0.4),
+                3.0,
+                34.0,
+                3.5,
+                PolypKind::Sessile,
+                11.0,
+                135.0,
+                -1.2,
+            ),
+            3 => (
+                23.0,
+                b(18.0, 200.0, 0.0),
+                b(16.0, 260.0, 0.8),
+                6.0,
+                24.0,
+                2.5,
+                PolypKind::Sessile,
+                5.0,
+                120.0,
+                3.0,
+            ),
+            4 => (
+                27.0,
+                b(6.0, 300.0, 2.6),
+                b(25.0, 230.0, -1.5),
+                4.5,
+                28.0,
+                3.0,
+                PolypKind::Pedunculated,
+                9.0,
+                140.0,
+                -2.5,
+            ),
             _ => return None,
         };
         Some(Self {
@@ -114,7 +169,7 @@ impl SyntheticParams {
             Bend {
                 amplitude: r.range(0.0, amax),
                 wavelength,
-                phase: r.range(-3.14, 3.14),
+                phase: r.range(-PI, PI),
             }
         };
         let bend_x = bend(&mut r);
@@ -142,7 +197,7 @@ impl SyntheticParams {
             polyp_kind: kind,
             polyp_radius,
             polyp_t: r.range(115.0, 145.0),
-            polyp_angle: r.range(-3.14, 3.14),
+            polyp_angle: r.range(-PI, PI),
             entry_t: 3.0,
         }
     }
@@ -157,7 +212,11 @@ impl SyntheticParams {
         let ax = |b: &Bend| {
             let w = TAU / b.wavelength;
             let (s, c) = libm::sincos(w * t + b.phase);
-            (b.amplitude * s, b.amplitude * w * c, -b.amplitude * w * w * s)
+            (
+                b.amplitude * s,
+                b.amplitude * w * c,
+                -b.amplitude * w * w * s,
+            )
         };
         let (x, x1, x2) = ax(&self.bend_x);
         let (y, y1, y2) = ax(&self.bend_y);
@@ -225,11 +284,7 @@ impl SyntheticParams {
             max_slope = max_slope.max((c1.x * c1.x + c1.y * c1.y).sqrt());
             t += 0.5;
         }
-        let origin = [
-            libm::floor(lo[0] - outer),
-            libm::floor(lo[1] - outer),
-            0.0,
-        ];
+        let origin = [libm::floor(lo[0] - outer), libm::floor(lo[1] - outer), 0.0];
         let dims = [
             (libm::ceil(hi[0] + outer) - origin[0]) as usize + 1,
             (libm::ceil(hi[1] + outer) - origin[1]) as usize + 1,
@@ -285,7 +340,7 @@ impl SyntheticParams {
                     let (dist, t, theta) = self.locate(&p);
                     let rl = self.lumen_radius(t, theta);
                     let idx = grid.index(i, j, k);
-                    if dist < rl + self.wall && in_polyp(&p) {
+                    if dist < rl + 0.5 * self.wall && in_polyp(&p) {
                         labels[idx] = LABEL_POLYP;
                     } else if dist >= rl && dist < rl + self.wall {
                         labels[idx] = LABEL_WALL;
@@ -326,7 +381,13 @@ pub fn build(n: u64) -> Result<Anatomy> {
     }
     let (vol, spec, entry) = SyntheticParams::for_index(n).generate();
     let classes = classify(&vol, &spec, entry)?;
-    let a = preprocess(&name(n), &classes, entry, None, &PreprocessSettings::default())?;
+    let a = preprocess(
+        &name(n),
+        &classes,
+        entry,
+        None,
+        &PreprocessSettings::default(),
+    )?;
     cache.lock().unwrap().insert(n, Arc::new(a.clone()));
     Ok(a)
 }

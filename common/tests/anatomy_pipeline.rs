@@ -1,0 +1,267 @@
+//! Anatomy import, preprocessing and shipping: synthetic anatomies round-trip through NIfTI
+//! and NRRD with the same hash, the region-of-interest crop never changes a verdict, blobs
+//! verify their hash, manifests are validated.
+
+use std::path::PathBuf;
+
+use dexopt_common::ModelError;
+use dexopt_common::anatomy::manifest::Manifest;
+use dexopt_common::anatomy::{
+    self, Anatomy, LabelRule, LabelSpec, PreprocessSettings, classify, preprocess, synthetic,
+};
+use dexopt_common::collision::{ClearanceGrid, CollisionRule};
+use dexopt_common::kinematics::ArmKinematics;
+use dexopt_common::rng::Stream;
+use dexopt_common::robot::{Arm, Design, RobotModel};
+use dexopt_common::volume::{ClassVolume, LUMEN};
+
+fn tmp(name: &str) -> PathBuf {
+    let d = std::env::temp_dir().join(format!("dexopt-anat-{}-{name}", std::process::id()));
+    std::fs::create_dir_all(&d).unwrap();
+    d
+}
+
+#[test]
+fn the_five_synthetic_anatomies_are_varied_and_sane() {
+    let mut hashes = Vec::new();
+    for n in 0..5 {
+        let a = anatomy::load(&synthetic::name(n)).unwrap();
+        let g = a.goals.len();
+        assert!((300..5000).contains(&g), "{}: {g} goal voxels", a.name);
+        // Goal voxels are lumen; the scope sits in the lumen within 50 mm of the polyp.
+        for v in &a.goals {
+            let i = a.to_crop(*v).unwrap();
+            assert_eq!(a.crop.classes[i], LUMEN);
+        }
+        let grid = ClearanceGrid::new(&a);
+        assert!(
+            grid.clearance(&nalgebra::Vector3::zeros()) > 5.0,
+            "{}",
+            a.name
+        );
+        assert!(a.scope_auto);
+        hashes.push(a.hash.clone());
+        // The straight start configuration of a short design is free for both arms.
+        let model = RobotModel::default();
+        for arm in Arm::BOTH {
+            let k = ArmKinematics::new(&model, arm, Design::new([10.0, 20.0, 20.0]).unwrap());
+            assert!(
+                !grid.collides(&k.shape(&[0.0; 6]), &CollisionRule::default()),
+                "{} {arm}",
+                a.name
+            );
+        }
+    }
+    hashes.sort();
+    hashes.dedup();
+    assert_eq!(hashes.len(), 5);
+}
+
+#[test]
+fn synthetic_round_trips_through_nifti_and_nrrd_with_the_same_hash() {
+    let d = tmp("roundtrip");
+    for (n, file) in [(0u64, "s0.nii.gz"), (3, "s3.nii"), (1, "s1.nrrd")] {
+        let direct = synthetic::build(n).unwrap();
+        let manifest = synthetic::export(n, &d.join(file)).unwrap();
+        let imported = anatomy::load(manifest.to_str().unwrap()).unwrap();
+        assert_eq!(imported.hash, direct.hash, "{file}");
+        assert_eq!(imported, direct);
+    }
+}
+
+#[test]
+fn a_free_label_segmentation_gives_the_same_anatomy() {
+    // Relabel as an air segmentation: lumen 7, everything else 0, polyp 9.
+    let (vol, spec, entry) = synthetic::SyntheticParams::for_index(4).generate();
+    let classes = classify(&vol, &spec, entry).unwrap();
+    let mut air = vol.clone();
+    for (i, l) in air.labels.iter_mut().enumerate() {
+        *l = match classes.classes[i] {
+            0 => 7,
+            2 => 9,
+            _ => 0,
+        };
+    }
+    let spec2 = LabelSpec {
+        rule: LabelRule::Free(vec![7]),
+        polyp: 9,
+    };
+    let c2 = classify(&air, &spec2, entry).unwrap();
+    assert_eq!(c2, classes);
+    let a = preprocess("air", &c2, entry, None, &PreprocessSettings::default()).unwrap();
+    assert_eq!(a.hash, synthetic::build(4).unwrap().hash);
+}
+
+#[test]
+fn the_crop_never_changes_a_verdict() {
+    // A long segment, so that the region of interest is a real sub-volume.
+    let mut p = synthetic::SyntheticParams::for_index(0);
+    p.length = 420.0;
+    p.polyp_t = 330.0;
+    let (vol, spec, entry) = p.generate();
+    let classes = classify(&vol, &spec, entry).unwrap();
+    let cropped = preprocess(
+        "long",
+        &classes,
+        entry,
+        None,
+        &PreprocessSettings::default(),
+    )
+    .unwrap();
+    assert!(
+        cropped.crop.grid.dims[2] < vol.grid.dims[2] - 50,
+        "{:?}",
+        cropped.crop.grid.dims
+    );
+    let mut full: Anatomy = cropped.clone();
+    full.crop = ClassVolume {
+        grid: classes.grid,
+        classes: classes.classes.clone(),
+    };
+    full.crop_offset = [0, 0, 0];
+    let gc = ClearanceGrid::new(&cropped);
+    let gf = ClearanceGrid::new(&full);
+    let model = RobotModel::default();
+    let mut rng = Stream::new(&[55]);
+    let rule = CollisionRule::default();
+    let mut free = 0;
+    for i in 0..200_000 {
+        let d = Design::new([
+            rng.range(0.0, 50.0),
+            rng.range(0.0, 50.0),
+            rng.range(0.0, 50.0),
+        ])
+        .unwrap();
+        let k = ArmKinematics::new(&model, if i % 2 == 0 { Arm::Left } else { Arm::Right }, d);
+        let s = k.shape(&k.limits.sample(&mut rng));
+        let v = gf.collides_plain(&s, &rule);
+        assert_eq!(gc.collides_plain(&s, &rule), v, "seed 55 sample {i}");
+        free += usize::from(!v);
+    }
+    assert!(free > 10_000);
+    // The crop must be what ships: smaller blob than the full volume.
+    assert!(cropped.crop.classes.len() < classes.classes.len());
+}
+
+#[test]
+fn blobs_round_trip_and_detect_tampering() {
+    let a = synthetic::build(2).unwrap();
+    let bytes = a.to_bytes();
+    assert!(bytes.len() < 2_000_000, "{} bytes", bytes.len());
+    assert_eq!(Anatomy::from_bytes(&bytes).unwrap(), a);
+    let mut bad = bytes.clone();
+    // Flip a digit of the stored scope position inside the JSON metadata.
+    let s = String::from_utf8_lossy(&bad[16..]).to_string();
+    let at = s.find("\"position\":[").unwrap() + 13;
+    bad[16 + at] = if bad[16 + at] == b'1' { b'2' } else { b'1' };
+    assert!(matches!(
+        Anatomy::from_bytes(&bad),
+        Err(ModelError::Blob { .. })
+    ));
+    assert!(Anatomy::from_bytes(&bytes[..bytes.len() / 2]).is_err());
+    assert!(Anatomy::from_bytes(b"garbage").is_err());
+    let f = tmp("blob").join("a.dxa");
+    a.save(&f).unwrap();
+    assert_eq!(anatomy::load(f.to_str().unwrap()).unwrap().hash, a.hash);
+}
+
+#[test]
+fn manifests_are_validated_and_a_scope_override_wins() {
+    let d = tmp("manifest");
+    let mpath = synthetic::export(3, &d.join("m.nii.gz")).unwrap();
+    let good = Manifest::parse(&mpath).unwrap();
+    let write = |m: &Manifest, name: &str| {
+        let p = d.join(name);
+        m.write(&p).unwrap();
+        p
+    };
+    let load = |p: &PathBuf| anatomy::load(p.to_str().unwrap());
+    let mut m = good.clone();
+    m.free_labels = Some(vec![0]);
+    assert!(
+        load(&write(&m, "both.toml"))
+            .unwrap_err()
+            .to_string()
+            .contains("exactly one")
+    );
+    // An entry in the body outside the wall is free but does not reach the polyp.
+    let mut m = good.clone();
+    m.entry_voxel = [0, 0, 0];
+    let r = load(&write(&m, "body.toml"));
+    assert!(
+        matches!(
+            r,
+            Err(ModelError::PolypUnreachable | ModelError::NoScopePose { .. })
+        ),
+        "{r:?}"
+    );
+    let (vol, _, _) = synthetic::SyntheticParams::for_index(3).generate();
+    let wall = vol
+        .labels
+        .iter()
+        .position(|&l| l == synthetic::LABEL_WALL)
+        .unwrap();
+    let c = vol.grid.coords(wall);
+    let mut m = good.clone();
+    m.entry_voxel = [c[0] as i64, c[1] as i64, c[2] as i64];
+    assert!(matches!(
+        load(&write(&m, "entry.toml")),
+        Err(ModelError::EntryNotFree { label: 1, .. })
+    ));
+    let mut m = good.clone();
+    m.entry_voxel = [0, 0, 100_000];
+    assert!(matches!(
+        load(&write(&m, "outside.toml")),
+        Err(ModelError::EntryOutside { .. })
+    ));
+    let mut m = good.clone();
+    m.polyp_label = 42;
+    assert!(matches!(
+        load(&write(&m, "polyp.toml")),
+        Err(ModelError::PolypMissing { label: 42 })
+    ));
+    let mut m = good.clone();
+    m.label_file = "nope.nii.gz".into();
+    assert!(
+        load(&write(&m, "file.toml"))
+            .unwrap_err()
+            .to_string()
+            .contains("nope.nii.gz")
+    );
+    std::fs::write(d.join("typo.toml"), "label_fiel = 'x'\n").unwrap();
+    assert!(matches!(
+        load(&d.join("typo.toml")),
+        Err(ModelError::Manifest { .. })
+    ));
+    assert!(matches!(
+        anatomy::load("synthetic-x"),
+        Err(ModelError::UnknownAnatomy { .. })
+    ));
+    assert!(matches!(
+        anatomy::load("colon.nii.gz"),
+        Err(ModelError::UnknownAnatomy { .. })
+    ));
+
+    let auto = load(&mpath).unwrap();
+    let mut m = good.clone();
+    let dir = auto.scope.direction();
+    m.scope = Some(dexopt_common::anatomy::ScopeOverride {
+        position: auto.scope.position,
+        direction: [dir[0] + 0.1, dir[1], dir[2]],
+        x_axis: None,
+    });
+    let o = load(&write(&m, "scope.toml")).unwrap();
+    assert!(!o.scope_auto);
+    assert_ne!(o.hash, auto.hash);
+    assert_eq!(o.scope.position, auto.scope.position);
+    let mut m = good.clone();
+    m.scope = Some(dexopt_common::anatomy::ScopeOverride {
+        position: [0.0; 3],
+        direction: [0.0; 3],
+        x_axis: None,
+    });
+    assert!(matches!(
+        load(&write(&m, "zero.toml")),
+        Err(ModelError::BadScopePose { .. })
+    ));
+}

@@ -1,0 +1,91 @@
+//! `dexopt`: the one user-facing binary. Parses the command line, sets up logging, and calls
+//! the library crates; every error ends the process with a one-line message and status 2.
+
+mod anatomy_cmd;
+mod bench_cmd;
+mod fk_cmd;
+
+use clap::{Parser, Subcommand};
+
+#[derive(Parser)]
+#[command(
+    name = "dexopt",
+    version,
+    about = "Anatomy-aware dexterity-driven design optimisation of surgical continuum robots"
+)]
+struct Cli {
+    /// Log filter (also RUST_LOG), e.g. `info` or `dexopt=debug`.
+    #[arg(long, global = true, default_value = "warn")]
+    log: String,
+    /// Log as JSON lines.
+    #[arg(long, global = true)]
+    log_json: bool,
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Forward kinematics of one arm: prints {"tip":[x,y,z],"tangent":[x,y,z]} (scope frame).
+    Fk(fk_cmd::FkArgs),
+    /// Anatomies: info, generate, render, list.
+    #[command(subcommand)]
+    Anatomy(anatomy_cmd::AnatomyCmd),
+    /// Benchmarks that print tables.
+    #[command(subcommand)]
+    Bench(bench_cmd::BenchCmd),
+}
+
+fn init_tracing(filter: &str, json: bool) {
+    use tracing_subscriber::EnvFilter;
+    let env = std::env::var("RUST_LOG").unwrap_or_else(|_| filter.to_string());
+    let builder = tracing_subscriber::fmt()
+        .with_env_filter(EnvFilter::new(env))
+        .with_writer(std::io::stderr);
+    if json {
+        builder.json().init();
+    } else {
+        builder.init();
+    }
+}
+
+/// Parses the command line; usage errors become one line on stderr and status 2.
+fn parse() -> Cli {
+    use clap::error::ErrorKind;
+    match Cli::try_parse() {
+        Ok(cli) => cli,
+        Err(e) => {
+            if matches!(
+                e.kind(),
+                ErrorKind::DisplayHelp
+                    | ErrorKind::DisplayVersion
+                    | ErrorKind::DisplayHelpOnMissingArgumentOrSubcommand
+            ) {
+                e.exit();
+            }
+            let text = e.to_string();
+            let msg: Vec<&str> = text
+                .lines()
+                .take_while(|l| !l.trim().is_empty())
+                .map(str::trim)
+                .collect();
+            eprintln!("{} (see --help)", msg.join(" "));
+            std::process::exit(2);
+        }
+    }
+}
+
+fn main() {
+    let cli = parse();
+    init_tracing(&cli.log, cli.log_json);
+    let result = match cli.command {
+        Command::Fk(a) => fk_cmd::run(a),
+        Command::Anatomy(a) => anatomy_cmd::run(a),
+        Command::Bench(b) => bench_cmd::run(b),
+    };
+    if let Err(e) = result {
+        let msg = format!("{e:#}").replace('\n', " ");
+        eprintln!("error: {msg}");
+        std::process::exit(2);
+    }
+}

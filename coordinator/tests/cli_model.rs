@@ -1,0 +1,183 @@
+//! The `dexopt` binary's model commands, run as a real process.
+
+use std::process::Command;
+
+fn dexopt(args: &[&str]) -> (i32, String, String) {
+    let out = Command::new(env!("CARGO_BIN_EXE_dexopt"))
+        .args(args)
+        .output()
+        .expect("run dexopt");
+    (
+        out.status.code().unwrap_or(-1),
+        String::from_utf8_lossy(&out.stdout).into_owned(),
+        String::from_utf8_lossy(&out.stderr).into_owned(),
+    )
+}
+
+fn tmp(name: &str) -> std::path::PathBuf {
+    let d = std::env::temp_dir().join(format!("dexopt-cli-{}-{name}", std::process::id()));
+    std::fs::create_dir_all(&d).unwrap();
+    d
+}
+
+#[test]
+fn fk_prints_the_tip_ray() {
+    let (code, out, err) = dexopt(&[
+        "fk",
+        "--arm",
+        "right",
+        "--design",
+        "20,30,40",
+        "--q",
+        "28,0,0,30,0,0",
+    ]);
+    assert_eq!(code, 0, "{err}");
+    let v: serde_json::Value = serde_json::from_str(&out).unwrap();
+    let tip: Vec<f64> = serde_json::from_value(v["tip"].clone()).unwrap();
+    let tangent: Vec<f64> = serde_json::from_value(v["tangent"].clone()).unwrap();
+    assert_eq!(tip, vec![3.5, 0.0, 90.0]);
+    assert_eq!(tangent, vec![0.0, 0.0, 1.0]);
+    // Negative values and extras.
+    let (code, out, _) = dexopt(&[
+        "fk",
+        "--arm",
+        "left",
+        "--design",
+        "20,30,40",
+        "--q",
+        "10,-3.5,-0.05,5,7,0.1",
+        "--jacobian",
+        "--centerline",
+        "1",
+    ]);
+    assert_eq!(code, 0);
+    let v: serde_json::Value = serde_json::from_str(&out).unwrap();
+    assert_eq!(v["jacobian"].as_array().unwrap().len(), 3);
+    assert!(v["centerline"].as_array().unwrap().len() > 10);
+}
+
+#[test]
+fn fk_rejects_bad_input_with_one_line() {
+    for args in [
+        vec![
+            "fk",
+            "--arm",
+            "left",
+            "--design",
+            "20,30",
+            "--q",
+            "0,0,0,0,0,0",
+        ],
+        vec![
+            "fk",
+            "--arm",
+            "left",
+            "--design",
+            "20,30,NaN",
+            "--q",
+            "0,0,0,0,0,0",
+        ],
+        vec![
+            "fk",
+            "--arm",
+            "left",
+            "--design",
+            "20,30,51",
+            "--q",
+            "0,0,0,0,0,0",
+        ],
+        vec![
+            "fk",
+            "--arm",
+            "left",
+            "--design",
+            "20,30,40",
+            "--q",
+            "0,0,0,0,0",
+        ],
+        vec![
+            "fk",
+            "--arm",
+            "left",
+            "--design",
+            "20,30,40",
+            "--q",
+            "0,0,0,31,0,0",
+        ],
+        vec![
+            "fk",
+            "--arm",
+            "left",
+            "--design",
+            "20,30,40",
+            "--q",
+            "0,0,0.5,0,0,0",
+        ],
+        vec![
+            "fk",
+            "--arm",
+            "middle",
+            "--design",
+            "20,30,40",
+            "--q",
+            "0,0,0,0,0,0",
+        ],
+    ] {
+        let (code, out, err) = dexopt(&args);
+        assert_ne!(code, 0, "{args:?} succeeded: {out}");
+        assert!(out.is_empty());
+        assert_eq!(err.trim().lines().count(), 1, "{args:?}: {err}");
+    }
+}
+
+#[test]
+fn anatomy_info_generate_render_round_trip() {
+    let (code, out, err) = dexopt(&["anatomy", "info", "synthetic-2", "--json"]);
+    assert_eq!(code, 0, "{err}");
+    let v: serde_json::Value = serde_json::from_str(&out).unwrap();
+    for key in ["hash", "goal_voxels", "dims", "spacing", "affine"] {
+        assert!(v.get(key).is_some(), "missing {key}");
+    }
+    assert_eq!(v["affine"].as_array().unwrap().len(), 4);
+    let rot = v["scope"]["rotation"].as_array().unwrap();
+    assert_eq!(rot.len(), 3);
+    assert_eq!(v["scope"]["position"].as_array().unwrap().len(), 3);
+    assert_eq!(v["scope"]["direction"].as_array().unwrap().len(), 3);
+    // The direction is the rotation's third column.
+    for (i, row) in rot.iter().enumerate() {
+        assert_eq!(row[2], v["scope"]["direction"][i]);
+    }
+
+    let d = tmp("gen");
+    let nii = d.join("s2.nii.gz");
+    let (code, _, err) = dexopt(&[
+        "anatomy",
+        "generate",
+        "synthetic-2",
+        "--out",
+        nii.to_str().unwrap(),
+    ]);
+    assert_eq!(code, 0, "{err}");
+    let manifest = d.join("s2.toml");
+    assert!(manifest.exists());
+    let (code, out2, _) = dexopt(&["anatomy", "info", manifest.to_str().unwrap(), "--json"]);
+    assert_eq!(code, 0);
+    let v2: serde_json::Value = serde_json::from_str(&out2).unwrap();
+    assert_eq!(v2["hash"], v["hash"]);
+
+    let png = d.join("s2.png");
+    let (code, _, err) = dexopt(&[
+        "anatomy",
+        "render",
+        manifest.to_str().unwrap(),
+        "--out",
+        png.to_str().unwrap(),
+    ]);
+    assert_eq!(code, 0, "{err}");
+    let bytes = std::fs::read(&png).unwrap();
+    assert_eq!(&bytes[..8], b"\x89PNG\r\n\x1a\n");
+
+    let (code, _, err) = dexopt(&["anatomy", "info", "no-such-anatomy"]);
+    assert_ne!(code, 0);
+    assert!(err.contains("unknown anatomy"), "{err}");
+}
