@@ -16,7 +16,7 @@ use nalgebra::{Matrix3, Vector3, Vector4};
 use crate::anatomy::Anatomy;
 use crate::edt::squared_edt;
 use crate::kinematics::ArmShape;
-use crate::volume::LUMEN;
+use crate::volume::{LUMEN, nearest_index};
 
 /// Safety margin of the skip bound, mm (f32 rounding of EDTs up to ~1 m is below 1e-4 mm).
 const SKIP_EPS: f64 = 1e-3;
@@ -69,13 +69,13 @@ impl ClearanceGrid {
     #[inline]
     pub fn voxel(&self, p: &Vector3<f64>) -> Option<usize> {
         let f = self.m * p + self.t;
-        let (x, y, z) = (f.x.round(), f.y.round(), f.z.round());
-        if x < 0.0
-            || y < 0.0
-            || z < 0.0
-            || x >= self.dims[0] as f64
-            || y >= self.dims[1] as f64
-            || z >= self.dims[2] as f64
+        let (x, y, z) = (nearest_index(f.x), nearest_index(f.y), nearest_index(f.z));
+        if x < 0
+            || y < 0
+            || z < 0
+            || x as usize >= self.dims[0]
+            || y as usize >= self.dims[1]
+            || z as usize >= self.dims[2]
         {
             return None;
         }
@@ -148,23 +148,43 @@ impl ClearanceGrid {
     /// The accelerated rule: the same verdict as [`Self::collides_plain`].
     #[inline]
     pub fn collides(&self, shape: &ArmShape, rule: &CollisionRule) -> bool {
-        if !passes(self.edt_at(&shape.tip), self.half_spacing, 0.0) {
-            return true;
+        let r_max = shape.outer_radius.max(shape.inner_radius);
+        !self.all_clear(shape, 0.0, r_max, |s| self.required(shape, rule, s))
+    }
+
+    /// Whether every sample point (the tip included) has `clearance >= radius`: the test that
+    /// certifies a local path (see the worker's edge checker).
+    #[inline]
+    pub fn clear_with_radius(&self, shape: &ArmShape, radius: f64) -> bool {
+        self.all_clear(shape, radius, radius, |_| radius)
+    }
+
+    /// Skip-ahead walk: every sample `s` must satisfy `clearance >= required(s)`, the tip
+    /// `>= tip_required`; `r_max` bounds `required` from above.
+    #[inline]
+    fn all_clear(
+        &self,
+        shape: &ArmShape,
+        tip_required: f64,
+        r_max: f64,
+        required: impl Fn(f64) -> f64,
+    ) -> bool {
+        if !passes(self.edt_at(&shape.tip), self.half_spacing, tip_required) {
+            return false;
         }
         let total = shape.length();
-        let r_max = shape.outer_radius.max(shape.inner_radius);
         let bound = 2.0 * self.half_diagonal + self.half_spacing + r_max + SKIP_EPS;
         let inv_step = 1.0 / self.step;
         let mut i = 0u32;
         loop {
             let s = f64::from(i) * self.step;
             if s >= total {
-                return false;
+                return true;
             }
             let p = shape.point_at(s);
             let e = self.edt_at(&p);
-            if !passes(e, self.half_spacing, self.required(shape, rule, s)) {
-                return true;
+            if !passes(e, self.half_spacing, required(s)) {
+                return false;
             }
             let slack = e - bound;
             i += if slack >= self.step {

@@ -267,7 +267,11 @@ impl ArmKinematics {
 
     /// The analytic end-effector Jacobian `dx/dq` (3 x 6) at `q`.
     pub fn jacobian(&self, q: &Config) -> Matrix3x6<f64> {
-        let sh = self.shape(q);
+        Self::jacobian_at(&self.shape(q))
+    }
+
+    /// The Jacobian from an already evaluated shape (no repeated forward kinematics).
+    pub fn jacobian_at(sh: &ArmShape) -> Matrix3x6<f64> {
         let a = &sh.arc_a;
         let c = &sh.arc_c;
         let l = &sh.len;

@@ -5,6 +5,7 @@
 //! * [`volume`], [`nifti`], [`nrrd`], [`edt`], [`anatomy`]: label volumes, their file formats,
 //!   the exact Euclidean distance transform and the anatomy preprocessing pipeline.
 //! * [`collision`]: the collision rule of SPEC section 2 (plain and accelerated, same verdict).
+//! * [`coverage`], [`environment`]: RVDSA bookkeeping and an anatomy prepared for evaluation.
 //! * [`icosphere`]: the 320-triangle direction discretisation of SPEC section 3.
 //! * [`rng`]: counter-based random streams, identical on every platform.
 //!
@@ -12,7 +13,9 @@
 
 pub mod anatomy;
 pub mod collision;
+pub mod coverage;
 pub mod edt;
+pub mod environment;
 pub mod error;
 pub mod icosphere;
 pub mod kinematics;

@@ -10,6 +10,15 @@ pub const WALL: u8 = 1;
 /// Internal class: polyp tissue.
 pub const POLYP: u8 = 2;
 
+/// The index of the nearest voxel centre along one axis for a fractional index `x`:
+/// `floor(x + 1/2)` (ties towards +infinity), or `-1` for anything below `-1/2` (outside).
+/// A truncating cast instead of a call to `round`, which baseline x86-64 has no instruction
+/// for; the result is identical on every platform.
+#[inline]
+pub fn nearest_index(x: f64) -> i64 {
+    if x >= -0.5 { (x + 0.5) as i64 } else { -1 }
+}
+
 /// Grid geometry shared by label volumes and derived grids.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct Grid {

@@ -1,4 +1,23 @@
 //! The dexopt evaluator: the deterministic parallel PRM that scores one design on one anatomy
 //! (SPEC sections 4-5), and the benchmark tables behind `dexopt bench`.
+//!
+//! * [`settings`]: strategies, objectives and planner settings (an evaluation's identity).
+//! * [`forest`]: growing kd-tree indexes (kiddo immutable trees, Bentley-Saxe).
+//! * [`roadmap`]: node store, union-find with member lists, live coverage.
+//! * [`edge`]: local-path checks with a displacement bound and clearance certification.
+//! * [`planner`]: the batch-parallel PRM for one arm.
+//! * [`evaluate`]: both arms of a design on an anatomy; [`result`]: what is reported.
 
 pub mod bench;
+pub mod edge;
+pub mod error;
+pub mod evaluate;
+pub mod forest;
+pub mod planner;
+pub mod result;
+pub mod roadmap;
+pub mod settings;
+
+pub use error::{Result, WorkerError};
+pub use evaluate::{EvalOptions, EvalRequest, Evaluation, evaluate, thread_pool};
+pub use settings::{Objective, PlannerSettings, Strategy};

@@ -12,7 +12,7 @@ use super::scope::{ScopeOverride, ScopePose};
 use crate::edt::squared_edt;
 use crate::error::{ModelError, Result};
 use crate::robot::RobotModel;
-use crate::volume::{ClassVolume, Grid, LUMEN, POLYP, WALL, neighbours26};
+use crate::volume::{ClassVolume, Grid, LUMEN, POLYP, WALL, nearest_index, neighbours26};
 
 /// Preprocessing settings. Defaults are SPEC section 2; all are part of the anatomy's hash.
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
@@ -353,9 +353,9 @@ pub(crate) fn line_of_sight(
         let p = from + (to - from) * t;
         let v = inv * Vector4::new(p.x, p.y, p.z, 1.0);
         let idx = [
-            v[0].round() as i64,
-            v[1].round() as i64,
-            v[2].round() as i64,
+            nearest_index(v[0]),
+            nearest_index(v[1]),
+            nearest_index(v[2]),
         ];
         match grid.checked_index(idx).map(|j| cls[j]) {
             Some(POLYP) => return true,

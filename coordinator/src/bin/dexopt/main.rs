@@ -3,6 +3,7 @@
 
 mod anatomy_cmd;
 mod bench_cmd;
+mod evaluate_cmd;
 mod fk_cmd;
 
 use clap::{Parser, Subcommand};
@@ -28,6 +29,8 @@ struct Cli {
 enum Command {
     /// Forward kinematics of one arm: prints {"tip":[x,y,z],"tangent":[x,y,z]} (scope frame).
     Fk(fk_cmd::FkArgs),
+    /// Score one design on one anatomy (both arms).
+    Evaluate(evaluate_cmd::EvaluateArgs),
     /// Anatomies: info, generate, render, list.
     #[command(subcommand)]
     Anatomy(anatomy_cmd::AnatomyCmd),
@@ -80,6 +83,7 @@ fn main() {
     init_tracing(&cli.log, cli.log_json);
     let result = match cli.command {
         Command::Fk(a) => fk_cmd::run(a),
+        Command::Evaluate(a) => evaluate_cmd::run(a),
         Command::Anatomy(a) => anatomy_cmd::run(a),
         Command::Bench(b) => bench_cmd::run(b),
     };

@@ -1,0 +1,220 @@
+//! `dexopt evaluate`: score one design on one anatomy.
+
+use std::io::Write;
+use std::path::PathBuf;
+
+use anyhow::{Context, Result};
+use clap::Args;
+use dexopt_common::anatomy;
+use dexopt_common::environment::Environment;
+use dexopt_common::robot::{Design, RobotModel};
+use dexopt_worker::{
+    EvalOptions, EvalRequest, Objective, PlannerSettings, Strategy, evaluate, thread_pool,
+};
+
+#[derive(Args, Clone)]
+pub struct PlannerArgs {
+    /// combined | random-only | jacobian-only
+    #[arg(long, default_value = "combined")]
+    pub strategy: Strategy,
+    /// Samples per batch (part of the evaluation's identity).
+    #[arg(long)]
+    pub batch_size: Option<u32>,
+    /// Steps per goal-directed walk.
+    #[arg(long)]
+    pub walk_length: Option<u32>,
+    /// Damped-least-squares step size.
+    #[arg(long)]
+    pub alpha_ik: Option<f64>,
+    /// Self-motion step size.
+    #[arg(long)]
+    pub alpha_null: Option<f64>,
+    /// The paper's Algorithm 1 exactly (batch 1, walk 1, alpha 0.01); other flags override it.
+    #[arg(long)]
+    pub paper: bool,
+}
+
+impl PlannerArgs {
+    pub fn settings(&self) -> PlannerSettings {
+        let mut s = if self.paper {
+            PlannerSettings::paper()
+        } else {
+            PlannerSettings::default()
+        };
+        s.strategy = self.strategy;
+        if let Some(v) = self.batch_size {
+            s.batch_size = v;
+        }
+        if let Some(v) = self.walk_length {
+            s.walk_length = v;
+        }
+        if let Some(v) = self.alpha_ik {
+            s.alpha_ik = v;
+        }
+        if let Some(v) = self.alpha_null {
+            s.alpha_null = v;
+        }
+        s
+    }
+}
+
+#[derive(Args)]
+pub struct EvaluateArgs {
+    /// Design D1,D2,D3 in mm, each in [0, 50].
+    #[arg(long, allow_hyphen_values = true)]
+    design: String,
+    /// synthetic-N, a manifest (.toml) or a preprocessed anatomy (.dxa).
+    #[arg(long)]
+    anatomy: String,
+    /// Node budget per arm (every collision-checked configuration counts).
+    #[arg(long)]
+    budget: u64,
+    #[command(flatten)]
+    planner: PlannerArgs,
+    /// rvdsa | voxel
+    #[arg(long, default_value = "rvdsa")]
+    objective: Objective,
+    #[arg(long, default_value_t = 1)]
+    seed: u64,
+    /// Worker threads (default: all cores). Never changes the scores.
+    #[arg(long)]
+    threads: Option<usize>,
+    /// Print one JSON object.
+    #[arg(long)]
+    json: bool,
+    /// Write one JSON line per reached (goal voxel, triangle) cell with a configuration that
+    /// reaches it.
+    #[arg(long)]
+    witnesses: Option<PathBuf>,
+    /// No progress bar.
+    #[arg(long)]
+    quiet: bool,
+}
+
+pub fn run(a: EvaluateArgs) -> Result<()> {
+    let design = Design::parse(&a.design)?;
+    let threads = match a.threads {
+        Some(t) => t,
+        None => std::thread::available_parallelism().map_or(1, |n| n.get()),
+    };
+    let pool = thread_pool(threads)?;
+    let req = EvalRequest {
+        design,
+        budget: a.budget,
+        seed: a.seed,
+        planner: a.planner.settings(),
+        objective: a.objective,
+    };
+    req.validate()?;
+    let anat = anatomy::load(&a.anatomy)?;
+    let env = Environment::new(&anat);
+    let bar = (!a.quiet && a.budget >= 20_000).then(|| {
+        let b = indicatif::ProgressBar::new(2 * a.budget);
+        b.set_style(
+            indicatif::ProgressStyle::with_template(
+                "{spinner} {bar:40} {pos}/{len} nodes  {per_sec}  eta {eta}",
+            )
+            .expect("valid template"),
+        );
+        b
+    });
+    let progress = |done: u64, _total: u64| {
+        if let Some(b) = &bar {
+            b.set_position(done);
+        }
+    };
+    let opts = EvalOptions {
+        checkpoints: 20,
+        witnesses: a.witnesses.is_some(),
+    };
+    let ev = evaluate(
+        &env,
+        &RobotModel::default(),
+        &req,
+        &opts,
+        &pool,
+        Some(&progress),
+    )?;
+    if let Some(b) = &bar {
+        b.finish_and_clear();
+    }
+    if let Some(path) = &a.witnesses {
+        let f = std::fs::File::create(path)
+            .with_context(|| format!("cannot write {}", path.display()))?;
+        let mut w = std::io::BufWriter::new(f);
+        for arm in &ev.arms {
+            for wit in &arm.witnesses {
+                serde_json::to_writer(&mut w, wit)?;
+                w.write_all(b"\n")?;
+            }
+        }
+        w.flush()?;
+    }
+    if a.json {
+        println!("{}", serde_json::to_string(&ev)?);
+        return Ok(());
+    }
+    println!(
+        "design ({}, {}, {}) on {} [{}], budget {} per arm, strategy {}, seed {}",
+        ev.design[0],
+        ev.design[1],
+        ev.design[2],
+        ev.anatomy,
+        &ev.anatomy_hash[..12],
+        ev.budget,
+        ev.strategy,
+        ev.seed
+    );
+    println!(
+        "{:<6} {:>9} {:>9} {:>8} {:>8} {:>9} {:>9} {:>9} {:>10} {:>8}",
+        "arm",
+        "RVDSA sr",
+        "area sr",
+        "cone deg",
+        "voxels",
+        "cells",
+        "nodes",
+        "in start",
+        "components",
+        "edges"
+    );
+    for r in &ev.arms {
+        println!(
+            "{:<6} {:>9.4} {:>9.4} {:>8.2} {:>8.3} {:>9} {:>9} {:>9} {:>10} {:>8}{}",
+            r.arm.as_str(),
+            r.rvdsa_sr,
+            r.rvdsa_area_sr,
+            r.cone_angle_deg,
+            r.voxel_coverage,
+            r.reached_cells,
+            r.roadmap_nodes,
+            r.start_component_nodes,
+            r.components,
+            r.edges_checked,
+            if r.start_collides {
+                "  (start configuration collides)"
+            } else {
+                ""
+            }
+        );
+    }
+    println!(
+        "mean   {:>9.4} {:>9.4} {:>8.2} {:>8.3}",
+        ev.rvdsa_sr, ev.rvdsa_area_sr, ev.cone_angle_deg, ev.voxel_coverage
+    );
+    let t = |f: fn(&dexopt_worker::result::PhaseTimes) -> f64| {
+        ev.arms.iter().map(|a| f(&a.timings)).sum::<f64>()
+    };
+    let nodes: u64 = ev.arms.iter().map(|a| a.nodes_evaluated).sum();
+    println!(
+        "time {:.2} s on {threads} threads ({:.0} nodes/s): sampling {:.2} s, collision {:.2} s, neighbours {:.2} s, edges {:.2} s, bookkeeping {:.2} s",
+        ev.elapsed_s,
+        nodes as f64 / ev.elapsed_s.max(1e-9),
+        t(|p| p.sampling_s),
+        t(|p| p.collision_s),
+        t(|p| p.neighbours_s),
+        t(|p| p.edges_s),
+        t(|p| p.bookkeeping_s),
+    );
+    Ok(())
+}

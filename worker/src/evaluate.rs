@@ -1,0 +1,176 @@
+//! Scoring one design on one anatomy: both arms, and their mean.
+
+use std::sync::atomic::{AtomicU64, Ordering};
+
+use dexopt_common::coverage::cone_angle_deg;
+use dexopt_common::environment::Environment;
+use dexopt_common::kinematics::ArmKinematics;
+use dexopt_common::robot::{Arm, Design, RobotModel};
+use serde::{Deserialize, Serialize};
+
+use crate::error::{Result, WorkerError};
+use crate::planner::{RunOptions, run_arm};
+use crate::result::ArmResult;
+use crate::settings::{Objective, PlannerSettings};
+
+/// Everything that determines an evaluation's scores.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct EvalRequest {
+    pub design: Design,
+    /// Node budget per arm.
+    pub budget: u64,
+    pub seed: u64,
+    pub planner: PlannerSettings,
+    pub objective: Objective,
+}
+
+impl EvalRequest {
+    pub fn validate(&self) -> Result<()> {
+        Design::new(self.design.to_array())?;
+        if self.budget == 0 {
+            return Err(WorkerError::InvalidSetting {
+                field: "budget",
+                reason: "must be at least 1".into(),
+            });
+        }
+        if self.budget > 1 << 40 {
+            return Err(WorkerError::InvalidSetting {
+                field: "budget",
+                reason: "is unreasonably large".into(),
+            });
+        }
+        self.planner.validate()
+    }
+}
+
+/// Options that do not change the scores.
+#[derive(Clone, Copy, Debug)]
+pub struct EvalOptions {
+    pub checkpoints: u32,
+    pub witnesses: bool,
+}
+
+impl Default for EvalOptions {
+    fn default() -> Self {
+        Self {
+            checkpoints: 20,
+            witnesses: false,
+        }
+    }
+}
+
+/// The result of scoring one design on one anatomy.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Evaluation {
+    pub design: [f64; 3],
+    pub anatomy: String,
+    pub anatomy_hash: String,
+    pub budget: u64,
+    pub seed: u64,
+    pub strategy: String,
+    pub objective: Objective,
+    /// Mean RVDSA over both arms, steradians.
+    pub rvdsa_sr: f64,
+    pub rvdsa_area_sr: f64,
+    pub cone_angle_deg: f64,
+    /// Mean voxel coverage over both arms.
+    pub voxel_coverage: f64,
+    /// The objective's value (`rvdsa_sr` or `voxel_coverage`).
+    pub objective_value: f64,
+    pub arms: Vec<ArmResult>,
+    pub planner: PlannerSettings,
+    pub elapsed_s: f64,
+}
+
+impl Evaluation {
+    /// The two arms' score fields, for comparing evaluations bit for bit.
+    pub fn scores(&self) -> Vec<u64> {
+        self.arms
+            .iter()
+            .flat_map(|a| {
+                [
+                    a.rvdsa_sr.to_bits(),
+                    a.rvdsa_area_sr.to_bits(),
+                    a.voxel_coverage.to_bits(),
+                    a.reached_cells,
+                    a.roadmap_nodes,
+                    a.start_component_nodes,
+                    a.components,
+                    a.edges_checked,
+                ]
+            })
+            .collect()
+    }
+}
+
+/// Scores a design on an anatomy (both arms, one after the other, each on all of `pool`).
+pub fn evaluate(
+    env: &Environment,
+    model: &RobotModel,
+    req: &EvalRequest,
+    opts: &EvalOptions,
+    pool: &rayon::ThreadPool,
+    progress: Option<&(dyn Fn(u64, u64) + Sync)>,
+) -> Result<Evaluation> {
+    req.validate()?;
+    let start = std::time::Instant::now();
+    let done = AtomicU64::new(0);
+    let total = 2 * req.budget;
+    let mut arms = Vec::with_capacity(2);
+    for (i, arm) in Arm::BOTH.into_iter().enumerate() {
+        let kin = ArmKinematics::new(model, arm, req.design);
+        let offset = i as u64 * req.budget;
+        let report = |e: u64, _b: u64| {
+            done.store(offset + e, Ordering::Relaxed);
+            if let Some(p) = progress {
+                p(offset + e, total);
+            }
+        };
+        let run = RunOptions {
+            budget: req.budget,
+            seed: req.seed,
+            checkpoints: opts.checkpoints,
+            witnesses: opts.witnesses,
+            progress: Some(&report),
+        };
+        arms.push(pool.install(|| run_arm(env, &kin, &req.planner, &run)));
+    }
+    let mean = |f: fn(&ArmResult) -> f64| arms.iter().map(f).sum::<f64>() / arms.len() as f64;
+    let rvdsa = mean(|a| a.rvdsa_sr);
+    let voxel = mean(|a| a.voxel_coverage);
+    Ok(Evaluation {
+        design: req.design.to_array(),
+        anatomy: env.name.clone(),
+        anatomy_hash: env.hash.clone(),
+        budget: req.budget,
+        seed: req.seed,
+        strategy: req.planner.strategy.to_string(),
+        objective: req.objective,
+        rvdsa_sr: rvdsa,
+        rvdsa_area_sr: mean(|a| a.rvdsa_area_sr),
+        cone_angle_deg: cone_angle_deg(rvdsa),
+        voxel_coverage: voxel,
+        objective_value: match req.objective {
+            Objective::Rvdsa => rvdsa,
+            Objective::Voxel => voxel,
+        },
+        arms,
+        planner: req.planner,
+        elapsed_s: start.elapsed().as_secs_f64(),
+    })
+}
+
+/// A rayon pool of `threads` threads (`0` is refused).
+pub fn thread_pool(threads: usize) -> Result<rayon::ThreadPool> {
+    if threads == 0 {
+        return Err(WorkerError::InvalidSetting {
+            field: "threads",
+            reason: "must be at least 1".into(),
+        });
+    }
+    rayon::ThreadPoolBuilder::new()
+        .num_threads(threads)
+        .thread_name(|i| format!("dexopt-eval-{i}"))
+        .build()
+        .map_err(|e| WorkerError::ThreadPool(e.to_string()))
+}

@@ -1,0 +1,467 @@
+//! The batch-parallel, deterministic PRM of SPEC section 5 for one arm.
+//!
+//! Each batch of `batch_size` samples runs in five phases:
+//! 1. *sample* (parallel): each sample draws from its own stream `(seed, arm, batch, index)`,
+//!    and is either a uniformly random configuration or a goal-directed walk of up to
+//!    `walk_length` damped-least-squares / self-motion steps from the roadmap node whose end
+//!    effector is nearest the goal; every step is collision-checked, and joined to the previous
+//!    one by a checked edge;
+//! 2. *neighbours*: PRM* k-nearest neighbours of every new free node in the roadmap frozen at
+//!    the batch start (kiddo batch queries);
+//! 3. *edges* (parallel): edges to those neighbours, skipping neighbours whose component is
+//!    already joined;
+//! 4. *apply* (sequential, in sample order): nodes and unions, stopping at exactly the budget;
+//! 5. *index*: the new nodes enter the kd-forests.
+//!
+//! Nothing depends on the thread count, and a run with a larger budget applies the same events
+//! in the same order past a smaller one's end, so scores never drop as the budget grows.
+
+use std::time::Instant;
+
+use dexopt_common::collision::CollisionRule;
+use dexopt_common::coverage::{Cell, NO_CELL};
+use dexopt_common::environment::Environment;
+use dexopt_common::kinematics::{ArmKinematics, ArmShape};
+use dexopt_common::nullspace::{dls_step, null_space};
+use dexopt_common::rng::Stream;
+use dexopt_common::robot::Config;
+use rayon::prelude::*;
+
+use crate::edge::{EdgeChecker, EdgeStats};
+use crate::forest::{Forest, MAX_K, Neighbours};
+use crate::result::{ArmResult, ConvergencePoint, PhaseTimes, Witness};
+use crate::roadmap::{Roadmap, START};
+use crate::settings::{PlannerSettings, Strategy};
+
+const NONE: u32 = u32::MAX;
+
+/// Points kept in a forest's linear buffer before they become a tree.
+const FOREST_BUFFER: usize = 128;
+
+/// One evaluated configuration.
+#[derive(Clone, Copy)]
+struct Step {
+    q: Config,
+    shape: ArmShape,
+    free: bool,
+    cell: Cell,
+    /// Joined to the walk's previous node (or its origin) by an accepted edge.
+    linked: bool,
+}
+
+/// One sample's output, reused across batches (no allocation per sample).
+struct Slot {
+    origin: u32,
+    steps: Vec<Step>,
+    collide_ns: u64,
+    edge_ns: u64,
+    total_ns: u64,
+    edges: EdgeStats,
+}
+
+/// Edges accepted for one new node.
+#[derive(Clone, Copy)]
+struct Accepted {
+    len: usize,
+    ids: [u32; MAX_K],
+    edges: EdgeStats,
+}
+
+impl Default for Accepted {
+    fn default() -> Self {
+        Self {
+            len: 0,
+            ids: [NONE; MAX_K],
+            edges: EdgeStats::default(),
+        }
+    }
+}
+
+/// The chordal embedding of a configuration for the neighbour index.
+#[inline]
+pub fn embed(q: &Config, w_rot: f64, w_k: f64) -> [f64; 8] {
+    let (s2, c2) = libm::sincos(q[1]);
+    let (s5, c5) = libm::sincos(q[4]);
+    [
+        q[0],
+        w_rot * c2,
+        w_rot * s2,
+        w_k * q[2],
+        q[3],
+        w_rot * c5,
+        w_rot * s5,
+        w_k * q[5],
+    ]
+}
+
+/// PRM* neighbour count `ceil(e (1 + 1/6) ln(n + 1))`.
+pub fn prm_star_k(n: usize, cap: usize) -> usize {
+    let k = (std::f64::consts::E * (1.0 + 1.0 / 6.0) * libm::log(n as f64 + 1.0)).ceil() as usize;
+    k.clamp(1, cap)
+}
+
+/// Options of one arm's run that are not part of the planner settings.
+pub struct RunOptions<'a> {
+    pub budget: u64,
+    pub seed: u64,
+    pub checkpoints: u32,
+    pub witnesses: bool,
+    /// Called after every batch with `(evaluated, budget)`.
+    pub progress: Option<&'a (dyn Fn(u64, u64) + Sync)>,
+}
+
+/// Runs the planner for one arm on the current rayon pool.
+pub fn run_arm(
+    env: &Environment,
+    kin: &ArmKinematics,
+    settings: &PlannerSettings,
+    opts: &RunOptions<'_>,
+) -> ArmResult {
+    let t_start = Instant::now();
+    let rule = CollisionRule {
+        tip_contact: settings.tip_contact,
+    };
+    let grid = &env.clearance;
+    let arm = kin.arm;
+    let goals = env.goal_count();
+    let q0 = [0.0; 6];
+    let s0 = kin.shape(&q0);
+    if grid.collides(&s0, &rule) || goals == 0 {
+        return ArmResult::empty(arm, goals, opts.budget, goals > 0);
+    }
+    let edge = EdgeChecker::new(kin, grid, settings.edge_resolution);
+    let batch = settings.batch_size as usize;
+    let walk = settings.walk_length as usize;
+    let mut roadmap = Roadmap::new(goals, 0, opts.witnesses);
+    roadmap.add(q0, s0.tip.into(), env.cell_of(&s0));
+    let mut forest8: Forest<8> = Forest::new(FOREST_BUFFER);
+    let mut forest3: Forest<3> = Forest::new(FOREST_BUFFER);
+    forest8.insert(&[(START, embed(&q0, settings.w_rot, settings.w_k))]);
+    forest3.insert(&[(START, s0.tip.into())]);
+
+    let mut slots: Vec<Slot> = (0..batch)
+        .map(|_| Slot {
+            origin: NONE,
+            steps: Vec::with_capacity(walk),
+            collide_ns: 0,
+            edge_ns: 0,
+            total_ns: 0,
+            edges: EdgeStats::default(),
+        })
+        .collect();
+    let max_new = batch * walk;
+    let mut free_index: Vec<(u32, u32)> = Vec::with_capacity(max_new);
+    let mut queries: Vec<[f64; 8]> = Vec::with_capacity(max_new);
+    let mut query_of: Vec<u32> = Vec::with_capacity(max_new);
+    let mut neighbours: Vec<Neighbours> = vec![Neighbours::default(); max_new];
+    let mut accepted: Vec<Accepted> = vec![Accepted::default(); max_new];
+    let mut new8: Vec<(u32, [f64; 8])> = Vec::with_capacity(max_new);
+    let mut new3: Vec<(u32, [f64; 3])> = Vec::with_capacity(max_new);
+
+    let checkpoints: Vec<u64> = (1..=opts.checkpoints.max(1) as u64)
+        .map(|j| (opts.budget * j).div_ceil(opts.checkpoints.max(1) as u64))
+        .collect();
+    let mut next_cp = 0usize;
+    let mut convergence = Vec::with_capacity(checkpoints.len());
+    let mut times = PhaseTimes::default();
+    let mut edge_stats = EdgeStats::default();
+    let mut evaluated: u64 = 0;
+    let mut neighbour_queries: u64 = 0;
+    let mut b: u64 = 0;
+
+    while evaluated < opts.budget {
+        // Phase 1: samples and walks against the frozen roadmap.
+        let t1 = Instant::now();
+        {
+            let roadmap = &roadmap;
+            let forest3 = &forest3;
+            slots.par_iter_mut().enumerate().for_each(|(i, slot)| {
+                let mut rng = Stream::new(&[opts.seed, arm.index(), b, i as u64]);
+                sample(
+                    env, kin, settings, &rule, &edge, roadmap, forest3, &mut rng, slot,
+                );
+            });
+        }
+        let phase1 = t1.elapsed().as_secs_f64();
+        let (mut c_ns, mut e_ns, mut all_ns) = (0u64, 0u64, 0u64);
+        for s in &slots {
+            c_ns += s.collide_ns;
+            e_ns += s.edge_ns;
+            all_ns += s.total_ns;
+            edge_stats.edges += s.edges.edges;
+            edge_stats.configurations += s.edges.configurations;
+        }
+        let all = all_ns.max(1) as f64;
+        times.collision_s += phase1 * c_ns as f64 / all;
+        times.edges_s += phase1 * e_ns as f64 / all;
+        times.sampling_s += phase1 * (all_ns - c_ns - e_ns) as f64 / all;
+
+        // Phase 2: neighbours of every new free node.
+        let t2 = Instant::now();
+        free_index.clear();
+        queries.clear();
+        query_of.clear();
+        let start_root = roadmap.find_frozen(START);
+        for (si, slot) in slots.iter().enumerate() {
+            // Walk steps joined link by link to an origin in the start component are in the
+            // start component already; their neighbours could only merge other components,
+            // which the other samples' connections do. They skip the query (docs/MODEL.md).
+            let in_start = slot.origin != NONE
+                && !settings.connect_linked_walks
+                && roadmap.find_frozen(slot.origin) == start_root;
+            let mut chain = true;
+            for (j, st) in slot.steps.iter().enumerate() {
+                chain &= st.linked;
+                if st.free {
+                    free_index.push((si as u32, j as u32));
+                    if in_start && chain {
+                        query_of.push(NONE);
+                    } else {
+                        query_of.push(queries.len() as u32);
+                        queries.push(embed(&st.q, settings.w_rot, settings.w_k));
+                    }
+                }
+            }
+        }
+        let k = prm_star_k(roadmap.len(), settings.max_neighbours as usize);
+        forest8.nearest_n_batch(&queries, k, &mut neighbours);
+        neighbour_queries += queries.len() as u64;
+        times.neighbours_s += t2.elapsed().as_secs_f64();
+
+        // Phase 3: edges to neighbours in components not yet joined.
+        let t3 = Instant::now();
+        {
+            let roadmap = &roadmap;
+            let slots = &slots;
+            let free_index = &free_index;
+            let query_of = &query_of;
+            let neighbours = &neighbours;
+            accepted[..free_index.len()]
+                .par_iter_mut()
+                .enumerate()
+                .for_each(|(n, acc)| {
+                    let (si, j) = free_index[n];
+                    let slot = &slots[si as usize];
+                    let st = &slot.steps[j as usize];
+                    *acc = Accepted::default();
+                    let Some(nbs) = neighbours.get(query_of[n] as usize) else {
+                        return;
+                    };
+                    let mut joined = [NONE; MAX_K + 1];
+                    let mut nj = 0usize;
+                    // A walk step linked all the way back to its origin is in its component.
+                    if slot.origin != NONE && slot.steps[..=j as usize].iter().all(|s| s.linked) {
+                        joined[0] = roadmap.find_frozen(slot.origin);
+                        nj = 1;
+                    }
+                    for &(_, nb) in nbs.as_slice() {
+                        let root = roadmap.find_frozen(nb);
+                        if joined[..nj].contains(&root) {
+                            continue;
+                        }
+                        let qn = roadmap.q[nb as usize];
+                        let sn = kin.shape(&qn);
+                        if edge.check(kin, grid, &rule, &st.q, &st.shape, &qn, &sn, &mut acc.edges)
+                        {
+                            acc.ids[acc.len] = nb;
+                            acc.len += 1;
+                            joined[nj] = root;
+                            nj += 1;
+                        }
+                    }
+                });
+        }
+        for acc in &accepted[..free_index.len()] {
+            edge_stats.edges += acc.edges.edges;
+            edge_stats.configurations += acc.edges.configurations;
+        }
+        times.edges_s += t3.elapsed().as_secs_f64();
+
+        // Phase 4: apply in sample order, stopping at exactly the budget.
+        let t4 = Instant::now();
+        new8.clear();
+        new3.clear();
+        let mut n = 0usize;
+        'apply: for slot in &slots {
+            let mut prev = slot.origin;
+            for st in &slot.steps {
+                if evaluated == opts.budget {
+                    break 'apply;
+                }
+                evaluated += 1;
+                if st.free {
+                    let id = roadmap.add(st.q, st.shape.tip.into(), st.cell);
+                    if st.linked && prev != NONE {
+                        roadmap.union(id, prev);
+                    }
+                    let acc = &accepted[n];
+                    for &nb in &acc.ids[..acc.len] {
+                        roadmap.union(id, nb);
+                    }
+                    n += 1;
+                    prev = id;
+                    new8.push((id, embed(&st.q, settings.w_rot, settings.w_k)));
+                    new3.push((id, st.shape.tip.into()));
+                }
+                while next_cp < checkpoints.len() && evaluated >= checkpoints[next_cp] {
+                    convergence.push(ConvergencePoint {
+                        budget: checkpoints[next_cp],
+                        rvdsa_sr: roadmap.coverage.rvdsa(),
+                        voxel_coverage: roadmap.coverage.voxel_fraction(),
+                        roadmap_nodes: roadmap.len() as u64,
+                    });
+                    next_cp += 1;
+                }
+            }
+        }
+        // Phase 5: index the new nodes.
+        rayon::join(|| forest8.insert(&new8), || forest3.insert(&new3));
+        times.bookkeeping_s += t4.elapsed().as_secs_f64();
+        b += 1;
+        if let Some(p) = opts.progress {
+            p(evaluated, opts.budget);
+        }
+    }
+    times.total_s = t_start.elapsed().as_secs_f64();
+
+    let witnesses = roadmap
+        .witnesses()
+        .map(|w| {
+            w.into_iter()
+                .map(|(c, node)| {
+                    let g = c as usize / dexopt_common::icosphere::TRIANGLES;
+                    let q = roadmap.q[node as usize];
+                    let sh = kin.shape(&q);
+                    Witness {
+                        arm,
+                        voxel: env.goal_voxels[g],
+                        triangle: c % dexopt_common::icosphere::TRIANGLES as u32,
+                        q,
+                        direction: sh.tangent.into(),
+                    }
+                })
+                .collect()
+        })
+        .unwrap_or_default();
+    let memory = roadmap.heap_bytes() + forest_bytes(roadmap.len());
+    ArmResult::from_roadmap(
+        arm,
+        &roadmap,
+        evaluated,
+        neighbour_queries,
+        edge_stats,
+        times,
+        convergence,
+        witnesses,
+        memory,
+    )
+}
+
+/// Rough heap use of the two kd-forests (points, items and tree overhead).
+fn forest_bytes(n: usize) -> usize {
+    n * (8 * 8 + 3 * 8 + 2 * 4 + 32)
+}
+
+/// Phase 1 for one sample.
+#[allow(clippy::too_many_arguments)]
+fn sample(
+    env: &Environment,
+    kin: &ArmKinematics,
+    settings: &PlannerSettings,
+    rule: &CollisionRule,
+    edge: &EdgeChecker,
+    roadmap: &Roadmap,
+    forest3: &Forest<3>,
+    rng: &mut Stream,
+    slot: &mut Slot,
+) {
+    let t0 = Instant::now();
+    slot.steps.clear();
+    slot.origin = NONE;
+    slot.collide_ns = 0;
+    slot.edge_ns = 0;
+    slot.edges = EdgeStats::default();
+    let grid = &env.clearance;
+    let random = match settings.strategy {
+        Strategy::RandomOnly => true,
+        Strategy::JacobianOnly => false,
+        Strategy::Combined => rng.uniform() < settings.random_fraction,
+    };
+    let collide = |shape: &ArmShape, slot: &mut Slot| {
+        let t = Instant::now();
+        let c = grid.collides(shape, rule);
+        slot.collide_ns += t.elapsed().as_nanos() as u64;
+        c
+    };
+    if random {
+        let q = kin.limits.sample(rng);
+        let shape = kin.shape(&q);
+        let free = !collide(&shape, slot);
+        let cell = if free { env.cell_of(&shape) } else { NO_CELL };
+        slot.steps.push(Step {
+            q,
+            shape,
+            free,
+            cell,
+            linked: false,
+        });
+        slot.total_ns = t0.elapsed().as_nanos() as u64;
+        return;
+    }
+    let g = rng.below(env.goal_count() as u64) as u32;
+    let goal = env.goals[g as usize];
+    let (_, origin) = forest3
+        .nearest_one(&[goal.x, goal.y, goal.z])
+        .expect("the roadmap holds the start node");
+    slot.origin = origin;
+    let mut q = roadmap.q[origin as usize];
+    let mut shape = kin.shape(&q);
+    let mut coeffs = [0.0f64; 6];
+    for _ in 0..settings.walk_length {
+        let jac = ArmKinematics::jacobian_at(&shape);
+        let dq = if env.goal_at(&shape.tip) == Some(g) {
+            let ns = null_space(&jac);
+            if ns.dim == 0 {
+                [0.0; 6]
+            } else {
+                rng.unit_vector(&mut coeffs[..ns.dim]);
+                let v = ns.combine(&coeffs[..ns.dim]);
+                v.map(|x| x * settings.alpha_null)
+            }
+        } else {
+            dls_step(&jac, &(goal - shape.tip), settings.damping).map(|x| x * settings.alpha_ik)
+        };
+        let mut qn = q;
+        for i in 0..6 {
+            qn[i] += dq[i];
+        }
+        kin.limits.clamp(&mut qn);
+        let sn = kin.shape(&qn);
+        if collide(&sn, slot) {
+            slot.steps.push(Step {
+                q: qn,
+                shape: sn,
+                free: false,
+                cell: NO_CELL,
+                linked: false,
+            });
+            break;
+        }
+        let te = Instant::now();
+        let linked = edge.check(kin, grid, rule, &q, &shape, &qn, &sn, &mut slot.edges);
+        slot.edge_ns += te.elapsed().as_nanos() as u64;
+        slot.steps.push(Step {
+            q: qn,
+            shape: sn,
+            free: true,
+            cell: env.cell_of(&sn),
+            linked,
+        });
+        if !linked {
+            break;
+        }
+        q = qn;
+        shape = sn;
+    }
+    slot.total_ns = t0.elapsed().as_nanos() as u64;
+}

@@ -1,0 +1,202 @@
+//! Evaluation settings. Everything here except the thread count and output options is part of
+//! an evaluation's identity: the same settings, design, anatomy and seed give the same scores.
+
+use std::fmt;
+use std::str::FromStr;
+
+use serde::{Deserialize, Serialize};
+
+use crate::error::{Result, WorkerError};
+
+/// How configurations are sampled (the paper's ablation).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Strategy {
+    /// A random configuration with probability `random_fraction`, else a goal-directed walk.
+    Combined,
+    RandomOnly,
+    JacobianOnly,
+}
+
+impl Strategy {
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Strategy::Combined => "combined",
+            Strategy::RandomOnly => "random-only",
+            Strategy::JacobianOnly => "jacobian-only",
+        }
+    }
+    pub const ALL: [Strategy; 3] = [
+        Strategy::Combined,
+        Strategy::RandomOnly,
+        Strategy::JacobianOnly,
+    ];
+}
+
+impl fmt::Display for Strategy {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(self.as_str())
+    }
+}
+
+impl FromStr for Strategy {
+    type Err = WorkerError;
+    fn from_str(s: &str) -> Result<Self> {
+        match s {
+            "combined" => Ok(Strategy::Combined),
+            "random-only" | "random" => Ok(Strategy::RandomOnly),
+            "jacobian-only" | "jacobian" => Ok(Strategy::JacobianOnly),
+            _ => Err(WorkerError::InvalidSetting {
+                field: "strategy",
+                reason: format!("'{s}' (expected combined, random-only or jacobian-only)"),
+            }),
+        }
+    }
+}
+
+/// Which score an optimisation maximises (the evaluator always reports both).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Objective {
+    /// Mean RVDSA, steradians (the paper's objective).
+    Rvdsa,
+    /// Mean fraction of goal voxels reached from any direction (the paper's baseline).
+    Voxel,
+}
+
+impl Objective {
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Objective::Rvdsa => "rvdsa",
+            Objective::Voxel => "voxel",
+        }
+    }
+}
+
+impl fmt::Display for Objective {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(self.as_str())
+    }
+}
+
+impl FromStr for Objective {
+    type Err = WorkerError;
+    fn from_str(s: &str) -> Result<Self> {
+        match s {
+            "rvdsa" => Ok(Objective::Rvdsa),
+            "voxel" => Ok(Objective::Voxel),
+            _ => Err(WorkerError::InvalidSetting {
+                field: "objective",
+                reason: format!("'{s}' (expected rvdsa or voxel)"),
+            }),
+        }
+    }
+}
+
+/// The planner's settings (SPEC section 5).
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct PlannerSettings {
+    pub strategy: Strategy,
+    /// Probability of a uniformly random sample under `combined` (the paper: 1/2).
+    pub random_fraction: f64,
+    /// Samples per batch (a random configuration or a walk each). Part of the identity.
+    pub batch_size: u32,
+    /// Steps per goal-directed walk (1 is the paper's single step).
+    pub walk_length: u32,
+    /// Step size of the damped-least-squares step towards the goal voxel.
+    pub alpha_ik: f64,
+    /// Step size of the self-motion step (a unit null-space vector, raw joint units).
+    pub alpha_null: f64,
+    /// Damping `lambda` of `(J^T J + lambda^2 I)^-1 J^T` (the paper: 1).
+    pub damping: f64,
+    /// Radius (mm) of the circle on which rotations are measured.
+    pub w_rot: f64,
+    /// Scale (mm per 1/mm) of curvatures in the configuration metric.
+    pub w_k: f64,
+    /// Largest arm-point displacement (mm) between two checked configurations of an edge.
+    pub edge_resolution: f64,
+    /// Upper limit on the PRM* neighbour count.
+    pub max_neighbours: u32,
+    /// Tip-contact allowance (mm); `None`: the arm's inner radius.
+    pub tip_contact: Option<f64>,
+    /// Also query neighbours for walk steps already joined to the start component through
+    /// their walk (they can then only merge other components into it).
+    pub connect_linked_walks: bool,
+}
+
+impl Default for PlannerSettings {
+    fn default() -> Self {
+        Self {
+            strategy: Strategy::Combined,
+            random_fraction: 0.5,
+            batch_size: 256,
+            walk_length: 16,
+            alpha_ik: 1.0,
+            alpha_null: 0.1,
+            damping: 1.0,
+            w_rot: 10.0,
+            w_k: 50.0,
+            edge_resolution: 1.0,
+            max_neighbours: 48,
+            tip_contact: None,
+            connect_linked_walks: false,
+        }
+    }
+}
+
+impl PlannerSettings {
+    /// The paper's Algorithm 1 exactly: sequential, one step per goal-directed sample, `alpha =
+    /// 0.01` for both steps.
+    pub fn paper() -> Self {
+        Self {
+            batch_size: 1,
+            walk_length: 1,
+            alpha_ik: 0.01,
+            alpha_null: 0.01,
+            ..Self::default()
+        }
+    }
+
+    pub fn validate(&self) -> Result<()> {
+        let bad = |field, reason: &str| {
+            Err(WorkerError::InvalidSetting {
+                field,
+                reason: reason.to_string(),
+            })
+        };
+        let pos = |v: f64| v.is_finite() && v > 0.0;
+        if !(0.0..=1.0).contains(&self.random_fraction) {
+            return bad("random_fraction", "must be in [0, 1]");
+        }
+        if self.batch_size == 0 || self.batch_size > 1 << 20 {
+            return bad("batch_size", "must be in 1 ..= 1048576");
+        }
+        if self.walk_length == 0 || self.walk_length > 1024 {
+            return bad("walk_length", "must be in 1 ..= 1024");
+        }
+        for (f, v) in [
+            ("alpha_ik", self.alpha_ik),
+            ("alpha_null", self.alpha_null),
+            ("w_rot", self.w_rot),
+            ("w_k", self.w_k),
+            ("edge_resolution", self.edge_resolution),
+        ] {
+            if !pos(v) {
+                return bad(f, "must be a positive number");
+            }
+        }
+        if !(self.damping.is_finite() && self.damping >= 0.0) {
+            return bad("damping", "must be a non-negative number");
+        }
+        if self.max_neighbours == 0 || self.max_neighbours as usize > crate::forest::MAX_K {
+            return bad("max_neighbours", "must be in 1 ..= 64");
+        }
+        if let Some(t) = self.tip_contact
+            && !(t.is_finite() && t >= 0.0)
+        {
+            return bad("tip_contact", "must be a non-negative number");
+        }
+        Ok(())
+    }
+}
