@@ -44,18 +44,17 @@ impl EvalRequest {
 }
 
 /// Options that do not change the scores.
-#[derive(Clone, Copy, Debug)]
+#[derive(Clone, Debug, Default)]
 pub struct EvalOptions {
-    pub checkpoints: u32,
+    /// Budgets at which to record the score; empty: 20 evenly spaced points.
+    pub checkpoints: Vec<u64>,
     pub witnesses: bool,
 }
 
-impl Default for EvalOptions {
-    fn default() -> Self {
-        Self {
-            checkpoints: 20,
-            witnesses: false,
-        }
+impl EvalOptions {
+    /// `n` evenly spaced checkpoints up to `budget`.
+    pub fn even_checkpoints(budget: u64, n: u64) -> Vec<u64> {
+        (1..=n).map(|j| (budget * j).div_ceil(n)).collect()
     }
 }
 
@@ -129,7 +128,11 @@ pub fn evaluate(
         let run = RunOptions {
             budget: req.budget,
             seed: req.seed,
-            checkpoints: opts.checkpoints,
+            checkpoints: if opts.checkpoints.is_empty() {
+                EvalOptions::even_checkpoints(req.budget, 20)
+            } else {
+                opts.checkpoints.clone()
+            },
             witnesses: opts.witnesses,
             progress: Some(&report),
         };

@@ -104,7 +104,8 @@ pub fn prm_star_k(n: usize, cap: usize) -> usize {
 pub struct RunOptions<'a> {
     pub budget: u64,
     pub seed: u64,
-    pub checkpoints: u32,
+    /// Budgets at which to record the score (ascending; those above the budget are ignored).
+    pub checkpoints: Vec<u64>,
     pub witnesses: bool,
     /// Called after every batch with `(evaluated, budget)`.
     pub progress: Option<&'a (dyn Fn(u64, u64) + Sync)>,
@@ -158,8 +159,11 @@ pub fn run_arm(
     let mut new8: Vec<(u32, [f64; 8])> = Vec::with_capacity(max_new);
     let mut new3: Vec<(u32, [f64; 3])> = Vec::with_capacity(max_new);
 
-    let checkpoints: Vec<u64> = (1..=opts.checkpoints.max(1) as u64)
-        .map(|j| (opts.budget * j).div_ceil(opts.checkpoints.max(1) as u64))
+    let checkpoints: Vec<u64> = opts
+        .checkpoints
+        .iter()
+        .copied()
+        .filter(|&c| c >= 1 && c <= opts.budget)
         .collect();
     let mut next_cp = 0usize;
     let mut convergence = Vec::with_capacity(checkpoints.len());
@@ -344,11 +348,19 @@ pub fn run_arm(
         })
         .unwrap_or_default();
     let memory = roadmap.heap_bytes() + forest_bytes(roadmap.len());
+    // Upper bound: the cells of every collision-free node, connected or not.
+    let mut sampled = dexopt_common::coverage::Coverage::new(goals);
+    for &c in &roadmap.cell {
+        if c != NO_CELL {
+            sampled.mark(c);
+        }
+    }
     ArmResult::from_roadmap(
         arm,
         &roadmap,
         evaluated,
         neighbour_queries,
+        sampled.reached_cells(),
         edge_stats,
         times,
         convergence,

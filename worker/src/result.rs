@@ -68,6 +68,9 @@ pub struct ArmResult {
     pub edge_configurations_checked: u64,
     /// Nearest-neighbour queries in configuration space.
     pub neighbour_queries: u64,
+    /// Cells reached by any collision-free node, connected to the start or not (an upper
+    /// bound on `reached_cells`).
+    pub sampled_cells: u64,
     /// The start configuration collides: the arm scores 0.
     pub start_collides: bool,
     pub timings: PhaseTimes,
@@ -97,6 +100,7 @@ impl ArmResult {
             edges_checked: 0,
             edge_configurations_checked: 0,
             neighbour_queries: 0,
+            sampled_cells: 0,
             start_collides,
             timings: PhaseTimes::default(),
             convergence: Vec::new(),
@@ -112,6 +116,7 @@ impl ArmResult {
         r: &Roadmap,
         evaluated: u64,
         neighbour_queries: u64,
+        sampled_cells: u64,
         edges: EdgeStats,
         timings: PhaseTimes,
         convergence: Vec<ConvergencePoint>,
@@ -137,6 +142,7 @@ impl ArmResult {
             edges_checked: edges.edges,
             edge_configurations_checked: edges.configurations,
             neighbour_queries,
+            sampled_cells,
             start_collides: false,
             timings,
             convergence,

@@ -124,7 +124,7 @@ pub fn run(a: EvaluateArgs) -> Result<()> {
         }
     };
     let opts = EvalOptions {
-        checkpoints: 20,
+        checkpoints: Vec::new(),
         witnesses: a.witnesses.is_some(),
     };
     let ev = evaluate(

@@ -1,0 +1,361 @@
+//! The evaluator's contract: determinism for any thread count, budget extension, the
+//! obstacle-free and upper-bound oracles, witnesses, golden scores, refusals.
+
+use std::sync::OnceLock;
+
+use dexopt_common::anatomy::{self, Anatomy, PreprocessSettings, ScopePose};
+use dexopt_common::coverage::Coverage;
+use dexopt_common::environment::Environment;
+use dexopt_common::icosphere::icosphere;
+use dexopt_common::kinematics::ArmKinematics;
+use dexopt_common::robot::{Design, RobotModel};
+use dexopt_common::volume::{ClassVolume, Grid, LUMEN};
+use dexopt_worker::evaluate::EvalOptions;
+use dexopt_worker::{
+    EvalRequest, Evaluation, Objective, PlannerSettings, Strategy, evaluate, thread_pool,
+};
+
+fn synthetic(n: usize) -> &'static Environment {
+    static ENVS: OnceLock<Vec<Environment>> = OnceLock::new();
+    &ENVS.get_or_init(|| {
+        (0..5)
+            .map(|i| Environment::new(&anatomy::load(&format!("synthetic-{i}")).unwrap()))
+            .collect()
+    })[n]
+}
+
+fn run(
+    env: &Environment,
+    design: [f64; 3],
+    budget: u64,
+    seed: u64,
+    planner: PlannerSettings,
+    threads: usize,
+) -> Evaluation {
+    let req = EvalRequest {
+        design: Design::new(design).unwrap(),
+        budget,
+        seed,
+        planner,
+        objective: Objective::Rvdsa,
+    };
+    let opts = EvalOptions {
+        checkpoints: EvalOptions::even_checkpoints(budget, 20),
+        witnesses: true,
+    };
+    evaluate(
+        env,
+        &RobotModel::default(),
+        &req,
+        &opts,
+        &thread_pool(threads).unwrap(),
+        None,
+    )
+    .unwrap()
+}
+
+/// Everything but timings and memory, as JSON.
+fn fingerprint(e: &Evaluation) -> String {
+    let mut v = serde_json::to_value(e).unwrap();
+    v["elapsed_s"] = 0.into();
+    for a in v["arms"].as_array_mut().unwrap() {
+        a["timings"] = 0.into();
+        a["memory_bytes"] = 0.into();
+    }
+    let w: Vec<_> = e.arms.iter().map(|a| a.witnesses.clone()).collect();
+    format!("{v}{w:?}")
+}
+
+#[test]
+fn identical_for_any_thread_count() {
+    for (n, strategy) in [
+        (0, Strategy::Combined),
+        (3, Strategy::JacobianOnly),
+        (1, Strategy::RandomOnly),
+    ] {
+        let planner = PlannerSettings {
+            strategy,
+            batch_size: 64,
+            ..PlannerSettings::default()
+        };
+        let base = run(synthetic(n), [20.0, 20.0, 30.0], 12_000, 5, planner, 1);
+        assert!(base.arms.iter().all(|a| a.roadmap_nodes > 100));
+        for threads in [2, 3, 8] {
+            let other = run(
+                synthetic(n),
+                [20.0, 20.0, 30.0],
+                12_000,
+                5,
+                planner,
+                threads,
+            );
+            assert_eq!(
+                fingerprint(&base),
+                fingerprint(&other),
+                "synthetic-{n} {strategy} threads {threads}"
+            );
+        }
+    }
+}
+
+#[test]
+fn a_larger_budget_extends_the_smaller_one() {
+    let env = synthetic(2);
+    let planner = PlannerSettings::default();
+    let big = run(env, [25.0, 15.0, 30.0], 40_000, 9, planner, 2);
+    for arm in &big.arms {
+        let c = &arm.convergence;
+        assert_eq!(c.len(), 20);
+        assert!(
+            c.windows(2).all(|w| w[1].rvdsa_sr >= w[0].rvdsa_sr),
+            "score dropped: {c:?}"
+        );
+        assert_eq!(c.last().unwrap().rvdsa_sr, arm.rvdsa_sr);
+    }
+    // Budgets that end mid-batch and mid-walk.
+    for j in [3usize, 11] {
+        let budget = big.arms[0].convergence[j].budget;
+        let small = run(env, [25.0, 15.0, 30.0], budget, 9, planner, 1);
+        for (s, b) in small.arms.iter().zip(&big.arms) {
+            assert_eq!(
+                s.rvdsa_sr, b.convergence[j].rvdsa_sr,
+                "budget {budget} {}",
+                s.arm
+            );
+            assert_eq!(s.roadmap_nodes, b.convergence[j].roadmap_nodes);
+        }
+    }
+}
+
+#[test]
+fn the_score_never_exceeds_the_coverage_of_all_sampled_rays() {
+    for n in 0..5 {
+        for strategy in Strategy::ALL {
+            let planner = PlannerSettings {
+                strategy,
+                ..PlannerSettings::default()
+            };
+            let e = run(synthetic(n), [15.0, 25.0, 35.0], 6_000, 3, planner, 2);
+            for a in &e.arms {
+                assert!(
+                    a.reached_cells <= a.sampled_cells,
+                    "synthetic-{n} {strategy}"
+                );
+                assert!(a.start_component_nodes <= a.roadmap_nodes);
+                assert!(a.roadmap_nodes <= a.nodes_evaluated + 1);
+                assert_eq!(a.nodes_evaluated, 6_000);
+                assert!(a.rvdsa_sr >= 0.0 && a.rvdsa_sr <= 4.0 * std::f64::consts::PI);
+                assert!(
+                    (a.rvdsa_sr
+                        - 4.0 * std::f64::consts::PI * a.reached_cells as f64
+                            / (a.goal_voxels as f64 * 320.0))
+                        .abs()
+                        < 1e-12
+                );
+            }
+        }
+    }
+}
+
+/// A volume with no obstacles within reach: every configuration and every edge is free, so
+/// every node joins the start component and the score equals the coverage of all nodes.
+fn obstacle_free() -> Environment {
+    let n = 128usize;
+    let h = (n / 2) as f64;
+    let mut affine = nalgebra::Matrix4::identity();
+    for a in 0..3 {
+        affine[(a, 3)] = -h;
+    }
+    let grid = Grid {
+        dims: [n; 3],
+        spacing: [1.0; 3],
+        affine,
+    };
+    let mut goals = Vec::new();
+    for k in 18..30u32 {
+        for j in 42..54u32 {
+            for i in 40..52u32 {
+                goals.push([i + 16, j + 16, k + 64]);
+            }
+        }
+    }
+    goals.sort_by_key(|g| (g[2], g[1], g[0]));
+    let mut a = Anatomy {
+        name: "free".into(),
+        source: grid,
+        crop_offset: [0; 3],
+        crop: ClassVolume {
+            grid,
+            classes: vec![LUMEN; grid.len()],
+        },
+        goals,
+        entry: [64, 64, 64],
+        scope: ScopePose::from_direction([0.0; 3], [0.0, 0.0, 1.0], None).unwrap(),
+        scope_auto: false,
+        centerline: Vec::new(),
+        polyp_voxels: 0,
+        target_voxels: 0,
+        settings: PreprocessSettings::default(),
+        hash: String::new(),
+    };
+    a.hash = a.compute_hash();
+    Environment::new(&a)
+}
+
+#[test]
+fn obstacle_free_score_equals_brute_force_coverage_of_the_node_set() {
+    let env = obstacle_free();
+    for strategy in Strategy::ALL {
+        let planner = PlannerSettings {
+            strategy,
+            ..PlannerSettings::default()
+        };
+        let e = run(&env, [20.0, 20.0, 12.0], 8_000, 4, planner, 2);
+        for a in &e.arms {
+            assert_eq!(
+                a.nodes_evaluated + 1,
+                a.roadmap_nodes,
+                "{strategy}: everything is free"
+            );
+            assert_eq!(
+                a.start_component_nodes, a.roadmap_nodes,
+                "{strategy}: everything connected"
+            );
+            assert_eq!(a.components, 1);
+            assert_eq!(a.reached_cells, a.sampled_cells);
+            assert!(a.reached_cells > 0, "{strategy}");
+        }
+        // Brute force from the witnesses' own kinematics: each cell they claim is real.
+        let model = RobotModel::default();
+        for a in &e.arms {
+            let kin = ArmKinematics::new(&model, a.arm, Design::new(e.design).unwrap());
+            let mut cov = Coverage::new(env.goal_count());
+            for w in &a.witnesses {
+                let sh = kin.shape(&w.q);
+                let g = env.goal_at(&sh.tip).expect("witness tip in a goal voxel");
+                assert_eq!(env.goal_voxels[g as usize], w.voxel);
+                let t = sh.tangent;
+                assert_eq!(icosphere().lookup(&[t.x, t.y, t.z]) as u32, w.triangle);
+                cov.mark(dexopt_common::coverage::cell(g, w.triangle as usize));
+            }
+            assert_eq!(cov.reached_cells(), a.reached_cells);
+        }
+    }
+}
+
+#[test]
+fn witnesses_are_collision_free_and_reach_their_cells() {
+    let env = synthetic(4);
+    let e = run(
+        env,
+        [20.0, 20.0, 30.0],
+        20_000,
+        2,
+        PlannerSettings::default(),
+        2,
+    );
+    let model = RobotModel::default();
+    let rule = dexopt_common::collision::CollisionRule::default();
+    for a in &e.arms {
+        assert_eq!(a.witnesses.len() as u64, a.reached_cells);
+        assert!(a.reached_cells > 0);
+        let kin = ArmKinematics::new(&model, a.arm, Design::new(e.design).unwrap());
+        for w in &a.witnesses {
+            let sh = kin.shape(&w.q);
+            assert!(!env.clearance.collides(&sh, &rule));
+            let g = env.goal_at(&sh.tip).unwrap();
+            assert_eq!(env.goal_voxels[g as usize], w.voxel);
+            assert_eq!(icosphere().lookup(&w.direction) as u32, w.triangle);
+        }
+    }
+}
+
+#[test]
+fn a_colliding_start_scores_zero_with_a_flag() {
+    // Fully retracted, the outer pair alone still sticks out 72 mm, far past the polyp.
+    let e = run(
+        synthetic(0),
+        [50.0, 50.0, 50.0],
+        1_000,
+        1,
+        PlannerSettings::default(),
+        1,
+    );
+    for a in &e.arms {
+        assert!(a.start_collides);
+        assert_eq!(a.rvdsa_sr, 0.0);
+    }
+    assert_eq!(e.rvdsa_sr, 0.0);
+}
+
+#[test]
+fn the_papers_exact_algorithm_runs() {
+    let e = run(
+        synthetic(1),
+        [20.0, 20.0, 30.0],
+        3_000,
+        1,
+        PlannerSettings::paper(),
+        2,
+    );
+    for a in &e.arms {
+        assert_eq!(a.nodes_evaluated, 3_000);
+        assert!(a.roadmap_nodes > 100);
+    }
+}
+
+#[test]
+fn bad_requests_are_refused() {
+    let env = synthetic(0);
+    let pool = thread_pool(1).unwrap();
+    let model = RobotModel::default();
+    let ok = EvalRequest {
+        design: Design::new([10.0, 10.0, 10.0]).unwrap(),
+        budget: 10,
+        seed: 1,
+        planner: PlannerSettings::default(),
+        objective: Objective::Rvdsa,
+    };
+    let eval = |r: &EvalRequest| evaluate(env, &model, r, &EvalOptions::default(), &pool, None);
+    assert!(eval(&ok).is_ok());
+    let mut r = ok.clone();
+    r.budget = 0;
+    assert!(eval(&r).unwrap_err().to_string().contains("budget"));
+    let mut r = ok.clone();
+    r.design.d2 = f64::NAN;
+    assert!(eval(&r).is_err());
+    let mut r = ok.clone();
+    r.design.d1 = 60.0;
+    assert!(eval(&r).is_err());
+    let mut r = ok.clone();
+    r.planner.batch_size = 0;
+    assert!(eval(&r).unwrap_err().to_string().contains("batch_size"));
+    let mut r = ok.clone();
+    r.planner.alpha_ik = f64::NAN;
+    assert!(eval(&r).is_err());
+    assert!(thread_pool(0).is_err());
+}
+
+/// Golden scores: a change to the algorithm that moves them must update them in the same
+/// commit, with the reason.
+#[test]
+fn golden_scores() {
+    let e = run(
+        synthetic(0),
+        [20.0, 20.0, 30.0],
+        20_000,
+        42,
+        PlannerSettings::default(),
+        2,
+    );
+    let got: Vec<(u64, u64)> = e
+        .arms
+        .iter()
+        .map(|a| (a.reached_cells, a.roadmap_nodes))
+        .collect();
+    let bits: Vec<u64> = e.arms.iter().map(|a| a.rvdsa_sr.to_bits()).collect();
+    println!("golden: {got:?} {bits:?}");
+    assert_eq!(got, GOLDEN_CELLS_NODES, "golden scores changed");
+    assert_eq!(bits, [4587125259088789171, 4586899385422205558]);
+}
+const GOLDEN_CELLS_NODES: &[(u64, u64)] = &[(1665, 17163), (1611, 17443)];
