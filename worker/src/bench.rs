@@ -117,3 +117,312 @@ pub fn model_table(samples: usize, out: &mut dyn Write) -> std::io::Result<()> {
     )?;
     Ok(())
 }
+
+/// Settings of `dexopt bench evaluate`.
+#[derive(Clone, Debug)]
+pub struct EvaluateBench {
+    pub design: Design,
+    /// Budget per arm of the throughput runs.
+    pub throughput_budget: u64,
+    /// Thread counts of the throughput runs.
+    pub threads: Vec<usize>,
+    /// Largest budget of the score-versus-budget runs (checkpoints at every power of ten).
+    pub max_budget: u64,
+    /// Budget of the step-size / walk-length sweep.
+    pub sweep_budget: u64,
+    /// Budget of the batch-versus-sequential comparison.
+    pub batch_budget: u64,
+    pub anatomies: Vec<u64>,
+    pub seed: u64,
+    pub out_dir: std::path::PathBuf,
+}
+
+impl EvaluateBench {
+    pub fn full(out_dir: std::path::PathBuf) -> Self {
+        let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
+        let mut threads = vec![1];
+        let mut t = 2;
+        while t <= cores {
+            threads.push(t);
+            t *= 2;
+        }
+        if *threads.last().unwrap() != cores {
+            threads.push(cores);
+        }
+        Self {
+            design: Design::new([20.0, 20.0, 30.0]).unwrap(),
+            throughput_budget: 100_000,
+            threads,
+            max_budget: 1_000_000,
+            sweep_budget: 100_000,
+            batch_budget: 200_000,
+            anatomies: (0..5).collect(),
+            seed: 1,
+            out_dir,
+        }
+    }
+
+    pub fn quick(out_dir: std::path::PathBuf) -> Self {
+        Self {
+            throughput_budget: 20_000,
+            max_budget: 100_000,
+            sweep_budget: 20_000,
+            batch_budget: 30_000,
+            ..Self::full(out_dir)
+        }
+    }
+}
+
+fn peak_rss_mb() -> Option<f64> {
+    let s = std::fs::read_to_string("/proc/self/status").ok()?;
+    let line = s.lines().find(|l| l.starts_with("VmHWM:"))?;
+    let kb: f64 = line.split_whitespace().nth(1)?.parse().ok()?;
+    Some(kb / 1024.0)
+}
+
+/// `dexopt bench evaluate`: throughput and scaling, score versus budget for the three
+/// strategies, the step-size and walk-length sweep, and batch versus sequential. Tables go to
+/// `out`, CSV files to `cfg.out_dir`.
+pub fn evaluate_table(cfg: &EvaluateBench, out: &mut dyn Write) -> std::io::Result<()> {
+    use crate::settings::{Objective, PlannerSettings, Strategy};
+    use crate::{EvalOptions, EvalRequest, evaluate, thread_pool};
+    use dexopt_common::environment::Environment;
+
+    std::fs::create_dir_all(&cfg.out_dir)?;
+    let model = RobotModel::default();
+    let envs: Vec<Environment> = cfg
+        .anatomies
+        .iter()
+        .map(|&n| {
+            anatomy::load(&synthetic::name(n))
+                .map(|a| Environment::new(&a))
+                .map_err(std::io::Error::other)
+        })
+        .collect::<std::io::Result<_>>()?;
+    let cores = *cfg.threads.iter().max().unwrap_or(&1);
+    let big_pool = thread_pool(cores).map_err(std::io::Error::other)?;
+    let run = |env: &Environment,
+               planner: PlannerSettings,
+               budget: u64,
+               checkpoints: Vec<u64>,
+               pool: &rayon::ThreadPool| {
+        let req = EvalRequest {
+            design: cfg.design,
+            budget,
+            seed: cfg.seed,
+            planner,
+            objective: Objective::Rvdsa,
+        };
+        let opts = EvalOptions {
+            checkpoints,
+            witnesses: false,
+        };
+        evaluate(env, &model, &req, &opts, pool, None).map_err(std::io::Error::other)
+    };
+    let d = cfg.design;
+    writeln!(
+        out,
+        "design ({}, {}, {}), seed {}, synthetic anatomies {:?}\n",
+        d.d1, d.d2, d.d3, cfg.seed, cfg.anatomies
+    )?;
+
+    // A. Throughput and parallel efficiency.
+    writeln!(
+        out,
+        "A. throughput: combined strategy, default settings, budget {} per arm",
+        cfg.throughput_budget
+    )?;
+    write!(out, "{:<12}", "anatomy")?;
+    for t in &cfg.threads {
+        write!(out, " {:>16}", format!("{t} thr nodes/s/thr"))?;
+    }
+    writeln!(out, " {:>11}", "efficiency")?;
+    let mut csv = String::from("anatomy,threads,nodes_per_second,nodes_per_second_per_thread,efficiency\n");
+    let mut rates_all: Vec<Vec<f64>> = vec![Vec::new(); cfg.threads.len()];
+    for env in &envs {
+        write!(out, "{:<12}", env.name)?;
+        let mut base = 0.0;
+        let mut last_eff = 0.0;
+        for (ti, &t) in cfg.threads.iter().enumerate() {
+            let pool = thread_pool(t).map_err(std::io::Error::other)?;
+            let e = run(env, PlannerSettings::default(), cfg.throughput_budget, vec![], &pool)?;
+            let nodes: u64 = e.arms.iter().map(|a| a.nodes_evaluated).sum();
+            let secs: f64 = e.arms.iter().map(|a| a.timings.total_s).sum();
+            let rate = nodes as f64 / secs;
+            let per = rate / t as f64;
+            if ti == 0 {
+                base = per;
+            }
+            last_eff = per / base;
+            rates_all[ti].push(per);
+            write!(out, " {per:>16.0}")?;
+            csv += &format!("{},{t},{rate:.0},{per:.0},{last_eff:.4}\n", env.name);
+        }
+        writeln!(out, " {:>10.1}%", 100.0 * last_eff)?;
+    }
+    write!(out, "{:<12}", "mean")?;
+    for r in &rates_all {
+        write!(out, " {:>16.0}", r.iter().sum::<f64>() / r.len() as f64)?;
+    }
+    let eff = (rates_all.last().unwrap().iter().sum::<f64>()) / rates_all[0].iter().sum::<f64>();
+    writeln!(out, " {:>10.1}%   (target: 200000 nodes/s/thread, 90% at 2 threads)\n", 100.0 * eff)?;
+    std::fs::write(cfg.out_dir.join("throughput.csv"), csv)?;
+
+    // B. Score versus budget for the three strategies.
+    let mut budgets = Vec::new();
+    let mut b = 1000u64;
+    while b < cfg.max_budget {
+        budgets.push(b);
+        b *= 10;
+    }
+    budgets.push(cfg.max_budget);
+    writeln!(out, "B. RVDSA (sr, mean of both arms) versus node budget per arm, {cores} threads")?;
+    write!(out, "{:<12} {:<14}", "anatomy", "strategy")?;
+    for b in &budgets {
+        write!(out, " {:>9}", b)?;
+    }
+    writeln!(out, " {:>8} {:>9}", "voxels", "MB peak")?;
+    let mut csv = String::from("anatomy,strategy,budget,rvdsa_sr,voxel_coverage,roadmap_nodes\n");
+    let mut means: Vec<(Strategy, Vec<f64>)> = Vec::new();
+    let mut largest_roadmap = (0u64, 0usize);
+    for strategy in Strategy::ALL {
+        let mut sums = vec![0.0; budgets.len()];
+        for env in &envs {
+            let planner = PlannerSettings {
+                strategy,
+                ..PlannerSettings::default()
+            };
+            let e = run(env, planner, cfg.max_budget, budgets.clone(), &big_pool)?;
+            write!(out, "{:<12} {:<14}", env.name, strategy.as_str())?;
+            for (i, b) in budgets.iter().enumerate() {
+                let pts: Vec<_> = e.arms.iter().filter_map(|a| a.convergence.iter().find(|c| c.budget == *b)).collect();
+                let s = pts.iter().map(|c| c.rvdsa_sr).sum::<f64>() / e.arms.len() as f64;
+                let v = pts.iter().map(|c| c.voxel_coverage).sum::<f64>() / e.arms.len() as f64;
+                let nodes: u64 = pts.iter().map(|c| c.roadmap_nodes).sum();
+                sums[i] += s;
+                write!(out, " {s:>9.4}")?;
+                csv += &format!("{},{},{b},{s:.6},{v:.6},{nodes}\n", env.name, strategy.as_str());
+            }
+            for a in &e.arms {
+                if a.roadmap_nodes > largest_roadmap.0 {
+                    largest_roadmap = (a.roadmap_nodes, a.memory_bytes);
+                }
+            }
+            writeln!(
+                out,
+                " {:>8.3} {:>9.0}",
+                e.voxel_coverage,
+                peak_rss_mb().unwrap_or(f64::NAN)
+            )?;
+        }
+        means.push((strategy, sums.iter().map(|s| s / envs.len() as f64).collect()));
+    }
+    for (strategy, m) in &means {
+        write!(out, "{:<12} {:<14}", "mean", strategy.as_str())?;
+        for s in m {
+            write!(out, " {s:>9.4}")?;
+        }
+        writeln!(out)?;
+    }
+    writeln!(
+        out,
+        "largest roadmap: {} nodes, {:.0} MB estimated (target: 1e6 nodes in < 512 MB); peak RSS {:.0} MB\n",
+        largest_roadmap.0,
+        largest_roadmap.1 as f64 / 1e6,
+        peak_rss_mb().unwrap_or(f64::NAN)
+    )?;
+    std::fs::write(cfg.out_dir.join("score_vs_budget.csv"), csv)?;
+
+    // C. Step sizes and walk length, one at a time around the defaults.
+    writeln!(
+        out,
+        "C. sweep at budget {} per arm: mean RVDSA over the anatomies (score per evaluated node)",
+        cfg.sweep_budget
+    )?;
+    let def = PlannerSettings::default();
+    let mut variants: Vec<(String, PlannerSettings)> = vec![
+        ("defaults".into(), def),
+        ("paper (alpha 0.01, walk 1)".into(), PlannerSettings {
+            batch_size: def.batch_size,
+            ..PlannerSettings::paper()
+        }),
+    ];
+    for a in [0.01, 0.1, 0.5, 2.0] {
+        variants.push((format!("alpha_ik {a}"), PlannerSettings { alpha_ik: a, ..def }));
+    }
+    for a in [0.01, 0.1, 0.3, 2.0] {
+        variants.push((format!("alpha_null {a}"), PlannerSettings { alpha_null: a, ..def }));
+    }
+    for w in [1, 4, 8, 32] {
+        variants.push((format!("walk_length {w}"), PlannerSettings { walk_length: w, ..def }));
+    }
+    writeln!(
+        out,
+        "{:<28} {:>9} {:>9} {:>10} {:>8}",
+        "variant", "RVDSA sr", "voxels", "vs default", "seconds"
+    )?;
+    let mut csv = String::from("variant,alpha_ik,alpha_null,walk_length,rvdsa_sr,voxel_coverage,seconds\n");
+    let mut default_score = 0.0;
+    for (name, p) in &variants {
+        let (mut s, mut v, mut secs) = (0.0, 0.0, 0.0);
+        for env in &envs {
+            let e = run(env, *p, cfg.sweep_budget, vec![], &big_pool)?;
+            s += e.rvdsa_sr;
+            v += e.voxel_coverage;
+            secs += e.elapsed_s;
+        }
+        s /= envs.len() as f64;
+        v /= envs.len() as f64;
+        if name == "defaults" {
+            default_score = s;
+        }
+        writeln!(
+            out,
+            "{:<28} {:>9.4} {:>9.3} {:>9.2}x {:>8.1}",
+            name,
+            s,
+            v,
+            s / default_score.max(1e-12),
+            secs
+        )?;
+        csv += &format!("{name},{},{},{},{s:.6},{v:.6},{secs:.2}\n", p.alpha_ik, p.alpha_null, p.walk_length);
+    }
+    writeln!(out)?;
+    std::fs::write(cfg.out_dir.join("sweep.csv"), csv)?;
+
+    // D. Batch versus sequential.
+    writeln!(
+        out,
+        "D. batching: default batch ({} samples) versus sequential (batch 1), budget {} per arm",
+        def.batch_size, cfg.batch_budget
+    )?;
+    writeln!(
+        out,
+        "{:<12} {:>11} {:>11} {:>10} {:>14}",
+        "anatomy", "sequential", "batched", "change", "batch evals"
+    )?;
+    let mut csv = String::from("anatomy,sequential_rvdsa_sr,batched_rvdsa_sr,relative_change\n");
+    let mut worst: f64 = 0.0;
+    for env in &envs {
+        let seq = run(env, PlannerSettings { batch_size: 1, ..def }, cfg.batch_budget, vec![], &big_pool)?;
+        let bat = run(env, def, cfg.batch_budget, vec![], &big_pool)?;
+        let change = bat.rvdsa_sr / seq.rvdsa_sr.max(1e-12) - 1.0;
+        worst = worst.min(change);
+        // Evaluations per batch: samples times the mean walk.
+        let per_batch = def.batch_size as f64 * (1.0 - def.random_fraction) * def.walk_length as f64;
+        writeln!(
+            out,
+            "{:<12} {:>11.4} {:>11.4} {:>9.1}% {:>14.0}",
+            env.name,
+            seq.rvdsa_sr,
+            bat.rvdsa_sr,
+            100.0 * change,
+            per_batch
+        )?;
+        csv += &format!("{},{:.6},{:.6},{change:.6}\n", env.name, seq.rvdsa_sr, bat.rvdsa_sr);
+    }
+    writeln!(out, "worst change {:.1}% (target: within 5%)", 100.0 * worst)?;
+    std::fs::write(cfg.out_dir.join("batch.csv"), csv)?;
+    writeln!(out, "\nCSV files in {}", cfg.out_dir.display())?;
+    Ok(())
+}

@@ -58,12 +58,13 @@ impl EdgeChecker {
         );
         let (la, lb, lc) = (len.a, len.b, len.c);
         let ka = qa[2].abs().max(qb[2].abs());
+        let kc = qa[5].abs().max(qb[5].abs());
         [
-            3.0 + ka * (lb + lc),
-            la + 2.0 * (lb + lc),
+            1.0 + kc * lc + ka * (lb + lc),
+            (la + 2.0 * (lb + lc)).min(ka * la * (0.5 * la + 2.0 * (lb + lc))),
             0.5 * la * la + la * (lb + lc),
             1.0,
-            lc,
+            lc.min(0.5 * kc * lc * lc),
             0.5 * lc * lc,
         ]
     }

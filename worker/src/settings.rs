@@ -133,7 +133,7 @@ impl Default for PlannerSettings {
             batch_size: 256,
             walk_length: 16,
             alpha_ik: 1.0,
-            alpha_null: 0.1,
+            alpha_null: 1.0,
             damping: 1.0,
             w_rot: 10.0,
             w_k: 50.0,
