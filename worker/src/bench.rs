@@ -237,7 +237,8 @@ pub fn evaluate_table(cfg: &EvaluateBench, out: &mut dyn Write) -> std::io::Resu
         write!(out, " {:>16}", format!("{t} thr nodes/s/thr"))?;
     }
     writeln!(out, " {:>11}", "efficiency")?;
-    let mut csv = String::from("anatomy,threads,nodes_per_second,nodes_per_second_per_thread,efficiency\n");
+    let mut csv =
+        String::from("anatomy,threads,nodes_per_second,nodes_per_second_per_thread,efficiency\n");
     let mut rates_all: Vec<Vec<f64>> = vec![Vec::new(); cfg.threads.len()];
     for env in &envs {
         write!(out, "{:<12}", env.name)?;
@@ -245,7 +246,13 @@ pub fn evaluate_table(cfg: &EvaluateBench, out: &mut dyn Write) -> std::io::Resu
         let mut last_eff = 0.0;
         for (ti, &t) in cfg.threads.iter().enumerate() {
             let pool = thread_pool(t).map_err(std::io::Error::other)?;
-            let e = run(env, PlannerSettings::default(), cfg.throughput_budget, vec![], &pool)?;
+            let e = run(
+                env,
+                PlannerSettings::default(),
+                cfg.throughput_budget,
+                vec![],
+                &pool,
+            )?;
             let nodes: u64 = e.arms.iter().map(|a| a.nodes_evaluated).sum();
             let secs: f64 = e.arms.iter().map(|a| a.timings.total_s).sum();
             let rate = nodes as f64 / secs;
@@ -265,7 +272,11 @@ pub fn evaluate_table(cfg: &EvaluateBench, out: &mut dyn Write) -> std::io::Resu
         write!(out, " {:>16.0}", r.iter().sum::<f64>() / r.len() as f64)?;
     }
     let eff = (rates_all.last().unwrap().iter().sum::<f64>()) / rates_all[0].iter().sum::<f64>();
-    writeln!(out, " {:>10.1}%   (target: 200000 nodes/s/thread, 90% at 2 threads)\n", 100.0 * eff)?;
+    writeln!(
+        out,
+        " {:>10.1}%   (target: 200000 nodes/s/thread, 90% at 2 threads)\n",
+        100.0 * eff
+    )?;
     std::fs::write(cfg.out_dir.join("throughput.csv"), csv)?;
 
     // B. Score versus budget for the three strategies.
@@ -276,7 +287,10 @@ pub fn evaluate_table(cfg: &EvaluateBench, out: &mut dyn Write) -> std::io::Resu
         b *= 10;
     }
     budgets.push(cfg.max_budget);
-    writeln!(out, "B. RVDSA (sr, mean of both arms) versus node budget per arm, {cores} threads")?;
+    writeln!(
+        out,
+        "B. RVDSA (sr, mean of both arms) versus node budget per arm, {cores} threads"
+    )?;
     write!(out, "{:<12} {:<14}", "anatomy", "strategy")?;
     for b in &budgets {
         write!(out, " {:>9}", b)?;
@@ -295,13 +309,21 @@ pub fn evaluate_table(cfg: &EvaluateBench, out: &mut dyn Write) -> std::io::Resu
             let e = run(env, planner, cfg.max_budget, budgets.clone(), &big_pool)?;
             write!(out, "{:<12} {:<14}", env.name, strategy.as_str())?;
             for (i, b) in budgets.iter().enumerate() {
-                let pts: Vec<_> = e.arms.iter().filter_map(|a| a.convergence.iter().find(|c| c.budget == *b)).collect();
+                let pts: Vec<_> = e
+                    .arms
+                    .iter()
+                    .filter_map(|a| a.convergence.iter().find(|c| c.budget == *b))
+                    .collect();
                 let s = pts.iter().map(|c| c.rvdsa_sr).sum::<f64>() / e.arms.len() as f64;
                 let v = pts.iter().map(|c| c.voxel_coverage).sum::<f64>() / e.arms.len() as f64;
                 let nodes: u64 = pts.iter().map(|c| c.roadmap_nodes).sum();
                 sums[i] += s;
                 write!(out, " {s:>9.4}")?;
-                csv += &format!("{},{},{b},{s:.6},{v:.6},{nodes}\n", env.name, strategy.as_str());
+                csv += &format!(
+                    "{},{},{b},{s:.6},{v:.6},{nodes}\n",
+                    env.name,
+                    strategy.as_str()
+                );
             }
             for a in &e.arms {
                 if a.roadmap_nodes > largest_roadmap.0 {
@@ -315,7 +337,10 @@ pub fn evaluate_table(cfg: &EvaluateBench, out: &mut dyn Write) -> std::io::Resu
                 peak_rss_mb().unwrap_or(f64::NAN)
             )?;
         }
-        means.push((strategy, sums.iter().map(|s| s / envs.len() as f64).collect()));
+        means.push((
+            strategy,
+            sums.iter().map(|s| s / envs.len() as f64).collect(),
+        ));
     }
     for (strategy, m) in &means {
         write!(out, "{:<12} {:<14}", "mean", strategy.as_str())?;
@@ -342,26 +367,45 @@ pub fn evaluate_table(cfg: &EvaluateBench, out: &mut dyn Write) -> std::io::Resu
     let def = PlannerSettings::default();
     let mut variants: Vec<(String, PlannerSettings)> = vec![
         ("defaults".into(), def),
-        ("paper (alpha 0.01, walk 1)".into(), PlannerSettings {
-            batch_size: def.batch_size,
-            ..PlannerSettings::paper()
-        }),
+        (
+            "paper (alpha 0.01, walk 1)".into(),
+            PlannerSettings {
+                batch_size: def.batch_size,
+                ..PlannerSettings::paper()
+            },
+        ),
     ];
     for a in [0.01, 0.1, 0.5, 2.0] {
-        variants.push((format!("alpha_ik {a}"), PlannerSettings { alpha_ik: a, ..def }));
+        variants.push((
+            format!("alpha_ik {a}"),
+            PlannerSettings { alpha_ik: a, ..def },
+        ));
     }
     for a in [0.01, 0.1, 0.3, 2.0] {
-        variants.push((format!("alpha_null {a}"), PlannerSettings { alpha_null: a, ..def }));
+        variants.push((
+            format!("alpha_null {a}"),
+            PlannerSettings {
+                alpha_null: a,
+                ..def
+            },
+        ));
     }
     for w in [1, 4, 8, 32] {
-        variants.push((format!("walk_length {w}"), PlannerSettings { walk_length: w, ..def }));
+        variants.push((
+            format!("walk_length {w}"),
+            PlannerSettings {
+                walk_length: w,
+                ..def
+            },
+        ));
     }
     writeln!(
         out,
         "{:<28} {:>9} {:>9} {:>10} {:>8}",
         "variant", "RVDSA sr", "voxels", "vs default", "seconds"
     )?;
-    let mut csv = String::from("variant,alpha_ik,alpha_null,walk_length,rvdsa_sr,voxel_coverage,seconds\n");
+    let mut csv =
+        String::from("variant,alpha_ik,alpha_null,walk_length,rvdsa_sr,voxel_coverage,seconds\n");
     let mut default_score = 0.0;
     for (name, p) in &variants {
         let (mut s, mut v, mut secs) = (0.0, 0.0, 0.0);
@@ -385,7 +429,10 @@ pub fn evaluate_table(cfg: &EvaluateBench, out: &mut dyn Write) -> std::io::Resu
             s / default_score.max(1e-12),
             secs
         )?;
-        csv += &format!("{name},{},{},{},{s:.6},{v:.6},{secs:.2}\n", p.alpha_ik, p.alpha_null, p.walk_length);
+        csv += &format!(
+            "{name},{},{},{},{s:.6},{v:.6},{secs:.2}\n",
+            p.alpha_ik, p.alpha_null, p.walk_length
+        );
     }
     writeln!(out)?;
     std::fs::write(cfg.out_dir.join("sweep.csv"), csv)?;
@@ -404,12 +451,22 @@ pub fn evaluate_table(cfg: &EvaluateBench, out: &mut dyn Write) -> std::io::Resu
     let mut csv = String::from("anatomy,sequential_rvdsa_sr,batched_rvdsa_sr,relative_change\n");
     let mut worst: f64 = 0.0;
     for env in &envs {
-        let seq = run(env, PlannerSettings { batch_size: 1, ..def }, cfg.batch_budget, vec![], &big_pool)?;
+        let seq = run(
+            env,
+            PlannerSettings {
+                batch_size: 1,
+                ..def
+            },
+            cfg.batch_budget,
+            vec![],
+            &big_pool,
+        )?;
         let bat = run(env, def, cfg.batch_budget, vec![], &big_pool)?;
         let change = bat.rvdsa_sr / seq.rvdsa_sr.max(1e-12) - 1.0;
         worst = worst.min(change);
         // Evaluations per batch: samples times the mean walk.
-        let per_batch = def.batch_size as f64 * (1.0 - def.random_fraction) * def.walk_length as f64;
+        let per_batch =
+            def.batch_size as f64 * (1.0 - def.random_fraction) * def.walk_length as f64;
         writeln!(
             out,
             "{:<12} {:>11.4} {:>11.4} {:>9.1}% {:>14.0}",
@@ -419,9 +476,16 @@ pub fn evaluate_table(cfg: &EvaluateBench, out: &mut dyn Write) -> std::io::Resu
             100.0 * change,
             per_batch
         )?;
-        csv += &format!("{},{:.6},{:.6},{change:.6}\n", env.name, seq.rvdsa_sr, bat.rvdsa_sr);
+        csv += &format!(
+            "{},{:.6},{:.6},{change:.6}\n",
+            env.name, seq.rvdsa_sr, bat.rvdsa_sr
+        );
     }
-    writeln!(out, "worst change {:.1}% (target: within 5%)", 100.0 * worst)?;
+    writeln!(
+        out,
+        "worst change {:.1}% (target: within 5%)",
+        100.0 * worst
+    )?;
     std::fs::write(cfg.out_dir.join("batch.csv"), csv)?;
     writeln!(out, "\nCSV files in {}", cfg.out_dir.display())?;
     Ok(())

@@ -7,12 +7,15 @@
 //! * [`edge`]: local-path checks with a displacement bound and clearance certification.
 //! * [`planner`]: the batch-parallel PRM for one arm.
 //! * [`evaluate`]: both arms of a design on an anatomy; [`result`]: what is reported.
+//! * [`convert`]: gRPC contract to domain; [`job_loop`]: the worker process's job loop.
 
 pub mod bench;
+pub mod convert;
 pub mod edge;
 pub mod error;
 pub mod evaluate;
 pub mod forest;
+pub mod job_loop;
 pub mod planner;
 pub mod result;
 pub mod roadmap;

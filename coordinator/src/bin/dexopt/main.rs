@@ -5,6 +5,7 @@ mod anatomy_cmd;
 mod bench_cmd;
 mod evaluate_cmd;
 mod fk_cmd;
+mod optimize_cmd;
 
 use clap::{Parser, Subcommand};
 
@@ -31,6 +32,15 @@ enum Command {
     Fk(fk_cmd::FkArgs),
     /// Score one design on one anatomy (both arms).
     Evaluate(evaluate_cmd::EvaluateArgs),
+    /// Run (or resume) a design optimisation with coordinator and workers in this process.
+    Optimize(optimize_cmd::OptimizeArgs),
+    /// Serve a run to remote workers over gRPC.
+    Coordinator(optimize_cmd::CoordinatorArgs),
+    /// Evaluate jobs for a coordinator.
+    Worker(optimize_cmd::WorkerArgs),
+    /// Inspect stored runs.
+    #[command(subcommand)]
+    Runs(optimize_cmd::RunsCmd),
     /// Anatomies: info, generate, render, list.
     #[command(subcommand)]
     Anatomy(anatomy_cmd::AnatomyCmd),
@@ -84,6 +94,10 @@ fn main() {
     let result = match cli.command {
         Command::Fk(a) => fk_cmd::run(a),
         Command::Evaluate(a) => evaluate_cmd::run(a),
+        Command::Optimize(a) => optimize_cmd::run_optimize(a),
+        Command::Coordinator(a) => optimize_cmd::run_coordinator(a),
+        Command::Worker(a) => optimize_cmd::run_worker_cmd(a),
+        Command::Runs(c) => optimize_cmd::run_runs(c),
         Command::Anatomy(a) => anatomy_cmd::run(a),
         Command::Bench(b) => bench_cmd::run(b),
     };

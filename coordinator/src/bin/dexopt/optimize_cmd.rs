@@ -1,0 +1,428 @@
+//! `dexopt optimize`, `dexopt coordinator`, `dexopt worker`, `dexopt runs`.
+
+use std::net::SocketAddr;
+use std::path::PathBuf;
+use std::sync::Arc;
+
+use anyhow::{Context, Result, bail};
+use clap::Args;
+use dexopt_common::coverage::cone_angle_deg;
+use dexopt_coordinator::driver::drive;
+use dexopt_coordinator::local::{LocalOptions, optimize};
+use dexopt_coordinator::run::{Timing, open_run, resolve_anatomies};
+use dexopt_coordinator::server::{ServerOptions, serve};
+use dexopt_coordinator::settings::{AsaSettings, BudgetSchedule, RunSettings};
+use dexopt_coordinator::storage::{AnyStore, Storage, redact};
+use dexopt_worker::Objective;
+use dexopt_worker::job_loop::{WorkerConfig, run_worker};
+
+use crate::evaluate_cmd::PlannerArgs;
+
+/// Settings that define a run.
+#[derive(Args, Clone)]
+pub struct RunArgs {
+    /// Database: a SQLite path or sqlite://PATH (the default), or postgres://...
+    #[arg(long, default_value = "dexopt.db")]
+    pub db: String,
+    /// Run name; re-running with the same name resumes it.
+    #[arg(long, default_value = "study")]
+    pub run: String,
+    /// Comma-separated anatomies (synthetic-N or manifests).
+    #[arg(
+        long,
+        value_delimiter = ',',
+        default_value = "synthetic-0,synthetic-1,synthetic-2,synthetic-3,synthetic-4"
+    )]
+    pub anatomies: Vec<String>,
+    /// Design iterations after the initial design.
+    #[arg(long, default_value_t = 120)]
+    pub iterations: u64,
+    #[arg(long, default_value_t = 1)]
+    pub seed: u64,
+    /// Node budget per arm at iteration 0.
+    #[arg(long, default_value_t = 8_000)]
+    pub initial_budget: u64,
+    /// Node budget increase per iteration.
+    #[arg(long, default_value_t = 100)]
+    pub budget_step: u64,
+    #[command(flatten)]
+    pub planner: PlannerArgs,
+    /// rvdsa | voxel
+    #[arg(long, default_value = "rvdsa")]
+    pub objective: Objective,
+    /// Annealing time scale in iterations (temperatures reach their final ratio there).
+    #[arg(long, default_value_t = 4000)]
+    pub anneal_iterations: u64,
+    /// Re-anneal every N iterations (0: off).
+    #[arg(long, default_value_t = 0)]
+    pub reanneal: u64,
+}
+
+impl RunArgs {
+    pub fn settings(&self) -> Result<(RunSettings, Vec<Vec<u8>>)> {
+        let resolved = resolve_anatomies(&self.anatomies)?;
+        let (anatomies, blobs): (Vec<_>, Vec<_>) = resolved.into_iter().unzip();
+        let s = RunSettings {
+            anatomies,
+            iterations: self.iterations,
+            seed: self.seed,
+            budget: BudgetSchedule {
+                initial: self.initial_budget,
+                step: self.budget_step,
+            },
+            planner: self.planner.settings(),
+            objective: self.objective,
+            asa: AsaSettings {
+                anneal_iterations: self.anneal_iterations,
+                reanneal_interval: self.reanneal,
+                ..AsaSettings::default()
+            },
+        };
+        s.validate()?;
+        Ok((s, blobs))
+    }
+}
+
+#[derive(Args)]
+pub struct OptimizeArgs {
+    #[command(flatten)]
+    run: RunArgs,
+    /// In-process workers (default: one per core, one thread each).
+    #[arg(long)]
+    local_workers: Option<usize>,
+    /// Threads per local worker.
+    #[arg(long, default_value_t = 1)]
+    threads_per_worker: usize,
+    /// No progress bar.
+    #[arg(long)]
+    quiet: bool,
+}
+
+fn runtime() -> Result<tokio::runtime::Runtime> {
+    Ok(tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(2)
+        .enable_all()
+        .build()?)
+}
+
+pub fn run_optimize(a: OptimizeArgs) -> Result<()> {
+    let (settings, blobs) = a.run.settings()?;
+    let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
+    let workers = a.local_workers.unwrap_or(cores);
+    anyhow::ensure!(workers > 0, "--local-workers must be at least 1");
+    anyhow::ensure!(
+        a.threads_per_worker > 0,
+        "--threads-per-worker must be at least 1"
+    );
+    let iterations = settings.iterations;
+    let objective = settings.objective;
+    let bar = (!a.quiet).then(|| {
+        let b = indicatif::ProgressBar::new(iterations + 1);
+        b.set_style(
+            indicatif::ProgressStyle::with_template("{bar:30} {pos}/{len} it  {msg}  eta {eta}")
+                .expect("valid template"),
+        );
+        b
+    });
+    let cb_bar = bar.clone();
+    let on_progress: dexopt_coordinator::hub::ProgressFn = Box::new(move |p| {
+        if let Some(b) = &cb_bar {
+            b.set_position(p.iteration + 1);
+            b.set_message(format!(
+                "best {:.4} at ({:.1}, {:.1}, {:.1})  T {:.2e}  {:.2} evals/s",
+                p.best_objective,
+                p.best_design[0],
+                p.best_design[1],
+                p.best_design[2],
+                p.temperature,
+                p.evaluations_per_s
+            ));
+        } else {
+            tracing::info!(
+                iteration = p.iteration,
+                best = p.best_objective,
+                "iteration"
+            );
+        }
+    });
+    let db = a.run.db.clone();
+    let name = a.run.run.clone();
+    let state = runtime()?.block_on(async move {
+        let store = Arc::new(AnyStore::connect(&db).await?);
+        let opts = LocalOptions {
+            run: name,
+            settings,
+            blobs,
+            workers,
+            threads_per_worker: a.threads_per_worker,
+            timing: Timing::default(),
+        };
+        anyhow::Ok(optimize(store, opts, Some(on_progress)).await?)
+    })?;
+    if let Some(b) = bar {
+        b.finish_and_clear();
+    }
+    let b = state.best;
+    println!(
+        "run '{}' finished {} iterations",
+        a.run.run, state.iteration
+    );
+    match objective {
+        Objective::Rvdsa => println!(
+            "best design ({:.3}, {:.3}, {:.3}) mm: RVDSA {:.4} sr, cone angle {:.1} degrees",
+            b[0],
+            b[1],
+            b[2],
+            state.best_value,
+            cone_angle_deg(state.best_value)
+        ),
+        Objective::Voxel => println!(
+            "best design ({:.3}, {:.3}, {:.3}) mm: voxel coverage {:.4}",
+            b[0], b[1], b[2], state.best_value
+        ),
+    }
+    println!("database: {}", redact(&a.run.db));
+    println!(
+        "resume or extend: the same command (e.g. with --iterations {}); inspect: dexopt runs show {} --db {}; export: dexopt runs export {} --db {} --json",
+        state.iteration * 2,
+        a.run.run,
+        a.run.db,
+        a.run.run,
+        a.run.db
+    );
+    Ok(())
+}
+
+/// The shared token: `--token-file`, else `$DEXOPT_TOKEN`.
+fn token(file: &Option<PathBuf>) -> Result<String> {
+    let t = match file {
+        Some(f) => std::fs::read_to_string(f)
+            .with_context(|| format!("cannot read token file {}", f.display()))?,
+        None => std::env::var("DEXOPT_TOKEN").unwrap_or_default(),
+    };
+    let t = t.trim().to_string();
+    if t.is_empty() {
+        bail!("no token: give --token-file FILE or set DEXOPT_TOKEN");
+    }
+    Ok(t)
+}
+
+#[derive(Args)]
+pub struct CoordinatorArgs {
+    #[command(flatten)]
+    run: RunArgs,
+    /// Address to listen on.
+    #[arg(long, default_value = "0.0.0.0:50051")]
+    listen: SocketAddr,
+    /// File holding the shared token (else $DEXOPT_TOKEN).
+    #[arg(long)]
+    token_file: Option<PathBuf>,
+    /// PEM certificate chain for TLS (with --tls-key).
+    #[arg(long)]
+    tls_cert: Option<PathBuf>,
+    #[arg(long)]
+    tls_key: Option<PathBuf>,
+    /// Heartbeat interval requested from workers, ms (leases expire after three misses).
+    #[arg(long, default_value_t = 2000)]
+    heartbeat_ms: u64,
+}
+
+pub fn run_coordinator(a: CoordinatorArgs) -> Result<()> {
+    let token = token(&a.token_file)?;
+    let tls = match (&a.tls_cert, &a.tls_key) {
+        (Some(c), Some(k)) => Some((std::fs::read(c)?, std::fs::read(k)?)),
+        (None, None) => None,
+        _ => bail!("--tls-cert and --tls-key go together"),
+    };
+    let (settings, blobs) = a.run.settings()?;
+    let timing = Timing {
+        heartbeat_ms: a.heartbeat_ms.max(50),
+        ..Timing::default()
+    };
+    runtime()?.block_on(async move {
+        let store = Arc::new(AnyStore::connect(&a.run.db).await?);
+        let (hub, events) = open_run(&*store, &a.run.run, settings, blobs, timing).await?;
+        let server = serve(
+            hub.clone(),
+            store.clone(),
+            ServerOptions {
+                listen: a.listen,
+                token,
+                tls,
+            },
+        )
+        .await?;
+        // Announce the address on stdout (tests and scripts read it).
+        println!("listening on {}", server.addr);
+        let result = drive(hub.clone(), store.clone(), events, None).await;
+        if let Err(e) = &result {
+            let _ = store
+                .set_run_status(hub.run_id, "failed", Some(&e.to_string()))
+                .await;
+        }
+        let state = result?;
+        println!(
+            "run '{}' finished: best {:.4} at ({:.3}, {:.3}, {:.3})",
+            a.run.run, state.best_value, state.best[0], state.best[1], state.best[2]
+        );
+        // Let workers learn that the run is over before the server goes.
+        tokio::time::sleep(std::time::Duration::from_millis(2 * timing.heartbeat_ms)).await;
+        server.stop().await;
+        anyhow::Ok(())
+    })
+}
+
+#[derive(Args)]
+pub struct WorkerArgs {
+    /// Coordinator URL, e.g. http://coordinator:50051 (https:// for TLS).
+    #[arg(long)]
+    coordinator: String,
+    #[arg(long)]
+    token_file: Option<PathBuf>,
+    /// Evaluation threads (default: all cores).
+    #[arg(long)]
+    threads: Option<usize>,
+    /// Jobs held at once (threads are split between them).
+    #[arg(long, default_value_t = 1)]
+    jobs: usize,
+    /// Worker name (default: the host name).
+    #[arg(long)]
+    name: Option<String>,
+    /// CA certificate (PEM) to verify the coordinator's TLS certificate.
+    #[arg(long)]
+    tls_ca: Option<PathBuf>,
+    /// Keep running after the run finishes (wait for the next coordinator).
+    #[arg(long)]
+    stay: bool,
+}
+
+pub fn run_worker_cmd(a: WorkerArgs) -> Result<()> {
+    let token = token(&a.token_file)?;
+    let threads = a
+        .threads
+        .unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()));
+    anyhow::ensure!(threads > 0, "--threads must be at least 1");
+    anyhow::ensure!(a.jobs > 0, "--jobs must be at least 1");
+    let name = a.name.clone().unwrap_or_else(|| {
+        std::fs::read_to_string("/etc/hostname")
+            .map(|s| s.trim().to_string())
+            .unwrap_or_else(|_| "worker".into())
+    });
+    let tls_ca = a.tls_ca.as_ref().map(std::fs::read).transpose()?;
+    let cfg = WorkerConfig {
+        coordinator: a.coordinator.clone(),
+        token,
+        name,
+        threads,
+        slots: a.jobs,
+        tls_ca,
+        exit_when_finished: !a.stay,
+    };
+    runtime()?.block_on(async move {
+        let (tx, rx) = tokio::sync::watch::channel(false);
+        tokio::spawn(async move {
+            let _ = tokio::signal::ctrl_c().await;
+            let _ = tx.send(true);
+        });
+        let s = run_worker(cfg, rx).await?;
+        tracing::info!(done = s.jobs_done, failed = s.jobs_failed, "worker stopped");
+        anyhow::Ok(())
+    })
+}
+
+#[derive(clap::Subcommand)]
+pub enum RunsCmd {
+    /// All runs in a database.
+    List {
+        #[arg(long, default_value = "dexopt.db")]
+        db: String,
+        #[arg(long)]
+        json: bool,
+    },
+    /// One run: settings, progress, best design.
+    Show {
+        name: String,
+        #[arg(long, default_value = "dexopt.db")]
+        db: String,
+        #[arg(long)]
+        json: bool,
+    },
+    /// Every iteration and every evaluation of a run (JSON, or CSV of the iterations).
+    Export {
+        name: String,
+        #[arg(long, default_value = "dexopt.db")]
+        db: String,
+        #[arg(long)]
+        json: bool,
+    },
+}
+
+pub fn run_runs(cmd: RunsCmd) -> Result<()> {
+    runtime()?.block_on(async move {
+        match cmd {
+            RunsCmd::List { db, json } => {
+                let store = AnyStore::connect(&db).await?;
+                let runs = store.list_runs().await?;
+                if json {
+                    println!("{}", serde_json::to_string(&runs)?);
+                } else {
+                    println!("{:<24} {:<10} {:>10}", "run", "status", "iterations");
+                    for r in runs {
+                        let n = store.iterations(r.id).await?.len();
+                        println!("{:<24} {:<10} {:>10}", r.name, r.status, n);
+                    }
+                }
+            }
+            RunsCmd::Show { name, db, json } => {
+                let store = AnyStore::connect(&db).await?;
+                let export = dexopt_coordinator::export::export(&store, &name).await?;
+                if json {
+                    println!("{}", serde_json::to_string(&export.summary)?);
+                } else {
+                    let s = &export.summary;
+                    println!("run          {} ({})", s.run, s.status);
+                    println!("iterations   {} of {}", s.iterations_done, s.iterations);
+                    println!(
+                        "evaluations  {} ({} speculative)",
+                        s.evaluations, s.speculative
+                    );
+                    println!(
+                        "best         {:.4} at ({:.3}, {:.3}, {:.3}), cone angle {:.1} degrees",
+                        s.best_objective,
+                        s.best_design[0],
+                        s.best_design[1],
+                        s.best_design[2],
+                        s.best_cone_angle_deg
+                    );
+                    println!("settings     {}", s.settings);
+                }
+            }
+            RunsCmd::Export { name, db, json } => {
+                let store = AnyStore::connect(&db).await?;
+                let export = dexopt_coordinator::export::export(&store, &name).await?;
+                if json {
+                    println!("{}", serde_json::to_string(&export)?);
+                } else {
+                    println!(
+                        "iteration,d1,d2,d3,objective,accepted,best_objective,budget,temperature"
+                    );
+                    for it in &export.iterations {
+                        println!(
+                            "{},{},{},{},{},{},{},{},{}",
+                            it.iteration,
+                            it.design[0],
+                            it.design[1],
+                            it.design[2],
+                            it.rvdsa_sr,
+                            it.accepted,
+                            it.best_rvdsa_sr,
+                            it.budget,
+                            it.temperature
+                        );
+                    }
+                }
+            }
+        }
+        anyhow::Ok(())
+    })
+}

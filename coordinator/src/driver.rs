@@ -1,0 +1,254 @@
+//! The run driver: the optimiser loop with speculative parallel evaluation (SPEC section 6).
+//!
+//! From the current state, candidates for iterations `j+1 .. j+B` are generated as if each
+//! predecessor were rejected (a candidate depends only on the current design and its
+//! iteration's random stream) and their jobs queued; results are decided in iteration order;
+//! at the first acceptance (or re-anneal) the rest of the window is discarded and regenerated.
+//! `B = ceil(worker slots / anatomies) + 1`, so every worker has work. The trajectory is that
+//! of the sequential run for any `B`, any number of workers, and across crashes: each decided
+//! iteration is stored with the optimiser state after it, every evaluation as it arrives, and a
+//! resumed run continues from the last stored state, reusing every stored evaluation.
+
+use std::collections::HashMap;
+use std::sync::Arc;
+use std::sync::atomic::Ordering;
+use std::time::{Duration, Instant};
+
+use dexopt_common::robot::Design;
+use dexopt_worker::Objective;
+use tokio::sync::mpsc;
+use tracing::{debug, info};
+
+use crate::asa::{Asa, AsaState};
+use crate::error::{CoordinatorError, Result};
+use crate::hub::{DriverEvent, Hub};
+use crate::storage::{EvaluationRecord, IterationRecord, Storage, now_ms};
+
+struct Pending {
+    iteration: u64,
+    design: Design,
+    values: Vec<Option<f64>>,
+}
+
+fn objective_of(objective: Objective, e: &EvaluationRecord) -> f64 {
+    match objective {
+        Objective::Rvdsa => e.rvdsa_sr,
+        Objective::Voxel => e.voxel_coverage,
+    }
+}
+
+/// Drives the run to its last iteration; returns the final optimiser state.
+pub async fn drive<S: Storage>(
+    hub: Arc<Hub>,
+    store: Arc<S>,
+    mut events: mpsc::UnboundedReceiver<DriverEvent>,
+    on_progress: Option<crate::hub::ProgressFn>,
+) -> Result<AsaState> {
+    let settings = hub.settings.clone();
+    let asa = Asa::new(settings.asa, settings.seed);
+    let n_anat = hub.anatomies.len();
+    let objective = settings.objective;
+
+    // Resume: the last decided state, and every stored evaluation.
+    let iterations = store.iterations(hub.run_id).await?;
+    let mut known: HashMap<(u64, String, String), f64> = HashMap::new();
+    let mut generated: HashMap<u64, u64> = HashMap::new();
+    let mut seen_designs: HashMap<(u64, String), ()> = HashMap::new();
+    for e in store.evaluations(hub.run_id).await? {
+        let key = EvaluationRecord::design_key(&e.design);
+        if seen_designs
+            .insert((e.iteration, key.clone()), ())
+            .is_none()
+        {
+            *generated.entry(e.iteration).or_default() += 1;
+        }
+        known.insert(
+            (e.iteration, key, e.anatomy_hash.clone()),
+            objective_of(objective, &e),
+        );
+    }
+    let mut state: Option<AsaState> = match iterations.last() {
+        Some(last) => Some(serde_json::from_str(&last.state).map_err(|e| {
+            CoordinatorError::Corrupt(format!("iteration {} state: {e}", last.iteration))
+        })?),
+        None => None,
+    };
+    {
+        let mut d = hub.decided.lock().unwrap();
+        for it in &iterations {
+            d.insert(it.iteration, EvaluationRecord::design_key(&it.candidate));
+        }
+    }
+    if let Some(s) = &state {
+        info!(run = %hub.run_name, iteration = s.iteration, evaluations = known.len(), "resuming");
+    }
+    let mut next = state.as_ref().map_or(0, |s| s.iteration + 1);
+    let mut window: Vec<Pending> = Vec::new();
+    let started = Instant::now();
+    let mut evaluated_here: u64 = 0;
+
+    loop {
+        if next > settings.iterations && window.is_empty() {
+            break;
+        }
+        {
+            let mut sch = hub.scheduler.lock().unwrap();
+            for id in sch.expire(Instant::now()) {
+                debug!(job = %id, "lease expired; job re-queued");
+            }
+        }
+        // Fill the speculation window.
+        let slots = hub.scheduler.lock().unwrap().active_slots().max(1) as usize;
+        let depth = (slots.div_ceil(n_anat) + 1).min(64);
+        while window.len() < depth {
+            let i = window.last().map_or(next, |p| p.iteration + 1);
+            // Nothing can be generated before the initial design has a value.
+            if i > settings.iterations || (state.is_none() && i > 0) {
+                break;
+            }
+            let design = match &state {
+                None => asa.initial(),
+                Some(s) => asa.candidate(s, i),
+            };
+            let key = EvaluationRecord::design_key(&design.to_array());
+            let candidate = {
+                let c = generated.entry(i).or_default();
+                let n = *c;
+                *c += 1;
+                n
+            };
+            let mut values = vec![None; n_anat];
+            for (pos, (hash, _)) in hub.anatomies.iter().enumerate() {
+                match known.get(&(i, key.clone(), hash.clone())) {
+                    Some(v) => values[pos] = Some(*v),
+                    None => {
+                        let job = hub.job(i, candidate, design, pos);
+                        hub.scheduler.lock().unwrap().enqueue(job, (i, pos as u32));
+                    }
+                }
+            }
+            window.push(Pending {
+                iteration: i,
+                design,
+                values,
+            });
+        }
+        // Decide every complete iteration at the head of the window.
+        while let Some(head) = window.first() {
+            if head.values.iter().any(Option::is_none) {
+                break;
+            }
+            let i = head.iteration;
+            let f = head.values.iter().map(|v| v.unwrap()).sum::<f64>() / n_anat as f64;
+            let design = head.design;
+            let (new_state, accepted) = match &state {
+                None => (asa.initial_state(design, f), true),
+                Some(s) => asa.decide(s, i, design, f),
+            };
+            let rec = IterationRecord {
+                run_id: hub.run_id,
+                iteration: i,
+                candidate: design.to_array(),
+                objective: f,
+                accepted,
+                current: new_state.current,
+                current_objective: new_state.current_value,
+                best: new_state.best,
+                best_objective: new_state.best_value,
+                budget: settings.budget.at(i),
+                temperature: asa.generating_temperature(&new_state, 0, i),
+                acceptance_temperature: asa.acceptance_temperature(i),
+                state: serde_json::to_string(&new_state).expect("state serialises"),
+                created_ms: now_ms(),
+            };
+            store.insert_iteration(&rec).await?;
+            hub.decided
+                .lock()
+                .unwrap()
+                .insert(i, EvaluationRecord::design_key(&rec.candidate));
+            let regenerate = i == 0 || asa.changes_generation(accepted, i);
+            if regenerate {
+                let mut sch = hub.scheduler.lock().unwrap();
+                for p in window.drain(..).skip(1) {
+                    for (pos, v) in p.values.iter().enumerate() {
+                        if v.is_none() {
+                            let key = EvaluationRecord::design_key(&p.design.to_array());
+                            sch.cancel(&crate::hub::job_id(p.iteration, pos, &key));
+                        }
+                    }
+                }
+            } else {
+                window.remove(0);
+            }
+            hub.scheduler
+                .lock()
+                .unwrap()
+                .forget_before(i.saturating_sub(2));
+            state = Some(new_state);
+            next = i + 1;
+            let s = state.as_ref().unwrap();
+            let progress = crate::hub::Progress {
+                iteration: i,
+                iterations: settings.iterations,
+                best_objective: s.best_value,
+                best_design: s.best,
+                current_design: s.current,
+                temperature: rec.temperature,
+                acceptance_temperature: rec.acceptance_temperature,
+                evaluations: known.len() as u64,
+                evaluations_per_s: evaluated_here as f64
+                    / started.elapsed().as_secs_f64().max(1e-9),
+                accepted: s.accepted,
+            };
+            *hub.progress.lock().unwrap() = progress.clone();
+            if let Some(cb) = &on_progress {
+                cb(&progress);
+            }
+        }
+        if next > settings.iterations && window.is_empty() {
+            break;
+        }
+        // Wait for results.
+        let ev = tokio::select! {
+            ev = events.recv() => ev,
+            _ = tokio::time::sleep(Duration::from_millis(250)) => None,
+        };
+        let mut pending_events: Vec<DriverEvent> = ev.into_iter().collect();
+        while let Ok(e) = events.try_recv() {
+            pending_events.push(e);
+        }
+        for ev in pending_events {
+            match ev {
+                DriverEvent::Evaluated(e) => {
+                    evaluated_here += 1;
+                    let key = EvaluationRecord::design_key(&e.design);
+                    let v = objective_of(objective, &e);
+                    for p in window.iter_mut() {
+                        if p.iteration == e.iteration
+                            && EvaluationRecord::design_key(&p.design.to_array()) == key
+                            && let Some(pos) = hub.anatomy_position(&e.anatomy_hash)
+                        {
+                            p.values[pos] = Some(v);
+                        }
+                    }
+                    known.insert((e.iteration, key, e.anatomy_hash.clone()), v);
+                }
+                DriverEvent::JobFailed {
+                    job_id,
+                    attempts,
+                    error,
+                } => {
+                    return Err(CoordinatorError::JobFailed {
+                        job: job_id,
+                        attempts,
+                        error,
+                    });
+                }
+                DriverEvent::Capacity => {}
+            }
+        }
+    }
+    hub.finished.store(true, Ordering::SeqCst);
+    store.set_run_status(hub.run_id, "finished", None).await?;
+    state.ok_or_else(|| CoordinatorError::Corrupt("no iteration was decided".into()))
+}

@@ -1,0 +1,46 @@
+//! The coordinator crate's error type.
+
+use dexopt_common::ModelError;
+use dexopt_worker::WorkerError;
+
+#[derive(Debug, thiserror::Error)]
+pub enum CoordinatorError {
+    #[error("invalid setting {field}: {reason}")]
+    InvalidSetting { field: &'static str, reason: String },
+    #[error(
+        "run '{run}' exists with different settings ({detail}); use another --run name or the same settings"
+    )]
+    SettingsConflict { run: String, detail: String },
+    #[error("no run named '{0}'")]
+    UnknownRun(String),
+    #[error("database {url}: {source}")]
+    Database {
+        url: String,
+        #[source]
+        source: sqlx::Error,
+    },
+    #[error("database: {0}")]
+    Sql(#[from] sqlx::Error),
+    #[error("database migration: {0}")]
+    Migration(#[from] sqlx::migrate::MigrateError),
+    #[error("unsupported database URL '{0}' (expected sqlite://PATH or postgres://...)")]
+    DatabaseUrl(String),
+    #[error("stored data is corrupt: {0}")]
+    Corrupt(String),
+    #[error(transparent)]
+    Model(#[from] ModelError),
+    #[error(transparent)]
+    Worker(#[from] WorkerError),
+    #[error("network: {0}")]
+    Transport(String),
+    #[error("cannot read {path}: {reason}")]
+    Io { path: String, reason: String },
+    #[error("job {job} failed {attempts} times: {error}")]
+    JobFailed {
+        job: String,
+        attempts: u32,
+        error: String,
+    },
+}
+
+pub type Result<T, E = CoordinatorError> = std::result::Result<T, E>;

@@ -1,0 +1,138 @@
+//! `dexopt runs show|export`: a run's iterations and evaluations in a stable JSON shape.
+
+use serde::Serialize;
+
+use crate::error::{CoordinatorError, Result};
+use crate::storage::Storage;
+
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct IterationRow {
+    pub iteration: u64,
+    /// The candidate evaluated at this iteration.
+    pub design: [f64; 3],
+    pub accepted: bool,
+    /// The candidate's objective (RVDSA in steradians, or voxel coverage).
+    pub rvdsa_sr: f64,
+    pub best_rvdsa_sr: f64,
+    pub best_design: [f64; 3],
+    pub current_design: [f64; 3],
+    pub budget: u64,
+    pub temperature: f64,
+    pub acceptance_temperature: f64,
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct EvaluationRow {
+    pub iteration: u64,
+    pub candidate: u64,
+    pub anatomy: String,
+    pub budget: u64,
+    pub seed: u64,
+    pub design: [f64; 3],
+    pub rvdsa_sr: f64,
+    pub voxel_coverage: f64,
+    pub left_rvdsa_sr: f64,
+    pub right_rvdsa_sr: f64,
+    pub speculative: bool,
+    pub worker: String,
+    pub elapsed_s: f64,
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct RunSummary {
+    pub run: String,
+    pub status: String,
+    pub error: Option<String>,
+    pub iterations: u64,
+    pub iterations_done: u64,
+    pub evaluations: u64,
+    pub speculative: u64,
+    pub best_objective: f64,
+    pub best_design: [f64; 3],
+    pub best_cone_angle_deg: f64,
+    pub settings: serde_json::Value,
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct RunExport {
+    pub summary: RunSummary,
+    pub iterations: Vec<IterationRow>,
+    pub evaluations: Vec<EvaluationRow>,
+}
+
+pub async fn export<S: Storage>(store: &S, name: &str) -> Result<RunExport> {
+    let run = store
+        .get_run(name)
+        .await?
+        .ok_or_else(|| CoordinatorError::UnknownRun(name.to_string()))?;
+    let its = store.iterations(run.id).await?;
+    let evs = store.evaluations(run.id).await?;
+    let settings: serde_json::Value = serde_json::from_str(&run.settings)
+        .map_err(|e| CoordinatorError::Corrupt(e.to_string()))?;
+    let names: std::collections::HashMap<String, String> = settings["anatomies"]
+        .as_array()
+        .map(|a| {
+            a.iter()
+                .filter_map(|x| {
+                    Some((
+                        x["hash"].as_str()?.to_string(),
+                        x["name"].as_str()?.to_string(),
+                    ))
+                })
+                .collect()
+        })
+        .unwrap_or_default();
+    let last = its.last();
+    let best = last.map_or(0.0, |l| l.best_objective);
+    Ok(RunExport {
+        summary: RunSummary {
+            run: run.name.clone(),
+            status: run.status.clone(),
+            error: run.error.clone(),
+            iterations: settings["iterations"].as_u64().unwrap_or(0),
+            iterations_done: last.map_or(0, |l| l.iteration),
+            evaluations: evs.len() as u64,
+            speculative: evs.iter().filter(|e| e.speculative).count() as u64,
+            best_objective: best,
+            best_design: last.map_or([0.0; 3], |l| l.best),
+            best_cone_angle_deg: dexopt_common::coverage::cone_angle_deg(best),
+            settings,
+        },
+        iterations: its
+            .iter()
+            .map(|i| IterationRow {
+                iteration: i.iteration,
+                design: i.candidate,
+                accepted: i.accepted,
+                rvdsa_sr: i.objective,
+                best_rvdsa_sr: i.best_objective,
+                best_design: i.best,
+                current_design: i.current,
+                budget: i.budget,
+                temperature: i.temperature,
+                acceptance_temperature: i.acceptance_temperature,
+            })
+            .collect(),
+        evaluations: evs
+            .iter()
+            .map(|e| EvaluationRow {
+                iteration: e.iteration,
+                candidate: e.candidate,
+                anatomy: names
+                    .get(&e.anatomy_hash)
+                    .cloned()
+                    .unwrap_or_else(|| e.anatomy_hash.clone()),
+                budget: e.budget,
+                seed: e.seed,
+                design: e.design,
+                rvdsa_sr: e.rvdsa_sr,
+                voxel_coverage: e.voxel_coverage,
+                left_rvdsa_sr: e.left_rvdsa_sr,
+                right_rvdsa_sr: e.right_rvdsa_sr,
+                speculative: e.speculative,
+                worker: e.worker.clone(),
+                elapsed_s: e.elapsed_s,
+            })
+            .collect(),
+    })
+}

@@ -1,0 +1,129 @@
+//! State shared by the gRPC service and the run driver.
+
+use std::collections::HashMap;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::{Arc, Mutex};
+
+use dexopt_worker::convert::JobSpec;
+use tokio::sync::mpsc;
+
+use crate::asa::evaluation_seed;
+use crate::scheduler::Scheduler;
+use crate::settings::RunSettings;
+use crate::storage::EvaluationRecord;
+
+/// What the service tells the driver.
+#[derive(Debug)]
+pub enum DriverEvent {
+    /// A new evaluation was stored.
+    Evaluated(Box<EvaluationRecord>),
+    /// A job failed for good.
+    JobFailed {
+        job_id: String,
+        attempts: u32,
+        error: String,
+    },
+    /// A worker registered or leases expired: re-check the speculation depth.
+    Capacity,
+}
+
+/// A snapshot for `GetStatus`, logs and metrics.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct Progress {
+    pub iteration: u64,
+    pub iterations: u64,
+    pub best_objective: f64,
+    pub best_design: [f64; 3],
+    pub current_design: [f64; 3],
+    pub temperature: f64,
+    pub acceptance_temperature: f64,
+    pub evaluations: u64,
+    pub evaluations_per_s: f64,
+    pub accepted: u64,
+}
+
+/// Called after every decided iteration.
+pub type ProgressFn = Box<dyn Fn(&Progress) + Send>;
+
+pub struct Hub {
+    pub run_id: i64,
+    pub run_name: String,
+    pub settings: RunSettings,
+    /// Anatomy blobs by hash, in run order.
+    pub anatomies: Vec<(String, Arc<Vec<u8>>)>,
+    pub scheduler: Mutex<Scheduler>,
+    pub events: mpsc::UnboundedSender<DriverEvent>,
+    pub finished: AtomicBool,
+    /// The decided candidate of every decided iteration (design key), for marking late
+    /// results of discarded candidates as speculative.
+    pub decided: Mutex<HashMap<u64, String>>,
+    pub progress: Mutex<Progress>,
+    pub heartbeat_ms: u64,
+}
+
+impl Hub {
+    pub fn anatomy_position(&self, hash: &str) -> Option<usize> {
+        self.anatomies.iter().position(|(h, _)| h == hash)
+    }
+
+    pub fn anatomy_blob(&self, hash: &str) -> Option<Arc<Vec<u8>>> {
+        self.anatomies
+            .iter()
+            .find(|(h, _)| h == hash)
+            .map(|(_, b)| b.clone())
+    }
+
+    pub fn is_finished(&self) -> bool {
+        self.finished.load(Ordering::SeqCst)
+    }
+
+    /// The job that evaluates `design` on anatomy `pos` for `iteration`.
+    pub fn job(
+        &self,
+        iteration: u64,
+        candidate: u64,
+        design: dexopt_common::robot::Design,
+        pos: usize,
+    ) -> JobSpec {
+        let key = EvaluationRecord::design_key(&design.to_array());
+        JobSpec {
+            job_id: job_id(iteration, pos, &key),
+            run: self.run_name.clone(),
+            iteration,
+            candidate,
+            anatomy_hash: self.anatomies[pos].0.clone(),
+            request: dexopt_worker::EvalRequest {
+                design,
+                budget: self.settings.budget.at(iteration),
+                seed: evaluation_seed(self.settings.seed, iteration),
+                planner: self.settings.planner,
+                objective: self.settings.objective,
+            },
+        }
+    }
+
+    /// Whether a result for `(iteration, design)` belongs to a discarded candidate.
+    pub fn is_discarded(&self, iteration: u64, design_key: &str) -> bool {
+        self.decided
+            .lock()
+            .unwrap()
+            .get(&iteration)
+            .is_some_and(|k| k != design_key)
+    }
+}
+
+/// `i<iteration>-a<anatomy position>-<design key>`: stable across coordinator restarts.
+pub fn job_id(iteration: u64, pos: usize, design_key: &str) -> String {
+    format!("i{iteration}-a{pos}-{design_key}")
+}
+
+/// Parses a job id into `(iteration, anatomy position, design key)`.
+pub fn parse_job_id(id: &str) -> Option<(u64, usize, String)> {
+    let rest = id.strip_prefix('i')?;
+    let (it, rest) = rest.split_once("-a")?;
+    let (pos, key) = rest.split_once('-')?;
+    if key.len() != 48 || !key.bytes().all(|b| b.is_ascii_hexdigit()) {
+        return None;
+    }
+    Some((it.parse().ok()?, pos.parse().ok()?, key.to_string()))
+}

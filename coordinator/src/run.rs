@@ -1,0 +1,102 @@
+//! Setting up a run: resolving its anatomies, creating it in the database or resuming it
+//! (refusing conflicting settings), and the hub its service and driver share.
+
+use std::collections::HashMap;
+use std::sync::atomic::AtomicBool;
+use std::sync::{Arc, Mutex};
+use std::time::Duration;
+
+use dexopt_common::anatomy;
+use tokio::sync::mpsc;
+
+use crate::error::{CoordinatorError, Result};
+use crate::hub::{DriverEvent, Hub, Progress};
+use crate::scheduler::Scheduler;
+use crate::settings::{RunAnatomy, RunSettings};
+use crate::storage::Storage;
+
+/// Service timing: heartbeats, and leases that expire after this many missed heartbeats.
+#[derive(Clone, Copy, Debug)]
+pub struct Timing {
+    pub heartbeat_ms: u64,
+    pub missed_heartbeats: u32,
+    pub max_failures: u32,
+}
+
+impl Default for Timing {
+    fn default() -> Self {
+        Self {
+            heartbeat_ms: 2_000,
+            missed_heartbeats: 3,
+            max_failures: 3,
+        }
+    }
+}
+
+/// Loads anatomies by name (synthetic-N, manifests, blobs) into `(RunAnatomy, blob)`.
+pub fn resolve_anatomies(names: &[String]) -> Result<Vec<(RunAnatomy, Vec<u8>)>> {
+    names
+        .iter()
+        .map(|n| {
+            let a = anatomy::load(n)?;
+            Ok((
+                RunAnatomy {
+                    name: n.clone(),
+                    hash: a.hash.clone(),
+                },
+                a.to_bytes(),
+            ))
+        })
+        .collect()
+}
+
+/// Creates or resumes the run `name`; returns its hub and the driver's event receiver.
+pub async fn open_run<S: Storage>(
+    store: &S,
+    name: &str,
+    settings: RunSettings,
+    blobs: Vec<Vec<u8>>,
+    timing: Timing,
+) -> Result<(Arc<Hub>, mpsc::UnboundedReceiver<DriverEvent>)> {
+    settings.validate()?;
+    if name.is_empty() || name.len() > 200 {
+        return Err(CoordinatorError::InvalidSetting {
+            field: "run",
+            reason: "a run name of 1 to 200 characters is needed".into(),
+        });
+    }
+    let json = serde_json::to_string(&settings).expect("settings serialise");
+    let rec = store.get_or_create_run(name, &json).await?;
+    let stored: RunSettings = serde_json::from_str(&rec.settings)
+        .map_err(|e| CoordinatorError::Corrupt(format!("run '{name}' settings: {e}")))?;
+    if let Some(detail) = stored.conflict(&settings) {
+        return Err(CoordinatorError::SettingsConflict {
+            run: name.to_string(),
+            detail,
+        });
+    }
+    if rec.status != "running" {
+        store.set_run_status(rec.id, "running", None).await?;
+    }
+    let mut anatomies = Vec::new();
+    for (a, blob) in settings.anatomies.iter().zip(blobs) {
+        store.put_anatomy(&a.hash, &a.name, &blob).await?;
+        anatomies.push((a.hash.clone(), Arc::new(blob)));
+    }
+    let (tx, rx) = mpsc::unbounded_channel();
+    let lease =
+        Duration::from_millis(timing.heartbeat_ms * u64::from(timing.missed_heartbeats.max(1)));
+    let hub = Hub {
+        run_id: rec.id,
+        run_name: name.to_string(),
+        settings,
+        anatomies,
+        scheduler: Mutex::new(Scheduler::new(lease, timing.max_failures)),
+        events: tx,
+        finished: AtomicBool::new(false),
+        decided: Mutex::new(HashMap::new()),
+        progress: Mutex::new(Progress::default()),
+        heartbeat_ms: timing.heartbeat_ms,
+    };
+    Ok((Arc::new(hub), rx))
+}

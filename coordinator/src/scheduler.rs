@@ -1,0 +1,288 @@
+//! The job table: queued jobs in priority order (earliest iteration first), leases with
+//! heartbeat deadlines, registered workers. In memory; everything that must survive a crash is
+//! in the database, and jobs are recreated from the optimiser state on resume.
+
+use std::collections::{BTreeSet, HashMap};
+use std::time::{Duration, Instant};
+
+use dexopt_worker::convert::JobSpec;
+
+#[derive(Clone, Debug, PartialEq)]
+enum JobState {
+    Queued,
+    Leased { worker: String, deadline: Instant },
+    Done,
+    Failed,
+}
+
+#[derive(Clone, Debug)]
+struct JobEntry {
+    spec: JobSpec,
+    priority: (u64, u32),
+    state: JobState,
+    failures: u32,
+    last_error: String,
+    /// Not needed any more (a discarded speculative candidate).
+    cancelled: bool,
+}
+
+#[derive(Clone, Debug)]
+pub struct WorkerInfo {
+    pub name: String,
+    pub slots: u32,
+    pub cores: u32,
+    pub last_seen: Instant,
+}
+
+/// What a reported failure led to.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub enum FailureOutcome {
+    Requeued { failures: u32 },
+    GaveUp { failures: u32, error: String },
+    Unknown,
+}
+
+/// Counters for status and metrics.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct JobCounts {
+    pub queued: u64,
+    pub leased: u64,
+    pub done: u64,
+    pub failed: u64,
+    pub requeued: u64,
+}
+
+#[derive(Debug)]
+pub struct Scheduler {
+    jobs: HashMap<String, JobEntry>,
+    queue: BTreeSet<((u64, u32), String)>,
+    workers: HashMap<String, WorkerInfo>,
+    next_worker: u64,
+    lease_timeout: Duration,
+    max_failures: u32,
+    done: u64,
+    failed: u64,
+    requeued: u64,
+}
+
+impl Scheduler {
+    /// `lease_timeout`: a lease not heartbeaten for this long is re-queued.
+    pub fn new(lease_timeout: Duration, max_failures: u32) -> Self {
+        Self {
+            jobs: HashMap::new(),
+            queue: BTreeSet::new(),
+            workers: HashMap::new(),
+            next_worker: 1,
+            lease_timeout,
+            max_failures: max_failures.max(1),
+            done: 0,
+            failed: 0,
+            requeued: 0,
+        }
+    }
+
+    pub fn register(&mut self, name: &str, cores: u32, slots: u32) -> String {
+        let id = format!("w{}-{}", self.next_worker, name);
+        self.next_worker += 1;
+        self.workers.insert(
+            id.clone(),
+            WorkerInfo {
+                name: name.to_string(),
+                slots,
+                cores,
+                last_seen: Instant::now(),
+            },
+        );
+        id
+    }
+
+    pub fn knows_worker(&self, id: &str) -> bool {
+        self.workers.contains_key(id)
+    }
+
+    fn touch(&mut self, worker: &str) {
+        if let Some(w) = self.workers.get_mut(worker) {
+            w.last_seen = Instant::now();
+        }
+    }
+
+    /// Job slots of the workers seen within the last lease timeout.
+    pub fn active_slots(&self) -> u32 {
+        let now = Instant::now();
+        self.workers
+            .values()
+            .filter(|w| now.duration_since(w.last_seen) <= self.lease_timeout)
+            .map(|w| w.slots)
+            .sum()
+    }
+
+    pub fn active_workers(&self) -> usize {
+        let now = Instant::now();
+        self.workers
+            .values()
+            .filter(|w| now.duration_since(w.last_seen) <= self.lease_timeout)
+            .count()
+    }
+
+    /// Adds a job (no-op if it exists and is not done or failed).
+    pub fn enqueue(&mut self, spec: JobSpec, priority: (u64, u32)) {
+        if let Some(j) = self.jobs.get_mut(&spec.job_id) {
+            j.cancelled = false;
+            return;
+        }
+        self.queue.insert((priority, spec.job_id.clone()));
+        self.jobs.insert(
+            spec.job_id.clone(),
+            JobEntry {
+                spec,
+                priority,
+                state: JobState::Queued,
+                failures: 0,
+                last_error: String::new(),
+                cancelled: false,
+            },
+        );
+    }
+
+    /// Drops a queued job that is no longer needed; a leased one is marked so the worker is
+    /// told at its next heartbeat (its result would still be stored).
+    pub fn cancel(&mut self, job_id: &str) {
+        if let Some(j) = self.jobs.get_mut(job_id) {
+            match j.state {
+                JobState::Queued => {
+                    self.queue.remove(&(j.priority, job_id.to_string()));
+                    self.jobs.remove(job_id);
+                }
+                JobState::Leased { .. } => j.cancelled = true,
+                _ => {}
+            }
+        }
+    }
+
+    pub fn spec(&self, job_id: &str) -> Option<&JobSpec> {
+        self.jobs.get(job_id).map(|j| &j.spec)
+    }
+
+    pub fn lease(&mut self, worker: &str, max: usize) -> Vec<JobSpec> {
+        self.touch(worker);
+        let deadline = Instant::now() + self.lease_timeout;
+        let mut out = Vec::new();
+        while out.len() < max {
+            let Some(first) = self.queue.iter().next().cloned() else {
+                break;
+            };
+            self.queue.remove(&first);
+            let j = self.jobs.get_mut(&first.1).expect("queued jobs exist");
+            j.state = JobState::Leased {
+                worker: worker.to_string(),
+                deadline,
+            };
+            out.push(j.spec.clone());
+        }
+        out
+    }
+
+    /// Extends the leases a worker holds; returns the jobs it should drop.
+    pub fn heartbeat(&mut self, worker: &str, jobs: &[String]) -> Vec<String> {
+        self.touch(worker);
+        let deadline = Instant::now() + self.lease_timeout;
+        let mut cancelled = Vec::new();
+        for id in jobs {
+            match self.jobs.get_mut(id) {
+                Some(j) => {
+                    if let JobState::Leased {
+                        worker: w,
+                        deadline: d,
+                    } = &mut j.state
+                        && w == worker
+                    {
+                        *d = deadline;
+                    }
+                    if j.cancelled || matches!(j.state, JobState::Done | JobState::Failed) {
+                        cancelled.push(id.clone());
+                    }
+                }
+                None => cancelled.push(id.clone()),
+            }
+        }
+        cancelled
+    }
+
+    /// Marks a job done; `true` if this is its first result.
+    pub fn complete(&mut self, job_id: &str) -> bool {
+        match self.jobs.get_mut(job_id) {
+            Some(j) if j.state != JobState::Done => {
+                if j.state == JobState::Queued {
+                    self.queue.remove(&(j.priority, job_id.to_string()));
+                }
+                j.state = JobState::Done;
+                self.done += 1;
+                true
+            }
+            _ => false,
+        }
+    }
+
+    /// A worker reports that a job failed: re-queued, or given up after `max_failures`.
+    pub fn fail(&mut self, job_id: &str, error: &str) -> FailureOutcome {
+        let max = self.max_failures;
+        let Some(j) = self.jobs.get_mut(job_id) else {
+            return FailureOutcome::Unknown;
+        };
+        if matches!(j.state, JobState::Done | JobState::Failed) {
+            return FailureOutcome::Unknown;
+        }
+        j.failures += 1;
+        j.last_error = error.to_string();
+        if j.failures >= max {
+            j.state = JobState::Failed;
+            self.failed += 1;
+            return FailureOutcome::GaveUp {
+                failures: j.failures,
+                error: error.to_string(),
+            };
+        }
+        j.state = JobState::Queued;
+        self.queue.insert((j.priority, job_id.to_string()));
+        FailureOutcome::Requeued {
+            failures: j.failures,
+        }
+    }
+
+    /// Re-queues leases whose deadline passed (a lost worker does not count as a failure).
+    pub fn expire(&mut self, now: Instant) -> Vec<String> {
+        let mut out = Vec::new();
+        for (id, j) in self.jobs.iter_mut() {
+            if let JobState::Leased { deadline, .. } = j.state
+                && deadline < now
+            {
+                j.state = JobState::Queued;
+                self.queue.insert((j.priority, id.clone()));
+                out.push(id.clone());
+            }
+        }
+        self.requeued += out.len() as u64;
+        out
+    }
+
+    pub fn counts(&self) -> JobCounts {
+        let leased = self
+            .jobs
+            .values()
+            .filter(|j| matches!(j.state, JobState::Leased { .. }))
+            .count() as u64;
+        JobCounts {
+            queued: self.queue.len() as u64,
+            leased,
+            done: self.done,
+            failed: self.failed,
+            requeued: self.requeued,
+        }
+    }
+
+    /// Forgets finished jobs of iterations before `iteration` (keeps memory bounded).
+    pub fn forget_before(&mut self, iteration: u64) {
+        self.jobs
+            .retain(|_, j| !(j.priority.0 < iteration && matches!(j.state, JobState::Done)));
+    }
+}

@@ -1,0 +1,140 @@
+//! A run's settings: everything that fixes its trajectory. Stored with the run (as JSON) and
+//! compared when a run is resumed; only `iterations` may change between invocations.
+
+use dexopt_worker::{Objective, PlannerSettings};
+use serde::{Deserialize, Serialize};
+
+use crate::error::{CoordinatorError, Result};
+
+/// Adaptive simulated annealing settings (SPEC section 6).
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct AsaSettings {
+    /// Initial generating temperature of every dimension.
+    pub t0: f64,
+    /// Generating temperatures reach `t0 * final_ratio` at iteration `anneal_iterations`.
+    pub final_ratio: f64,
+    /// Initial acceptance temperature (objective units: steradians for RVDSA).
+    pub acceptance_t0: f64,
+    /// Acceptance temperature reaches `acceptance_t0 * acceptance_final_ratio` at
+    /// `anneal_iterations`.
+    pub acceptance_final_ratio: f64,
+    /// The annealing time scale (iterations). Stock ASA constants reach 1e-5 at ~100
+    /// iterations, which would quench a long run; this stretches the schedule.
+    pub anneal_iterations: u64,
+    /// Probability of drawing a candidate uniformly from the whole design box (every
+    /// neighbourhood is then sampled infinitely often: asymptotic optimality).
+    pub uniform_probability: f64,
+    /// Re-anneal every this many iterations (0: never).
+    pub reanneal_interval: u64,
+}
+
+impl Default for AsaSettings {
+    fn default() -> Self {
+        Self {
+            t0: 1.0,
+            final_ratio: 1e-4,
+            acceptance_t0: 0.2,
+            acceptance_final_ratio: 1e-3,
+            anneal_iterations: 4000,
+            uniform_probability: 0.02,
+            reanneal_interval: 0,
+        }
+    }
+}
+
+/// Node budget per iteration: `initial + step * iteration` (non-decreasing, unbounded).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct BudgetSchedule {
+    pub initial: u64,
+    pub step: u64,
+}
+
+impl BudgetSchedule {
+    pub fn at(&self, iteration: u64) -> u64 {
+        self.initial
+            .saturating_add(self.step.saturating_mul(iteration))
+    }
+}
+
+/// One anatomy of a run: the name the user gave and the content hash it resolved to.
+#[derive(Clone, Debug, PartialEq, Eq, Serialize, Deserialize)]
+pub struct RunAnatomy {
+    pub name: String,
+    pub hash: String,
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RunSettings {
+    pub anatomies: Vec<RunAnatomy>,
+    pub iterations: u64,
+    pub seed: u64,
+    pub budget: BudgetSchedule,
+    pub planner: PlannerSettings,
+    pub objective: Objective,
+    pub asa: AsaSettings,
+}
+
+impl RunSettings {
+    pub fn validate(&self) -> Result<()> {
+        let bad = |field: &'static str, reason: &str| {
+            Err(CoordinatorError::InvalidSetting {
+                field,
+                reason: reason.to_string(),
+            })
+        };
+        if self.anatomies.is_empty() {
+            return bad("anatomies", "at least one anatomy is needed");
+        }
+        if self.budget.initial == 0 {
+            return bad("initial_budget", "must be at least 1");
+        }
+        self.planner.validate()?;
+        let a = &self.asa;
+        let pos = |v: f64| v.is_finite() && v > 0.0;
+        if !pos(a.t0) || !pos(a.acceptance_t0) {
+            return bad("asa", "temperatures must be positive");
+        }
+        let ratio = |r: f64| pos(r) && r < 1.0;
+        if !ratio(a.final_ratio) || !ratio(a.acceptance_final_ratio) {
+            return bad("asa", "final ratios must be in (0, 1)");
+        }
+        if a.anneal_iterations == 0 {
+            return bad("anneal_iterations", "must be at least 1");
+        }
+        if !(0.0..=1.0).contains(&a.uniform_probability) {
+            return bad("uniform_probability", "must be in [0, 1]");
+        }
+        Ok(())
+    }
+
+    /// The settings that must match when a run is resumed (all but `iterations`).
+    pub fn identity(&self) -> RunSettings {
+        RunSettings {
+            iterations: 0,
+            ..self.clone()
+        }
+    }
+
+    /// Describes the first difference between two settings' identities, if any.
+    pub fn conflict(&self, other: &RunSettings) -> Option<String> {
+        let a = serde_json::to_value(self.identity()).ok()?;
+        let b = serde_json::to_value(other.identity()).ok()?;
+        if a == b {
+            return None;
+        }
+        let (ao, bo) = (a.as_object()?, b.as_object()?);
+        for (k, v) in ao {
+            if bo.get(k) != Some(v) {
+                return Some(format!(
+                    "{k}: stored {}, requested {}",
+                    v,
+                    bo.get(k).map(|x| x.to_string()).unwrap_or_default()
+                ));
+            }
+        }
+        Some("settings differ".into())
+    }
+}

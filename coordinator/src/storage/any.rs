@@ -1,0 +1,71 @@
+//! A store chosen at run time from the database URL.
+
+use super::{
+    EvaluationRecord, Inserted, IterationRecord, PgStore, RunRecord, SqliteStore, Storage,
+};
+use crate::error::{CoordinatorError, Result};
+
+#[derive(Clone, Debug)]
+pub enum AnyStore {
+    Sqlite(SqliteStore),
+    Postgres(PgStore),
+}
+
+impl AnyStore {
+    /// `sqlite://PATH` (or a bare path) or `postgres://...`.
+    pub async fn connect(url: &str) -> Result<Self> {
+        if url.starts_with("postgres://") || url.starts_with("postgresql://") {
+            Ok(Self::Postgres(PgStore::connect(url).await?))
+        } else if url.starts_with("sqlite:") {
+            Ok(Self::Sqlite(SqliteStore::connect(url).await?))
+        } else if !url.contains("://") {
+            Ok(Self::Sqlite(
+                SqliteStore::connect(&format!("sqlite://{url}")).await?,
+            ))
+        } else {
+            Err(CoordinatorError::DatabaseUrl(url.to_string()))
+        }
+    }
+}
+
+macro_rules! dispatch {
+    ($self:ident, $s:ident => $e:expr) => {
+        match $self {
+            AnyStore::Sqlite($s) => $e,
+            AnyStore::Postgres($s) => $e,
+        }
+    };
+}
+
+impl Storage for AnyStore {
+    async fn get_or_create_run(&self, name: &str, settings: &str) -> Result<RunRecord> {
+        dispatch!(self, s => s.get_or_create_run(name, settings).await)
+    }
+    async fn get_run(&self, name: &str) -> Result<Option<RunRecord>> {
+        dispatch!(self, s => s.get_run(name).await)
+    }
+    async fn list_runs(&self) -> Result<Vec<RunRecord>> {
+        dispatch!(self, s => s.list_runs().await)
+    }
+    async fn set_run_status(&self, run_id: i64, status: &str, error: Option<&str>) -> Result<()> {
+        dispatch!(self, s => s.set_run_status(run_id, status, error).await)
+    }
+    async fn put_anatomy(&self, hash: &str, name: &str, blob: &[u8]) -> Result<()> {
+        dispatch!(self, s => s.put_anatomy(hash, name, blob).await)
+    }
+    async fn get_anatomy(&self, hash: &str) -> Result<Option<Vec<u8>>> {
+        dispatch!(self, s => s.get_anatomy(hash).await)
+    }
+    async fn insert_evaluation(&self, rec: &EvaluationRecord) -> Result<Inserted> {
+        dispatch!(self, s => s.insert_evaluation(rec).await)
+    }
+    async fn evaluations(&self, run_id: i64) -> Result<Vec<EvaluationRecord>> {
+        dispatch!(self, s => s.evaluations(run_id).await)
+    }
+    async fn insert_iteration(&self, rec: &IterationRecord) -> Result<()> {
+        dispatch!(self, s => s.insert_iteration(rec).await)
+    }
+    async fn iterations(&self, run_id: i64) -> Result<Vec<IterationRecord>> {
+        dispatch!(self, s => s.iterations(run_id).await)
+    }
+}

@@ -1,0 +1,165 @@
+//! Storage of runs, anatomies, every evaluation and the optimiser state per iteration.
+//!
+//! One trait, two implementations (SQLite, the embedded default, and Postgres), exercised by
+//! one generic test suite. The coordinator is the only writer.
+
+mod any;
+mod postgres;
+mod rows;
+mod sql;
+mod sqlite;
+
+use std::future::Future;
+
+use serde::{Deserialize, Serialize};
+
+pub use any::AnyStore;
+pub use postgres::{PgStore, redact};
+pub use sqlite::SqliteStore;
+
+use crate::error::Result;
+
+/// A stored run.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct RunRecord {
+    pub id: i64,
+    pub name: String,
+    /// The run settings as JSON.
+    pub settings: String,
+    pub status: String,
+    pub error: Option<String>,
+    pub created_ms: i64,
+}
+
+/// One stored evaluation (one design on one anatomy, both arms).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct EvaluationRecord {
+    pub run_id: i64,
+    pub iteration: u64,
+    pub candidate: u64,
+    pub anatomy_hash: String,
+    pub budget: u64,
+    pub seed: u64,
+    pub design: [f64; 3],
+    pub rvdsa_sr: f64,
+    pub voxel_coverage: f64,
+    pub left_rvdsa_sr: f64,
+    pub right_rvdsa_sr: f64,
+    pub left_voxel: f64,
+    pub right_voxel: f64,
+    pub speculative: bool,
+    pub worker: String,
+    pub elapsed_s: f64,
+    /// The full evaluation as JSON.
+    pub result: String,
+    pub created_ms: i64,
+}
+
+impl EvaluationRecord {
+    /// The exact key of a design (bit patterns), used for uniqueness.
+    pub fn design_key(design: &[f64; 3]) -> String {
+        format!(
+            "{:016x}{:016x}{:016x}",
+            design[0].to_bits(),
+            design[1].to_bits(),
+            design[2].to_bits()
+        )
+    }
+
+    /// The scores that must agree between two evaluations of the same job.
+    pub fn same_scores(&self, other: &EvaluationRecord) -> bool {
+        [
+            self.rvdsa_sr,
+            self.voxel_coverage,
+            self.left_rvdsa_sr,
+            self.right_rvdsa_sr,
+            self.left_voxel,
+            self.right_voxel,
+        ]
+        .iter()
+        .zip([
+            other.rvdsa_sr,
+            other.voxel_coverage,
+            other.left_rvdsa_sr,
+            other.right_rvdsa_sr,
+            other.left_voxel,
+            other.right_voxel,
+        ])
+        .all(|(a, b)| a.to_bits() == b.to_bits())
+    }
+}
+
+/// One decided iteration: the candidate, the decision and the optimiser state after it.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct IterationRecord {
+    pub run_id: i64,
+    pub iteration: u64,
+    pub candidate: [f64; 3],
+    pub objective: f64,
+    pub accepted: bool,
+    pub current: [f64; 3],
+    pub current_objective: f64,
+    pub best: [f64; 3],
+    pub best_objective: f64,
+    pub budget: u64,
+    pub temperature: f64,
+    pub acceptance_temperature: f64,
+    /// The optimiser state after this iteration, JSON.
+    pub state: String,
+    pub created_ms: i64,
+}
+
+/// What inserting an evaluation did.
+#[derive(Clone, Debug, PartialEq)]
+pub enum Inserted {
+    New,
+    /// A result for the same job was stored before; here it is.
+    Existing(Box<EvaluationRecord>),
+}
+
+/// Milliseconds since the Unix epoch.
+pub fn now_ms() -> i64 {
+    std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map_or(0, |d| d.as_millis() as i64)
+}
+
+/// The storage contract.
+pub trait Storage: Send + Sync + 'static {
+    /// The run named `name`, created with `settings` if it does not exist. The caller compares
+    /// the stored settings with its own.
+    fn get_or_create_run(
+        &self,
+        name: &str,
+        settings: &str,
+    ) -> impl Future<Output = Result<RunRecord>> + Send;
+    fn get_run(&self, name: &str) -> impl Future<Output = Result<Option<RunRecord>>> + Send;
+    fn list_runs(&self) -> impl Future<Output = Result<Vec<RunRecord>>> + Send;
+    fn set_run_status(
+        &self,
+        run_id: i64,
+        status: &str,
+        error: Option<&str>,
+    ) -> impl Future<Output = Result<()>> + Send;
+    /// Stores a preprocessed anatomy (idempotent; the hash identifies it).
+    fn put_anatomy(
+        &self,
+        hash: &str,
+        name: &str,
+        blob: &[u8],
+    ) -> impl Future<Output = Result<()>> + Send;
+    fn get_anatomy(&self, hash: &str) -> impl Future<Output = Result<Option<Vec<u8>>>> + Send;
+    /// Stores an evaluation unless one exists for the same (run, iteration, design, anatomy).
+    fn insert_evaluation(
+        &self,
+        rec: &EvaluationRecord,
+    ) -> impl Future<Output = Result<Inserted>> + Send;
+    fn evaluations(
+        &self,
+        run_id: i64,
+    ) -> impl Future<Output = Result<Vec<EvaluationRecord>>> + Send;
+    /// Stores a decided iteration and, in the same transaction, marks that iteration's other
+    /// evaluations (discarded speculative candidates) as speculative.
+    fn insert_iteration(&self, rec: &IterationRecord) -> impl Future<Output = Result<()>> + Send;
+    fn iterations(&self, run_id: i64) -> impl Future<Output = Result<Vec<IterationRecord>>> + Send;
+}

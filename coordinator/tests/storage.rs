@@ -1,0 +1,214 @@
+//! One storage test suite, run against SQLite and a real Postgres server; each test gets its
+//! own fresh database.
+
+mod common;
+
+use std::sync::Arc;
+
+use dexopt_coordinator::storage::{EvaluationRecord, Inserted, IterationRecord, Storage};
+
+fn eval(
+    run_id: i64,
+    iteration: u64,
+    design: [f64; 3],
+    anatomy: &str,
+    value: f64,
+) -> EvaluationRecord {
+    EvaluationRecord {
+        run_id,
+        iteration,
+        candidate: 0,
+        anatomy_hash: anatomy.to_string(),
+        budget: 1000 + iteration,
+        seed: u64::MAX - iteration,
+        design,
+        rvdsa_sr: value,
+        voxel_coverage: 0.5,
+        left_rvdsa_sr: value,
+        right_rvdsa_sr: value,
+        left_voxel: 0.25,
+        right_voxel: 0.75,
+        speculative: false,
+        worker: "w1".into(),
+        elapsed_s: 1.5,
+        result: "{}".into(),
+        created_ms: 1,
+    }
+}
+
+fn iteration(run_id: i64, i: u64, candidate: [f64; 3]) -> IterationRecord {
+    IterationRecord {
+        run_id,
+        iteration: i,
+        candidate,
+        objective: 0.1 * i as f64,
+        accepted: i.is_multiple_of(2),
+        current: candidate,
+        current_objective: 0.3,
+        best: candidate,
+        best_objective: 0.4,
+        budget: 2000,
+        temperature: 0.5,
+        acceptance_temperature: 0.05,
+        state: format!("{{\"i\":{i}}}"),
+        created_ms: 2,
+    }
+}
+
+async fn suite<S: Storage>(s: S) {
+    // Runs.
+    let r = s.get_or_create_run("alpha", "{\"a\":1}").await.unwrap();
+    assert_eq!(r.status, "running");
+    let again = s.get_or_create_run("alpha", "{\"a\":2}").await.unwrap();
+    assert_eq!(
+        (again.id, again.settings.as_str()),
+        (r.id, "{\"a\":1}"),
+        "existing settings win"
+    );
+    let b = s.get_or_create_run("beta", "{}").await.unwrap();
+    assert_ne!(b.id, r.id);
+    assert_eq!(s.list_runs().await.unwrap().len(), 2);
+    assert!(s.get_run("gamma").await.unwrap().is_none());
+    s.set_run_status(r.id, "failed", Some("boom"))
+        .await
+        .unwrap();
+    let r2 = s.get_run("alpha").await.unwrap().unwrap();
+    assert_eq!(
+        (r2.status.as_str(), r2.error.as_deref()),
+        ("failed", Some("boom"))
+    );
+
+    // Anatomies.
+    let blob: Vec<u8> = (0..100_000u32).map(|i| (i * 7 % 251) as u8).collect();
+    s.put_anatomy("h1", "synthetic-0", &blob).await.unwrap();
+    s.put_anatomy("h1", "synthetic-0", &blob).await.unwrap();
+    assert_eq!(s.get_anatomy("h1").await.unwrap().unwrap(), blob);
+    assert!(s.get_anatomy("nope").await.unwrap().is_none());
+
+    // Evaluations: exact values, one per (iteration, design, anatomy).
+    let d = [1.0 / 3.0, 50.0, f64::MIN_POSITIVE];
+    let e = eval(r.id, 1, d, "h1", 0.1234567890123456);
+    assert_eq!(s.insert_evaluation(&e).await.unwrap(), Inserted::New);
+    match s
+        .insert_evaluation(&eval(r.id, 1, d, "h1", 0.9))
+        .await
+        .unwrap()
+    {
+        Inserted::Existing(old) => {
+            assert_eq!(*old, e);
+            assert!(!old.same_scores(&eval(r.id, 1, d, "h1", 0.9)));
+        }
+        other => panic!("{other:?}"),
+    }
+    assert_eq!(
+        s.insert_evaluation(&eval(r.id, 1, d, "h2", 0.2))
+            .await
+            .unwrap(),
+        Inserted::New
+    );
+    assert_eq!(
+        s.insert_evaluation(&eval(r.id, 2, d, "h1", 0.2))
+            .await
+            .unwrap(),
+        Inserted::New
+    );
+    let d2 = [d[0], d[1], 2.0 * f64::MIN_POSITIVE];
+    assert_eq!(
+        s.insert_evaluation(&eval(r.id, 1, d2, "h1", 0.3))
+            .await
+            .unwrap(),
+        Inserted::New
+    );
+    assert_eq!(
+        s.insert_evaluation(&eval(b.id, 1, d, "h1", 0.3))
+            .await
+            .unwrap(),
+        Inserted::New
+    );
+    let all = s.evaluations(r.id).await.unwrap();
+    assert_eq!(all.len(), 4);
+    assert_eq!(all[0].seed, u64::MAX - 1);
+    assert_eq!(all[0].rvdsa_sr.to_bits(), 0.1234567890123456_f64.to_bits());
+    assert_eq!(all[0].design.map(f64::to_bits), d.map(f64::to_bits));
+
+    // Deciding iteration 1 for design d marks the other candidate of iteration 1 speculative.
+    s.insert_iteration(&iteration(r.id, 1, d)).await.unwrap();
+    s.insert_iteration(&iteration(r.id, 0, d2)).await.unwrap();
+    let all = s.evaluations(r.id).await.unwrap();
+    let spec: Vec<bool> = all.iter().map(|e| e.speculative).collect();
+    assert_eq!(spec.iter().filter(|x| **x).count(), 1);
+    assert!(
+        all.iter()
+            .any(|e| e.speculative && e.design == d2 && e.iteration == 1)
+    );
+    let its = s.iterations(r.id).await.unwrap();
+    assert_eq!(
+        its.iter().map(|i| i.iteration).collect::<Vec<_>>(),
+        vec![0, 1]
+    );
+    assert_eq!(its[1], iteration(r.id, 1, d));
+    assert!(s.iterations(b.id).await.unwrap().is_empty());
+}
+
+/// Many concurrent writers (the service handles submissions concurrently): no "database is
+/// locked", nothing lost.
+async fn concurrent<S: Storage>(s: S) {
+    let s = Arc::new(s);
+    let run = s.get_or_create_run("c", "{}").await.unwrap();
+    let mut tasks = Vec::new();
+    for w in 0..50u64 {
+        let s = s.clone();
+        tasks.push(tokio::spawn(async move {
+            for j in 0..20u64 {
+                let e = eval(run.id, j, [w as f64, 1.0, 2.0], "h", 0.01 * j as f64);
+                assert_eq!(s.insert_evaluation(&e).await.unwrap(), Inserted::New);
+                assert!(matches!(
+                    s.insert_evaluation(&e).await.unwrap(),
+                    Inserted::Existing(_)
+                ));
+            }
+        }));
+    }
+    for t in tasks {
+        t.await.unwrap();
+    }
+    assert_eq!(s.evaluations(run.id).await.unwrap().len(), 1000);
+}
+
+#[tokio::test]
+async fn sqlite_suite() {
+    suite(common::sqlite().await.0).await;
+}
+
+#[tokio::test]
+async fn postgres_suite() {
+    if let Some((s, _)) = common::postgres().await {
+        suite(s).await;
+    }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn sqlite_concurrent_writers() {
+    concurrent(common::sqlite().await.0).await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn postgres_concurrent_writers() {
+    if let Some((s, _)) = common::postgres().await {
+        concurrent(s).await;
+    }
+}
+
+#[tokio::test]
+async fn sqlite_survives_reopening() {
+    let (s, url) = common::sqlite().await;
+    let r = s.get_or_create_run("persist", "{}").await.unwrap();
+    s.insert_evaluation(&eval(r.id, 3, [1.0, 2.0, 3.0], "h", 0.5))
+        .await
+        .unwrap();
+    drop(s);
+    let s = dexopt_coordinator::storage::AnyStore::connect(&url)
+        .await
+        .unwrap();
+    assert_eq!(s.evaluations(r.id).await.unwrap().len(), 1);
+}

@@ -1,0 +1,322 @@
+//! Conversions between the gRPC contract (`dexopt_proto::v1`) and domain types, in one place.
+//! A missing or bad field becomes `Status::invalid_argument` naming the field; nothing here
+//! panics on input.
+
+use dexopt_common::robot::{Arm, Design};
+use dexopt_proto::v1 as pb;
+use tonic::Status;
+
+use crate::evaluate::{EvalRequest, Evaluation};
+use crate::settings::{Objective, PlannerSettings};
+
+fn invalid(field: &str, reason: impl std::fmt::Display) -> Status {
+    Status::invalid_argument(format!("{field}: {reason}"))
+}
+
+/// A content hash: 64 lowercase hex digits.
+pub fn check_hash(field: &str, h: &str) -> Result<(), Status> {
+    if h.len() == 64
+        && h.bytes()
+            .all(|b| b.is_ascii_digit() || (b'a'..=b'f').contains(&b))
+    {
+        Ok(())
+    } else {
+        Err(invalid(field, "not a 64-digit lowercase hex content hash"))
+    }
+}
+
+pub fn design_from(field: &str, d: Option<&pb::Design>) -> Result<Design, Status> {
+    let d = d.ok_or_else(|| invalid(field, "missing"))?;
+    Design::new([d.d1, d.d2, d.d3]).map_err(|e| invalid(field, e))
+}
+
+pub fn design_to(d: &Design) -> pb::Design {
+    pb::Design {
+        d1: d.d1,
+        d2: d.d2,
+        d3: d.d3,
+    }
+}
+
+impl TryFrom<&pb::PlannerSettings> for PlannerSettings {
+    type Error = Status;
+    fn try_from(p: &pb::PlannerSettings) -> Result<Self, Status> {
+        let s = PlannerSettings {
+            strategy: p
+                .strategy
+                .parse()
+                .map_err(|e| invalid("planner.strategy", e))?,
+            random_fraction: p.random_fraction,
+            batch_size: p.batch_size,
+            walk_length: p.walk_length,
+            alpha_ik: p.alpha_ik,
+            alpha_null: p.alpha_null,
+            damping: p.damping,
+            w_rot: p.w_rot,
+            w_k: p.w_k,
+            edge_resolution: p.edge_resolution,
+            max_neighbours: p.max_neighbours,
+            tip_contact: p.tip_contact,
+            connect_linked_walks: p.connect_linked_walks,
+        };
+        s.validate().map_err(|e| invalid("planner", e))?;
+        Ok(s)
+    }
+}
+
+impl From<&PlannerSettings> for pb::PlannerSettings {
+    fn from(s: &PlannerSettings) -> Self {
+        Self {
+            strategy: s.strategy.to_string(),
+            random_fraction: s.random_fraction,
+            batch_size: s.batch_size,
+            walk_length: s.walk_length,
+            alpha_ik: s.alpha_ik,
+            alpha_null: s.alpha_null,
+            damping: s.damping,
+            w_rot: s.w_rot,
+            w_k: s.w_k,
+            edge_resolution: s.edge_resolution,
+            max_neighbours: s.max_neighbours,
+            tip_contact: s.tip_contact,
+            connect_linked_walks: s.connect_linked_walks,
+        }
+    }
+}
+
+/// A design-evaluation job as the domain sees it.
+#[derive(Clone, Debug, PartialEq)]
+pub struct JobSpec {
+    pub job_id: String,
+    pub run: String,
+    pub iteration: u64,
+    pub candidate: u64,
+    pub anatomy_hash: String,
+    pub request: EvalRequest,
+}
+
+impl TryFrom<pb::Job> for JobSpec {
+    type Error = Status;
+    fn try_from(j: pb::Job) -> Result<Self, Status> {
+        if j.job_id.is_empty() {
+            return Err(invalid("job_id", "missing"));
+        }
+        check_hash("anatomy_hash", &j.anatomy_hash)?;
+        let planner = PlannerSettings::try_from(
+            j.planner
+                .as_ref()
+                .ok_or_else(|| invalid("planner", "missing"))?,
+        )?;
+        let request = EvalRequest {
+            design: design_from("design", j.design.as_ref())?,
+            budget: j.budget,
+            seed: j.seed,
+            planner,
+            objective: j
+                .objective
+                .parse::<Objective>()
+                .map_err(|e| invalid("objective", e))?,
+        };
+        request.validate().map_err(|e| invalid("job", e))?;
+        Ok(Self {
+            job_id: j.job_id,
+            run: j.run,
+            iteration: j.iteration,
+            candidate: j.candidate,
+            anatomy_hash: j.anatomy_hash,
+            request,
+        })
+    }
+}
+
+impl From<&JobSpec> for pb::Job {
+    fn from(j: &JobSpec) -> Self {
+        Self {
+            job_id: j.job_id.clone(),
+            run: j.run.clone(),
+            iteration: j.iteration,
+            candidate: j.candidate,
+            design: Some(design_to(&j.request.design)),
+            anatomy_hash: j.anatomy_hash.clone(),
+            budget: j.request.budget,
+            seed: j.request.seed,
+            planner: Some((&j.request.planner).into()),
+            objective: j.request.objective.to_string(),
+        }
+    }
+}
+
+/// Per-arm scores of a submitted result.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct ArmScores {
+    pub rvdsa_sr: f64,
+    pub voxel_coverage: f64,
+}
+
+/// A result as the coordinator receives it, validated.
+#[derive(Clone, Debug, PartialEq)]
+pub struct SubmittedResult {
+    pub worker_id: String,
+    pub job_id: String,
+    pub design: Design,
+    pub anatomy_hash: String,
+    pub budget: u64,
+    pub seed: u64,
+    pub rvdsa_sr: f64,
+    pub voxel_coverage: f64,
+    pub left: ArmScores,
+    pub right: ArmScores,
+    pub elapsed_s: f64,
+    pub result_json: String,
+}
+
+/// The largest accepted result document.
+pub const MAX_RESULT_JSON: usize = 1 << 20;
+
+impl TryFrom<pb::SubmitRequest> for SubmittedResult {
+    type Error = Status;
+    fn try_from(r: pb::SubmitRequest) -> Result<Self, Status> {
+        if r.worker_id.is_empty() {
+            return Err(invalid("worker_id", "missing"));
+        }
+        if r.job_id.is_empty() {
+            return Err(invalid("job_id", "missing"));
+        }
+        check_hash("anatomy_hash", &r.anatomy_hash)?;
+        let design = design_from("design", r.design.as_ref())?;
+        let sr = |f: &str, v: f64| {
+            if v.is_finite() && (0.0..=4.0 * std::f64::consts::PI + 1e-9).contains(&v) {
+                Ok(v)
+            } else {
+                Err(invalid(f, format!("{v} is not a solid angle in [0, 4 pi]")))
+            }
+        };
+        let frac = |f: &str, v: f64| {
+            if v.is_finite() && (0.0..=1.0).contains(&v) {
+                Ok(v)
+            } else {
+                Err(invalid(f, format!("{v} is not a fraction in [0, 1]")))
+            }
+        };
+        let mut left = None;
+        let mut right = None;
+        for a in &r.arms {
+            let arm: Arm = a.arm.parse().map_err(|e| invalid("arms.arm", e))?;
+            let s = ArmScores {
+                rvdsa_sr: sr("arms.rvdsa_sr", a.rvdsa_sr)?,
+                voxel_coverage: frac("arms.voxel_coverage", a.voxel_coverage)?,
+            };
+            let slot = match arm {
+                Arm::Left => &mut left,
+                Arm::Right => &mut right,
+            };
+            if slot.replace(s).is_some() {
+                return Err(invalid("arms", format!("{arm} arm given twice")));
+            }
+        }
+        let (Some(left), Some(right)) = (left, right) else {
+            return Err(invalid("arms", "need exactly one left and one right arm"));
+        };
+        let rvdsa_sr = sr("rvdsa_sr", r.rvdsa_sr)?;
+        let voxel_coverage = frac("voxel_coverage", r.voxel_coverage)?;
+        if (rvdsa_sr - 0.5 * (left.rvdsa_sr + right.rvdsa_sr)).abs() > 1e-9 {
+            return Err(invalid("rvdsa_sr", "is not the mean of the arms"));
+        }
+        if r.budget == 0 {
+            return Err(invalid("budget", "must be at least 1"));
+        }
+        if !r.elapsed_s.is_finite() || r.elapsed_s < 0.0 {
+            return Err(invalid("elapsed_s", "must be a non-negative number"));
+        }
+        if r.result_json.len() > MAX_RESULT_JSON {
+            return Err(invalid("result_json", "too large"));
+        }
+        Ok(Self {
+            worker_id: r.worker_id,
+            job_id: r.job_id,
+            design,
+            anatomy_hash: r.anatomy_hash,
+            budget: r.budget,
+            seed: r.seed,
+            rvdsa_sr,
+            voxel_coverage,
+            left,
+            right,
+            elapsed_s: r.elapsed_s,
+            result_json: r.result_json,
+        })
+    }
+}
+
+/// The submission for an evaluated job.
+pub fn submit_request(worker_id: &str, job: &JobSpec, ev: &Evaluation) -> pb::SubmitRequest {
+    pb::SubmitRequest {
+        worker_id: worker_id.to_string(),
+        job_id: job.job_id.clone(),
+        design: Some(design_to(&job.request.design)),
+        anatomy_hash: job.anatomy_hash.clone(),
+        budget: job.request.budget,
+        seed: job.request.seed,
+        rvdsa_sr: ev.rvdsa_sr,
+        voxel_coverage: ev.voxel_coverage,
+        arms: ev
+            .arms
+            .iter()
+            .map(|a| pb::ArmScore {
+                arm: a.arm.to_string(),
+                rvdsa_sr: a.rvdsa_sr,
+                rvdsa_area_sr: a.rvdsa_area_sr,
+                voxel_coverage: a.voxel_coverage,
+                reached_cells: a.reached_cells,
+                roadmap_nodes: a.roadmap_nodes,
+                start_collides: a.start_collides,
+            })
+            .collect(),
+        elapsed_s: ev.elapsed_s,
+        result_json: serde_json::to_string(&Summary::of(ev)).unwrap_or_default(),
+    }
+}
+
+/// What of an evaluation is stored for audit: everything but the per-triangle maps.
+#[derive(serde::Serialize)]
+struct Summary<'a> {
+    design: [f64; 3],
+    anatomy: &'a str,
+    anatomy_hash: &'a str,
+    budget: u64,
+    seed: u64,
+    strategy: &'a str,
+    rvdsa_sr: f64,
+    voxel_coverage: f64,
+    arms: Vec<serde_json::Value>,
+    planner: &'a PlannerSettings,
+    elapsed_s: f64,
+}
+
+impl<'a> Summary<'a> {
+    fn of(ev: &'a Evaluation) -> Self {
+        Self {
+            design: ev.design,
+            anatomy: &ev.anatomy,
+            anatomy_hash: &ev.anatomy_hash,
+            budget: ev.budget,
+            seed: ev.seed,
+            strategy: &ev.strategy,
+            rvdsa_sr: ev.rvdsa_sr,
+            voxel_coverage: ev.voxel_coverage,
+            arms: ev
+                .arms
+                .iter()
+                .map(|a| {
+                    let mut v = serde_json::to_value(a).unwrap_or_default();
+                    if let Some(o) = v.as_object_mut() {
+                        o.remove("triangle_coverage");
+                    }
+                    v
+                })
+                .collect(),
+            planner: &ev.planner,
+            elapsed_s: ev.elapsed_s,
+        }
+    }
+}

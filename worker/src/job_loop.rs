@@ -1,0 +1,404 @@
+//! The job loop behind `dexopt worker`: register with the coordinator, lease jobs, fetch and
+//! cache anatomies by content hash, evaluate on rayon pools off the async runtime (so
+//! heartbeats stay on time), heartbeat the jobs held, submit results. A coordinator that
+//! restarts or is briefly unreachable is waited for and re-registered with; no result is
+//! dropped while the coordinator can still accept it.
+
+use std::collections::{HashMap, HashSet};
+use std::sync::{Arc, Mutex};
+use std::time::Duration;
+
+use dexopt_common::anatomy::Anatomy;
+use dexopt_common::environment::Environment;
+use dexopt_common::robot::RobotModel;
+use dexopt_proto::v1 as pb;
+use dexopt_proto::v1::coordinator_client::CoordinatorClient;
+use tokio::sync::watch;
+use tokio::task::JoinSet;
+use tonic::codegen::InterceptedService;
+use tonic::service::Interceptor;
+use tonic::transport::{Certificate, Channel, ClientTlsConfig, Endpoint};
+use tonic::{Code, Request, Status};
+use tracing::{debug, info, warn};
+
+use crate::convert::{JobSpec, submit_request};
+use crate::error::{Result, WorkerError};
+use crate::evaluate::{EvalOptions, evaluate, thread_pool};
+
+/// How a worker connects and how much it runs at once.
+#[derive(Clone, Debug)]
+pub struct WorkerConfig {
+    /// `http://host:port` or `https://host:port`.
+    pub coordinator: String,
+    pub token: String,
+    pub name: String,
+    /// Evaluation threads in all.
+    pub threads: usize,
+    /// Jobs held at once (each gets `threads / slots` threads).
+    pub slots: usize,
+    /// PEM of the CA that signed the coordinator's certificate (for `https`).
+    pub tls_ca: Option<Vec<u8>>,
+    /// Exit when the coordinator says the run is over.
+    pub exit_when_finished: bool,
+}
+
+/// Adds `authorization: Bearer <token>` to every request.
+#[derive(Clone)]
+pub struct BearerToken(tonic::metadata::MetadataValue<tonic::metadata::Ascii>);
+
+impl BearerToken {
+    pub fn new(token: &str) -> Result<Self> {
+        let v = format!("Bearer {token}")
+            .parse()
+            .map_err(|_| WorkerError::InvalidSetting {
+                field: "token",
+                reason: "must be printable ASCII".into(),
+            })?;
+        Ok(Self(v))
+    }
+}
+
+impl Interceptor for BearerToken {
+    fn call(&mut self, mut req: Request<()>) -> std::result::Result<Request<()>, Status> {
+        req.metadata_mut().insert("authorization", self.0.clone());
+        Ok(req)
+    }
+}
+
+pub type Client = CoordinatorClient<InterceptedService<Channel, BearerToken>>;
+
+/// A lazily connecting client (the channel reconnects by itself).
+pub fn client(coordinator: &str, token: &str, tls_ca: Option<&[u8]>) -> Result<Client> {
+    let bad = |reason: String| WorkerError::InvalidSetting {
+        field: "coordinator",
+        reason,
+    };
+    let mut ep = Endpoint::from_shared(coordinator.to_string())
+        .map_err(|e| bad(format!("'{coordinator}': {e}")))?
+        .connect_timeout(Duration::from_secs(5))
+        .timeout(Duration::from_secs(120))
+        .tcp_nodelay(true)
+        .http2_keep_alive_interval(Duration::from_secs(20));
+    if coordinator.starts_with("https://") {
+        let mut tls = ClientTlsConfig::new();
+        if let Some(ca) = tls_ca {
+            tls = tls.ca_certificate(Certificate::from_pem(ca));
+        }
+        ep = ep.tls_config(tls).map_err(|e| bad(e.to_string()))?;
+    }
+    let channel = ep.connect_lazy();
+    Ok(
+        CoordinatorClient::with_interceptor(channel, BearerToken::new(token)?)
+            .max_decoding_message_size(64 << 20),
+    )
+}
+
+/// What a worker did before it stopped.
+#[derive(Clone, Debug, Default, PartialEq, Eq)]
+pub struct WorkerSummary {
+    pub jobs_done: u64,
+    pub jobs_failed: u64,
+}
+
+struct Shared {
+    client: Client,
+    worker_id: Mutex<String>,
+    held: Mutex<HashSet<String>>,
+    anatomies: tokio::sync::Mutex<HashMap<String, Arc<Environment>>>,
+    pools: Vec<Arc<rayon::ThreadPool>>,
+    free_pools: Mutex<Vec<usize>>,
+}
+
+fn transient(s: &Status) -> bool {
+    matches!(
+        s.code(),
+        Code::Unavailable | Code::DeadlineExceeded | Code::Unknown | Code::Aborted | Code::Internal
+    )
+}
+
+/// Runs the job loop until `shutdown` turns true (or the run is over, if so configured).
+pub async fn run_worker(
+    cfg: WorkerConfig,
+    mut shutdown: watch::Receiver<bool>,
+) -> Result<WorkerSummary> {
+    let slots = cfg.slots.max(1);
+    let per = (cfg.threads / slots).max(1);
+    let pools = (0..slots)
+        .map(|_| thread_pool(per).map(Arc::new))
+        .collect::<Result<Vec<_>>>()?;
+    let shared = Arc::new(Shared {
+        client: client(&cfg.coordinator, &cfg.token, cfg.tls_ca.as_deref())?,
+        worker_id: Mutex::new(String::new()),
+        held: Mutex::new(HashSet::new()),
+        anatomies: tokio::sync::Mutex::new(HashMap::new()),
+        pools,
+        free_pools: Mutex::new((0..slots).collect()),
+    });
+    let heartbeat_ms = register(&shared, &cfg, &mut shutdown).await?;
+    let hb = tokio::spawn(heartbeat_loop(
+        shared.clone(),
+        heartbeat_ms,
+        shutdown.clone(),
+    ));
+    let mut running: JoinSet<bool> = JoinSet::new();
+    let mut summary = WorkerSummary::default();
+    let mut backoff = Duration::from_millis(100);
+    loop {
+        if *shutdown.borrow() {
+            break;
+        }
+        let free = slots - running.len();
+        let mut wait = Duration::from_millis(500);
+        let mut finished = false;
+        if free > 0 {
+            let worker_id = shared.worker_id.lock().unwrap().clone();
+            let req = pb::LeaseRequest {
+                worker_id,
+                max_jobs: free as u32,
+            };
+            match shared.client.clone().lease_jobs(req).await {
+                Ok(resp) => {
+                    backoff = Duration::from_millis(100);
+                    let resp = resp.into_inner();
+                    finished = resp.finished;
+                    wait = Duration::from_millis(resp.retry_after_ms.clamp(10, 5000));
+                    for job in resp.jobs {
+                        let id = job.job_id.clone();
+                        match JobSpec::try_from(job) {
+                            Ok(spec) => {
+                                shared.held.lock().unwrap().insert(spec.job_id.clone());
+                                running.spawn(run_job(shared.clone(), spec));
+                            }
+                            Err(e) => {
+                                warn!(job = %id, error = %e, "refusing a malformed job");
+                                report_failure(&shared, &id, &e.to_string()).await;
+                            }
+                        }
+                    }
+                }
+                Err(s) if s.code() == Code::NotFound || s.code() == Code::FailedPrecondition => {
+                    info!("coordinator does not know this worker (restarted?); registering again");
+                    register(&shared, &cfg, &mut shutdown).await?;
+                    continue;
+                }
+                Err(s) if transient(&s) => {
+                    debug!(error = %s, "coordinator unreachable; retrying");
+                    wait = backoff;
+                    backoff = (backoff * 2).min(Duration::from_secs(5));
+                }
+                Err(s) => {
+                    return Err(WorkerError::InvalidSetting {
+                        field: "coordinator",
+                        reason: format!("refused: {s}"),
+                    });
+                }
+            }
+        }
+        if finished && running.is_empty() && cfg.exit_when_finished {
+            info!("run finished; worker exits");
+            break;
+        }
+        tokio::select! {
+            done = running.join_next(), if !running.is_empty() => {
+                match done {
+                    Some(Ok(true)) => summary.jobs_done += 1,
+                    Some(Ok(false)) => summary.jobs_failed += 1,
+                    Some(Err(e)) => warn!(error = %e, "a job task panicked"),
+                    None => {}
+                }
+            }
+            _ = tokio::time::sleep(wait), if free > 0 || running.is_empty() => {}
+            _ = shutdown.changed() => {}
+        }
+    }
+    hb.abort();
+    running.abort_all();
+    Ok(summary)
+}
+
+async fn register(
+    shared: &Shared,
+    cfg: &WorkerConfig,
+    shutdown: &mut watch::Receiver<bool>,
+) -> Result<u64> {
+    let mut backoff = Duration::from_millis(100);
+    loop {
+        let req = pb::RegisterRequest {
+            name: cfg.name.clone(),
+            cores: cfg.threads as u32,
+            slots: cfg.slots.max(1) as u32,
+            version: env!("CARGO_PKG_VERSION").to_string(),
+        };
+        match shared.client.clone().register(req).await {
+            Ok(r) => {
+                let r = r.into_inner();
+                info!(worker = %r.worker_id, "registered");
+                *shared.worker_id.lock().unwrap() = r.worker_id;
+                return Ok(r.heartbeat_ms.max(100));
+            }
+            Err(s) if transient(&s) => {
+                debug!(error = %s, "coordinator not reachable yet");
+                tokio::select! {
+                    _ = tokio::time::sleep(backoff) => {}
+                    _ = shutdown.changed() => {}
+                }
+                if *shutdown.borrow() {
+                    return Err(WorkerError::InvalidSetting {
+                        field: "coordinator",
+                        reason: "shut down before registering".into(),
+                    });
+                }
+                backoff = (backoff * 2).min(Duration::from_secs(5));
+            }
+            Err(s) => {
+                return Err(WorkerError::InvalidSetting {
+                    field: "coordinator",
+                    reason: format!("registration refused: {s}"),
+                });
+            }
+        }
+    }
+}
+
+async fn heartbeat_loop(shared: Arc<Shared>, every_ms: u64, mut shutdown: watch::Receiver<bool>) {
+    let mut tick = tokio::time::interval(Duration::from_millis(every_ms));
+    loop {
+        tokio::select! {
+            _ = tick.tick() => {}
+            _ = shutdown.changed() => return,
+        }
+        let jobs: Vec<String> = shared.held.lock().unwrap().iter().cloned().collect();
+        if jobs.is_empty() {
+            continue;
+        }
+        let worker_id = shared.worker_id.lock().unwrap().clone();
+        let req = pb::HeartbeatRequest {
+            worker_id,
+            job_ids: jobs,
+        };
+        if let Err(e) = shared.client.clone().heartbeat(req).await {
+            debug!(error = %e, "heartbeat failed");
+        }
+    }
+}
+
+async fn report_failure(shared: &Shared, job_id: &str, error: &str) {
+    let worker_id = shared.worker_id.lock().unwrap().clone();
+    let req = pb::FailureRequest {
+        worker_id,
+        job_id: job_id.to_string(),
+        error: error.to_string(),
+    };
+    if let Err(e) = shared.client.clone().report_failure(req).await {
+        warn!(job = %job_id, error = %e, "could not report a failure");
+    }
+}
+
+/// Fetches (once) and prepares the anatomy with `hash`.
+async fn environment(shared: &Shared, hash: &str) -> std::result::Result<Arc<Environment>, String> {
+    let mut cache = shared.anatomies.lock().await;
+    if let Some(e) = cache.get(hash) {
+        return Ok(e.clone());
+    }
+    let mut stream = shared
+        .client
+        .clone()
+        .fetch_anatomy(pb::FetchAnatomyRequest {
+            hash: hash.to_string(),
+        })
+        .await
+        .map_err(|e| format!("fetching anatomy {hash}: {e}"))?
+        .into_inner();
+    let mut bytes = Vec::new();
+    while let Some(chunk) = stream
+        .message()
+        .await
+        .map_err(|e| format!("fetching anatomy {hash}: {e}"))?
+    {
+        if chunk.offset as usize != bytes.len() {
+            return Err(format!(
+                "anatomy {hash}: chunk at offset {} after {} bytes",
+                chunk.offset,
+                bytes.len()
+            ));
+        }
+        bytes.extend_from_slice(&chunk.data);
+    }
+    let want = hash.to_string();
+    let env = tokio::task::spawn_blocking(move || {
+        let a = Anatomy::from_bytes(&bytes).map_err(|e| e.to_string())?;
+        if a.hash != want {
+            return Err(format!(
+                "anatomy hash {} is not the requested {want}",
+                a.hash
+            ));
+        }
+        Ok(Arc::new(Environment::new(&a)))
+    })
+    .await
+    .map_err(|e| e.to_string())??;
+    cache.insert(hash.to_string(), env.clone());
+    Ok(env)
+}
+
+/// Evaluates one job and submits its result; `true` if it was submitted.
+async fn run_job(shared: Arc<Shared>, job: JobSpec) -> bool {
+    let outcome = async {
+        let env = environment(&shared, &job.anatomy_hash).await?;
+        let pool_index = shared
+            .free_pools
+            .lock()
+            .unwrap()
+            .pop()
+            .ok_or("no free evaluation pool")?;
+        let pool = shared.pools[pool_index].clone();
+        let req = job.request.clone();
+        let result = tokio::task::spawn_blocking(move || {
+            evaluate(
+                &env,
+                &RobotModel::default(),
+                &req,
+                &EvalOptions::default(),
+                &pool,
+                None,
+            )
+        })
+        .await;
+        shared.free_pools.lock().unwrap().push(pool_index);
+        result
+            .map_err(|e| e.to_string())?
+            .map_err(|e| e.to_string())
+    }
+    .await;
+    let ok = match outcome {
+        Ok(ev) => {
+            let mut backoff = Duration::from_millis(100);
+            loop {
+                let worker_id = shared.worker_id.lock().unwrap().clone();
+                let req = submit_request(&worker_id, &job, &ev);
+                match shared.client.clone().submit_result(req).await {
+                    Ok(r) => {
+                        let r = r.into_inner();
+                        debug!(job = %job.job_id, duplicate = r.duplicate, "submitted");
+                        break true;
+                    }
+                    Err(s) if transient(&s) || s.code() == Code::NotFound => {
+                        tokio::time::sleep(backoff).await;
+                        backoff = (backoff * 2).min(Duration::from_secs(5));
+                    }
+                    Err(s) => {
+                        warn!(job = %job.job_id, error = %s, "result refused");
+                        break false;
+                    }
+                }
+            }
+        }
+        Err(e) => {
+            warn!(job = %job.job_id, error = %e, "evaluation failed");
+            report_failure(&shared, &job.job_id, &e).await;
+            false
+        }
+    };
+    shared.held.lock().unwrap().remove(&job.job_id);
+    ok
+}
