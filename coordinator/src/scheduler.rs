@@ -252,14 +252,22 @@ impl Scheduler {
     /// Re-queues leases whose deadline passed (a lost worker does not count as a failure).
     pub fn expire(&mut self, now: Instant) -> Vec<String> {
         let mut out = Vec::new();
+        let mut dropped = Vec::new();
         for (id, j) in self.jobs.iter_mut() {
             if let JobState::Leased { deadline, .. } = j.state
                 && deadline < now
             {
+                if j.cancelled {
+                    dropped.push(id.clone());
+                    continue;
+                }
                 j.state = JobState::Queued;
                 self.queue.insert((j.priority, id.clone()));
                 out.push(id.clone());
             }
+        }
+        for id in dropped {
+            self.jobs.remove(&id);
         }
         self.requeued += out.len() as u64;
         out

@@ -135,11 +135,12 @@ pub async fn run_worker(
         free_pools: Mutex::new((0..slots).collect()),
     });
     let heartbeat_ms = register(&shared, &cfg, &mut shutdown).await?;
-    let hb = tokio::spawn(heartbeat_loop(
+    // Aborted when this future is dropped: a killed worker stops heartbeating at once.
+    let _heartbeats = AbortOnDrop(tokio::spawn(heartbeat_loop(
         shared.clone(),
         heartbeat_ms,
         shutdown.clone(),
-    ));
+    )));
     let mut running: JoinSet<bool> = JoinSet::new();
     let mut summary = WorkerSummary::default();
     let mut backoff = Duration::from_millis(100);
@@ -211,9 +212,16 @@ pub async fn run_worker(
             _ = shutdown.changed() => {}
         }
     }
-    hb.abort();
     running.abort_all();
     Ok(summary)
+}
+
+struct AbortOnDrop(tokio::task::JoinHandle<()>);
+
+impl Drop for AbortOnDrop {
+    fn drop(&mut self) {
+        self.0.abort();
+    }
 }
 
 async fn register(

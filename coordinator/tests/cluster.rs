@@ -1,0 +1,256 @@
+//! The service end to end: an in-process cluster (coordinator and workers on port 0, real gRPC
+//! over loopback, real SQLite), compared against a sequential reference computed directly.
+
+mod common;
+
+use std::net::SocketAddr;
+use std::sync::{Arc, OnceLock};
+use std::time::Duration;
+
+use dexopt_common::anatomy;
+use dexopt_common::environment::Environment;
+use dexopt_common::robot::RobotModel;
+use dexopt_coordinator::asa::{Asa, evaluation_seed};
+use dexopt_coordinator::driver::drive;
+use dexopt_coordinator::export::export;
+use dexopt_coordinator::run::{Timing, open_run, resolve_anatomies};
+use dexopt_coordinator::server::{ServerOptions, serve};
+use dexopt_coordinator::settings::{AsaSettings, BudgetSchedule, RunSettings};
+use dexopt_coordinator::storage::{SqliteStore, Storage};
+use dexopt_worker::evaluate::EvalOptions;
+use dexopt_worker::job_loop::{WorkerConfig, run_worker};
+use dexopt_worker::{EvalRequest, Objective, PlannerSettings, evaluate, thread_pool};
+use tokio::sync::watch;
+
+const ANATOMIES: [&str; 2] = ["synthetic-3", "synthetic-1"];
+const TOKEN: &str = "test-token";
+
+fn settings(iterations: u64) -> (RunSettings, Vec<Vec<u8>>) {
+    let names: Vec<String> = ANATOMIES.iter().map(|s| s.to_string()).collect();
+    let (anatomies, blobs): (Vec<_>, Vec<_>) =
+        resolve_anatomies(&names).unwrap().into_iter().unzip();
+    (
+        RunSettings {
+            anatomies,
+            iterations,
+            seed: 17,
+            budget: BudgetSchedule {
+                initial: 1500,
+                step: 100,
+            },
+            planner: PlannerSettings {
+                batch_size: 32,
+                ..PlannerSettings::default()
+            },
+            objective: Objective::Rvdsa,
+            asa: AsaSettings {
+                anneal_iterations: 40,
+                ..AsaSettings::default()
+            },
+        },
+        blobs,
+    )
+}
+
+/// The sequential trajectory, evaluated directly: `(candidate, value, accepted)` per
+/// iteration. An independent oracle for the speculative, distributed pipeline.
+fn reference(s: &RunSettings) -> &'static Vec<([f64; 3], f64, bool)> {
+    static REF: OnceLock<Vec<([f64; 3], f64, bool)>> = OnceLock::new();
+    REF.get_or_init(|| {
+        let envs: Vec<Environment> = ANATOMIES
+            .iter()
+            .map(|n| Environment::new(&anatomy::load(n).unwrap()))
+            .collect();
+        let pool = thread_pool(2).unwrap();
+        let f = |design, i: u64| {
+            envs.iter()
+                .map(|env| {
+                    let req = EvalRequest {
+                        design,
+                        budget: s.budget.at(i),
+                        seed: evaluation_seed(s.seed, i),
+                        planner: s.planner,
+                        objective: s.objective,
+                    };
+                    evaluate(
+                        env,
+                        &RobotModel::default(),
+                        &req,
+                        &EvalOptions::default(),
+                        &pool,
+                        None,
+                    )
+                    .unwrap()
+                    .rvdsa_sr
+                })
+                .sum::<f64>()
+                / envs.len() as f64
+        };
+        let asa = Asa::new(s.asa, s.seed);
+        let x0 = asa.initial();
+        let v0 = f(x0, 0);
+        let mut out = vec![(x0.to_array(), v0, true)];
+        let mut state = asa.initial_state(x0, v0);
+        for i in 1..=s.iterations {
+            let c = asa.candidate(&state, i);
+            let v = f(c, i);
+            let (next, acc) = asa.decide(&state, i, c, v);
+            out.push((c.to_array(), v, acc));
+            state = next;
+        }
+        out
+    })
+}
+
+struct Cluster {
+    store: Arc<SqliteStore>,
+    addr: SocketAddr,
+    stop: watch::Sender<bool>,
+    workers:
+        Vec<tokio::task::JoinHandle<dexopt_worker::Result<dexopt_worker::job_loop::WorkerSummary>>>,
+    driver: tokio::task::JoinHandle<dexopt_coordinator::Result<dexopt_coordinator::asa::AsaState>>,
+    hub: Arc<dexopt_coordinator::hub::Hub>,
+}
+
+async fn cluster(workers: usize, iterations: u64, heartbeat_ms: u64) -> Cluster {
+    let (store, _) = common::sqlite().await;
+    let store = Arc::new(store);
+    let (s, blobs) = settings(iterations);
+    let timing = Timing {
+        heartbeat_ms,
+        ..Timing::default()
+    };
+    let (hub, events) = open_run(&*store, "t", s, blobs, timing).await.unwrap();
+    let server = serve(
+        hub.clone(),
+        store.clone(),
+        ServerOptions {
+            listen: "127.0.0.1:0".parse().unwrap(),
+            token: TOKEN.into(),
+            tls: None,
+        },
+    )
+    .await
+    .unwrap();
+    let addr = server.addr;
+    let (stop, rx) = watch::channel(false);
+    let ws = (0..workers)
+        .map(|i| spawn_worker(addr, i, rx.clone()))
+        .collect();
+    let driver = tokio::spawn(drive(hub.clone(), store.clone(), events, None));
+    std::mem::forget(server);
+    Cluster {
+        store,
+        addr,
+        stop,
+        workers: ws,
+        driver,
+        hub,
+    }
+}
+
+fn spawn_worker(
+    addr: SocketAddr,
+    i: usize,
+    rx: watch::Receiver<bool>,
+) -> tokio::task::JoinHandle<dexopt_worker::Result<dexopt_worker::job_loop::WorkerSummary>> {
+    let cfg = WorkerConfig {
+        coordinator: format!("http://{addr}"),
+        token: TOKEN.into(),
+        name: format!("t{i}"),
+        threads: 1,
+        slots: 1,
+        tls_ca: None,
+        exit_when_finished: true,
+    };
+    tokio::spawn(run_worker(cfg, rx))
+}
+
+async fn trajectory<S: Storage>(store: &S) -> Vec<([f64; 3], f64, bool)> {
+    export(store, "t")
+        .await
+        .unwrap()
+        .iterations
+        .iter()
+        .map(|i| (i.design, i.rvdsa_sr, i.accepted))
+        .collect()
+}
+
+/// Every decided iteration has exactly one non-speculative evaluation per anatomy, and it
+/// is the decided candidate's.
+async fn no_evaluation_missing_or_duplicated<S: Storage>(store: &S) {
+    let e = export(store, "t").await.unwrap();
+    for it in &e.iterations {
+        let mine: Vec<_> = e
+            .evaluations
+            .iter()
+            .filter(|v| v.iteration == it.iteration && !v.speculative)
+            .collect();
+        assert_eq!(mine.len(), ANATOMIES.len(), "iteration {}", it.iteration);
+        assert!(mine.iter().all(|v| v.design == it.design));
+        let mean = mine.iter().map(|v| v.rvdsa_sr).sum::<f64>() / mine.len() as f64;
+        assert_eq!(mean, it.rvdsa_sr);
+    }
+    let mut keys: Vec<_> = e
+        .evaluations
+        .iter()
+        .map(|v| (v.iteration, v.design.map(f64::to_bits), v.anatomy.clone()))
+        .collect();
+    let n = keys.len();
+    keys.sort();
+    keys.dedup();
+    assert_eq!(keys.len(), n, "duplicated evaluations");
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn one_and_three_workers_follow_the_sequential_trajectory() {
+    let (s, _) = settings(8);
+    let want = reference(&s);
+    for workers in [1usize, 3] {
+        let c = cluster(workers, 8, 500).await;
+        let state = c.driver.await.unwrap().unwrap();
+        assert_eq!(state.iteration, 8);
+        for w in c.workers {
+            w.await.unwrap().unwrap();
+        }
+        assert_eq!(&trajectory(&*c.store).await, want, "{workers} workers");
+        no_evaluation_missing_or_duplicated(&*c.store).await;
+        let _ = c.stop.send(true);
+    }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn a_killed_worker_loses_nothing() {
+    let (s, _) = settings(8);
+    let want = reference(&s);
+    let mut c = cluster(2, 8, 150).await;
+    // Wait until both workers hold a job, then kill one of them.
+    let t0 = std::time::Instant::now();
+    loop {
+        let leased = c.hub.scheduler.lock().unwrap().counts().leased;
+        if leased >= 2 {
+            break;
+        }
+        assert!(
+            t0.elapsed() < Duration::from_secs(60),
+            "workers never leased jobs"
+        );
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
+    c.workers.remove(0).abort();
+    let state = c.driver.await.unwrap().unwrap();
+    assert_eq!(state.iteration, 8);
+    let counts = c.hub.scheduler.lock().unwrap().counts();
+    assert!(
+        counts.requeued >= 1,
+        "the killed worker's lease was never re-queued: {counts:?}"
+    );
+    assert_eq!(
+        counts.failed, 0,
+        "a lost worker must not count as a failure"
+    );
+    assert_eq!(&trajectory(&*c.store).await, want);
+    no_evaluation_missing_or_duplicated(&*c.store).await;
+    let _ = c.stop.send(true);
+    let _ = c.addr;
+}
