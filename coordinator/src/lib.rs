@@ -9,6 +9,7 @@
 //! * [`run`], [`local`]: opening a run; coordinator and local workers in one process.
 
 pub mod asa;
+pub mod bench;
 pub mod driver;
 pub mod error;
 pub mod export;

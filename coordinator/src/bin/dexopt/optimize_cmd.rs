@@ -35,15 +35,15 @@ pub struct RunArgs {
     )]
     pub anatomies: Vec<String>,
     /// Design iterations after the initial design.
-    #[arg(long, default_value_t = 120)]
+    #[arg(long, default_value_t = 150)]
     pub iterations: u64,
     #[arg(long, default_value_t = 1)]
     pub seed: u64,
     /// Node budget per arm at iteration 0.
-    #[arg(long, default_value_t = 8_000)]
+    #[arg(long, default_value_t = 20_000)]
     pub initial_budget: u64,
     /// Node budget increase per iteration.
-    #[arg(long, default_value_t = 100)]
+    #[arg(long, default_value_t = 150)]
     pub budget_step: u64,
     #[command(flatten)]
     pub planner: PlannerArgs,
