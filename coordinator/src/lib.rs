@@ -15,6 +15,7 @@ pub mod error;
 pub mod export;
 pub mod hub;
 pub mod local;
+pub mod metrics;
 pub mod run;
 pub mod scheduler;
 pub mod server;

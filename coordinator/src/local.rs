@@ -74,6 +74,7 @@ pub async fn optimize<S: Storage>(
             slots: 1,
             tls_ca: None,
             exit_when_finished: true,
+            alive_file: None,
         };
         let rx = stop_rx.clone();
         workers.push(tokio::spawn(async move { run_worker(cfg, rx).await }));

@@ -162,6 +162,7 @@ fn spawn_worker(
         slots: 1,
         tls_ca: None,
         exit_when_finished: true,
+        alive_file: None,
     };
     tokio::spawn(run_worker(cfg, rx))
 }

@@ -40,6 +40,8 @@ pub struct WorkerConfig {
     pub tls_ca: Option<Vec<u8>>,
     /// Exit when the coordinator says the run is over.
     pub exit_when_finished: bool,
+    /// Touched at every heartbeat tick, for liveness probes (`dexopt health --file`).
+    pub alive_file: Option<std::path::PathBuf>,
 }
 
 /// Adds `authorization: Bearer <token>` to every request.
@@ -139,6 +141,7 @@ pub async fn run_worker(
     let _heartbeats = AbortOnDrop(tokio::spawn(heartbeat_loop(
         shared.clone(),
         heartbeat_ms,
+        cfg.alive_file.clone(),
         shutdown.clone(),
     )));
     let mut running: JoinSet<bool> = JoinSet::new();
@@ -268,12 +271,20 @@ async fn register(
     }
 }
 
-async fn heartbeat_loop(shared: Arc<Shared>, every_ms: u64, mut shutdown: watch::Receiver<bool>) {
+async fn heartbeat_loop(
+    shared: Arc<Shared>,
+    every_ms: u64,
+    alive_file: Option<std::path::PathBuf>,
+    mut shutdown: watch::Receiver<bool>,
+) {
     let mut tick = tokio::time::interval(Duration::from_millis(every_ms));
     loop {
         tokio::select! {
             _ = tick.tick() => {}
             _ = shutdown.changed() => return,
+        }
+        if let Some(f) = &alive_file {
+            let _ = std::fs::write(f, format!("{:?}\n", std::time::SystemTime::now()));
         }
         let jobs: Vec<String> = shared.held.lock().unwrap().iter().cloned().collect();
         if jobs.is_empty() {

@@ -15,22 +15,22 @@ use dexopt_worker::{
 #[derive(Args, Clone)]
 pub struct PlannerArgs {
     /// combined | random-only | jacobian-only
-    #[arg(long, default_value = "combined")]
+    #[arg(long, env = "DEXOPT_STRATEGY", default_value = "combined")]
     pub strategy: Strategy,
     /// Samples per batch (part of the evaluation's identity).
-    #[arg(long)]
+    #[arg(long, env = "DEXOPT_BATCH_SIZE")]
     pub batch_size: Option<u32>,
     /// Steps per goal-directed walk.
-    #[arg(long)]
+    #[arg(long, env = "DEXOPT_WALK_LENGTH")]
     pub walk_length: Option<u32>,
     /// Damped-least-squares step size.
-    #[arg(long)]
+    #[arg(long, env = "DEXOPT_ALPHA_IK")]
     pub alpha_ik: Option<f64>,
     /// Self-motion step size.
-    #[arg(long)]
+    #[arg(long, env = "DEXOPT_ALPHA_NULL")]
     pub alpha_null: Option<f64>,
     /// The paper's Algorithm 1 exactly (batch 1, walk 1, alpha 0.01); other flags override it.
-    #[arg(long)]
+    #[arg(long, env = "DEXOPT_PAPER")]
     pub paper: bool,
 }
 

@@ -38,6 +38,8 @@ enum Command {
     Coordinator(optimize_cmd::CoordinatorArgs),
     /// Evaluate jobs for a coordinator.
     Worker(optimize_cmd::WorkerArgs),
+    /// Health check for containers: a coordinator's gRPC health, or a worker's liveness file.
+    Health(optimize_cmd::HealthArgs),
     /// Inspect stored runs.
     #[command(subcommand)]
     Runs(optimize_cmd::RunsCmd),
@@ -98,6 +100,7 @@ fn main() {
         Command::Coordinator(a) => optimize_cmd::run_coordinator(a),
         Command::Worker(a) => optimize_cmd::run_worker_cmd(a),
         Command::Runs(c) => optimize_cmd::run_runs(c),
+        Command::Health(a) => optimize_cmd::run_health(a),
         Command::Anatomy(a) => anatomy_cmd::run(a),
         Command::Bench(b) => bench_cmd::run(b),
     };

@@ -22,39 +22,40 @@ use crate::evaluate_cmd::PlannerArgs;
 #[derive(Args, Clone)]
 pub struct RunArgs {
     /// Database: a SQLite path or sqlite://PATH (the default), or postgres://...
-    #[arg(long, default_value = "dexopt.db")]
+    #[arg(long, default_value = "dexopt.db", env = "DEXOPT_DB")]
     pub db: String,
     /// Run name; re-running with the same name resumes it.
-    #[arg(long, default_value = "study")]
+    #[arg(long, default_value = "study", env = "DEXOPT_RUN")]
     pub run: String,
     /// Comma-separated anatomies (synthetic-N or manifests).
     #[arg(
         long,
+        env = "DEXOPT_ANATOMIES",
         value_delimiter = ',',
         default_value = "synthetic-0,synthetic-1,synthetic-2,synthetic-3,synthetic-4"
     )]
     pub anatomies: Vec<String>,
     /// Design iterations after the initial design.
-    #[arg(long, default_value_t = 150)]
+    #[arg(long, default_value_t = 150, env = "DEXOPT_ITERATIONS")]
     pub iterations: u64,
-    #[arg(long, default_value_t = 1)]
+    #[arg(long, default_value_t = 1, env = "DEXOPT_SEED")]
     pub seed: u64,
     /// Node budget per arm at iteration 0.
-    #[arg(long, default_value_t = 20_000)]
+    #[arg(long, default_value_t = 20_000, env = "DEXOPT_INITIAL_BUDGET")]
     pub initial_budget: u64,
     /// Node budget increase per iteration.
-    #[arg(long, default_value_t = 150)]
+    #[arg(long, default_value_t = 150, env = "DEXOPT_BUDGET_STEP")]
     pub budget_step: u64,
     #[command(flatten)]
     pub planner: PlannerArgs,
     /// rvdsa | voxel
-    #[arg(long, default_value = "rvdsa")]
+    #[arg(long, default_value = "rvdsa", env = "DEXOPT_OBJECTIVE")]
     pub objective: Objective,
     /// Annealing time scale in iterations (temperatures reach their final ratio there).
-    #[arg(long, default_value_t = 4000)]
+    #[arg(long, default_value_t = 4000, env = "DEXOPT_ANNEAL_ITERATIONS")]
     pub anneal_iterations: u64,
     /// Re-anneal every N iterations (0: off).
-    #[arg(long, default_value_t = 0)]
+    #[arg(long, default_value_t = 0, env = "DEXOPT_REANNEAL")]
     pub reanneal: u64,
 }
 
@@ -212,16 +213,19 @@ pub struct CoordinatorArgs {
     #[command(flatten)]
     run: RunArgs,
     /// Address to listen on.
-    #[arg(long, default_value = "0.0.0.0:50051")]
+    #[arg(long, env = "DEXOPT_LISTEN", default_value = "0.0.0.0:50051")]
     listen: SocketAddr,
     /// File holding the shared token (else $DEXOPT_TOKEN).
-    #[arg(long)]
+    #[arg(long, env = "DEXOPT_TOKEN_FILE")]
     token_file: Option<PathBuf>,
     /// PEM certificate chain for TLS (with --tls-key).
-    #[arg(long)]
+    #[arg(long, env = "DEXOPT_TLS_CERT")]
     tls_cert: Option<PathBuf>,
-    #[arg(long)]
+    #[arg(long, env = "DEXOPT_TLS_KEY")]
     tls_key: Option<PathBuf>,
+    /// Also serve /metrics (Prometheus) and /healthz over HTTP here.
+    #[arg(long, env = "DEXOPT_METRICS_LISTEN")]
+    metrics_listen: Option<SocketAddr>,
     /// Heartbeat interval requested from workers, ms (leases expire after three misses).
     #[arg(long, default_value_t = 2000)]
     heartbeat_ms: u64,
@@ -252,8 +256,13 @@ pub fn run_coordinator(a: CoordinatorArgs) -> Result<()> {
             },
         )
         .await?;
+        let _metrics = match a.metrics_listen {
+            Some(m) => Some(dexopt_coordinator::metrics::serve_metrics(hub.clone(), m).await?),
+            None => None,
+        };
         // Announce the address on stdout (tests and scripts read it).
         println!("listening on {}", server.addr);
+        tracing::info!(run = %a.run.run, addr = %server.addr, "coordinator serving");
         let result = drive(hub.clone(), store.clone(), events, None).await;
         if let Err(e) = &result {
             let _ = store
@@ -275,25 +284,28 @@ pub fn run_coordinator(a: CoordinatorArgs) -> Result<()> {
 #[derive(Args)]
 pub struct WorkerArgs {
     /// Coordinator URL, e.g. http://coordinator:50051 (https:// for TLS).
-    #[arg(long)]
+    #[arg(long, env = "DEXOPT_COORDINATOR")]
     coordinator: String,
-    #[arg(long)]
+    #[arg(long, env = "DEXOPT_TOKEN_FILE")]
     token_file: Option<PathBuf>,
     /// Evaluation threads (default: all cores).
-    #[arg(long)]
+    #[arg(long, env = "DEXOPT_THREADS")]
     threads: Option<usize>,
     /// Jobs held at once (threads are split between them).
-    #[arg(long, default_value_t = 1)]
+    #[arg(long, env = "DEXOPT_JOBS", default_value_t = 1)]
     jobs: usize,
     /// Worker name (default: the host name).
-    #[arg(long)]
+    #[arg(long, env = "DEXOPT_WORKER_NAME")]
     name: Option<String>,
     /// CA certificate (PEM) to verify the coordinator's TLS certificate.
-    #[arg(long)]
+    #[arg(long, env = "DEXOPT_TLS_CA")]
     tls_ca: Option<PathBuf>,
     /// Keep running after the run finishes (wait for the next coordinator).
-    #[arg(long)]
+    #[arg(long, env = "DEXOPT_STAY")]
     stay: bool,
+    /// File touched at every heartbeat tick (for liveness probes: dexopt health --file).
+    #[arg(long, env = "DEXOPT_ALIVE_FILE")]
+    alive_file: Option<PathBuf>,
 }
 
 pub fn run_worker_cmd(a: WorkerArgs) -> Result<()> {
@@ -317,6 +329,7 @@ pub fn run_worker_cmd(a: WorkerArgs) -> Result<()> {
         slots: a.jobs,
         tls_ca,
         exit_when_finished: !a.stay,
+        alive_file: a.alive_file.clone(),
     };
     runtime()?.block_on(async move {
         let (tx, rx) = tokio::sync::watch::channel(false);
@@ -425,4 +438,48 @@ pub fn run_runs(cmd: RunsCmd) -> Result<()> {
         }
         anyhow::Ok(())
     })
+}
+
+#[derive(Args)]
+pub struct HealthArgs {
+    /// gRPC health check of a coordinator (http://HOST:PORT); exits 0 when it is serving.
+    #[arg(long)]
+    url: Option<String>,
+    /// Liveness of a worker: the file it touches at every heartbeat tick.
+    #[arg(long)]
+    file: Option<PathBuf>,
+    /// Largest accepted age of --file, seconds.
+    #[arg(long, default_value_t = 60)]
+    max_age_s: u64,
+}
+
+pub fn run_health(a: HealthArgs) -> Result<()> {
+    if let Some(f) = &a.file {
+        let age = std::fs::metadata(f)
+            .and_then(|m| m.modified())
+            .with_context(|| format!("no liveness file {}", f.display()))?
+            .elapsed()
+            .unwrap_or_default();
+        anyhow::ensure!(age.as_secs() <= a.max_age_s, "liveness file is {} s old", age.as_secs());
+    }
+    if let Some(url) = a.url.clone() {
+        runtime()?.block_on(async move {
+            let channel = tonic::transport::Endpoint::from_shared(url.clone())?
+                .connect_timeout(std::time::Duration::from_secs(3))
+                .timeout(std::time::Duration::from_secs(3))
+                .connect()
+                .await
+                .with_context(|| format!("cannot reach {url}"))?;
+            let mut c = tonic_health::pb::health_client::HealthClient::new(channel);
+            let r = c
+                .check(tonic_health::pb::HealthCheckRequest { service: String::new() })
+                .await?
+                .into_inner();
+            anyhow::ensure!(r.status == 1, "not serving (status {})", r.status);
+            anyhow::Ok(())
+        })?;
+    }
+    anyhow::ensure!(a.url.is_some() || a.file.is_some(), "give --url or --file");
+    println!("ok");
+    Ok(())
 }
