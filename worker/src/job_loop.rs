@@ -198,9 +198,13 @@ pub async fn run_worker(
                 }
             }
         }
-        if finished && running.is_empty() && cfg.exit_when_finished {
-            info!("run finished; worker exits");
-            break;
+        if finished && running.is_empty() {
+            if cfg.exit_when_finished {
+                info!("run finished; worker exits");
+                break;
+            }
+            // Waiting for the next run: poll slowly.
+            wait = Duration::from_secs(5);
         }
         tokio::select! {
             done = running.join_next(), if !running.is_empty() => {

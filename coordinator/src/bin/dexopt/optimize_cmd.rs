@@ -227,8 +227,11 @@ pub struct CoordinatorArgs {
     #[arg(long, env = "DEXOPT_METRICS_LISTEN")]
     metrics_listen: Option<SocketAddr>,
     /// Heartbeat interval requested from workers, ms (leases expire after three misses).
-    #[arg(long, default_value_t = 2000)]
+    #[arg(long, env = "DEXOPT_HEARTBEAT_MS", default_value_t = 2000)]
     heartbeat_ms: u64,
+    /// Keep serving status and metrics after the run is over (for long-lived services).
+    #[arg(long, env = "DEXOPT_STAY")]
+    stay: bool,
 }
 
 pub fn run_coordinator(a: CoordinatorArgs) -> Result<()> {
@@ -274,6 +277,10 @@ pub fn run_coordinator(a: CoordinatorArgs) -> Result<()> {
             "run '{}' finished: best {:.4} at ({:.3}, {:.3}, {:.3})",
             a.run.run, state.best_value, state.best[0], state.best[1], state.best[2]
         );
+        if a.stay {
+            tracing::info!("run over; still serving status and metrics (--stay)");
+            std::future::pending::<()>().await;
+        }
         // Let workers learn that the run is over before the server goes.
         tokio::time::sleep(std::time::Duration::from_millis(2 * timing.heartbeat_ms)).await;
         server.stop().await;
