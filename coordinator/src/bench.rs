@@ -36,7 +36,9 @@ pub struct BenchReport {
 
 fn fake_result(worker_id: &str, job: &JobSpec) -> pb::SubmitRequest {
     let h = dexopt_common::rng::mix64(
-        job.job_id.bytes().fold(0u64, |a, b| a.rotate_left(5) ^ u64::from(b)),
+        job.job_id
+            .bytes()
+            .fold(0u64, |a, b| a.rotate_left(5) ^ u64::from(b)),
     );
     let l = (h % 1000) as f64 / 1000.0;
     let r = ((h >> 10) % 1000) as f64 / 1000.0;
@@ -63,13 +65,18 @@ fn fake_result(worker_id: &str, job: &JobSpec) -> pb::SubmitRequest {
 
 pub async fn run(cfg: &CoordinatorBench) -> Result<BenchReport> {
     let store = Arc::new(AnyStore::connect(&cfg.db).await?);
-    let names: Vec<String> = (0..5).map(dexopt_common::anatomy::synthetic::name).collect();
+    let names: Vec<String> = (0..5)
+        .map(dexopt_common::anatomy::synthetic::name)
+        .collect();
     let (anatomies, blobs): (Vec<_>, Vec<_>) = resolve_anatomies(&names)?.into_iter().unzip();
     let settings = RunSettings {
         anatomies,
         iterations: 1_000_000,
         seed: 1,
-        budget: BudgetSchedule { initial: 1, step: 0 },
+        budget: BudgetSchedule {
+            initial: 1,
+            step: 0,
+        },
         planner: PlannerSettings::default(),
         objective: Objective::Rvdsa,
         asa: AsaSettings::default(),

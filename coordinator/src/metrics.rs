@@ -39,24 +39,75 @@ pub fn render(hub: &Hub) -> String {
             (",state=\"leased\"".into(), c.leased as f64),
         ],
     );
-    gauge("dexopt_jobs_done_total", "Jobs completed.", "counter", &[(String::new(), c.done as f64)]);
-    gauge("dexopt_jobs_failed_total", "Jobs given up after repeated failures.", "counter", &[(String::new(), c.failed as f64)]);
-    gauge("dexopt_jobs_requeued_total", "Leases that expired and were re-queued.", "counter", &[(String::new(), c.requeued as f64)]);
-    gauge("dexopt_evaluations_per_second", "Evaluations stored per second since start.", "gauge", &[(String::new(), p.evaluations_per_s)]);
-    gauge("dexopt_workers_connected", "Workers seen within the lease timeout.", "gauge", &[(String::new(), workers as f64)]);
-    gauge("dexopt_worker_slots", "Job slots of the connected workers.", "gauge", &[(String::new(), slots as f64)]);
-    gauge("dexopt_iteration", "Last decided iteration.", "gauge", &[(String::new(), p.iteration as f64)]);
-    gauge("dexopt_best_rvdsa_sr", "Best objective so far (RVDSA, sr, or voxel coverage).", "gauge", &[(String::new(), p.best_objective)]);
-    gauge("dexopt_run_finished", "1 once the run is over.", "gauge", &[(String::new(), f64::from(u8::from(hub.is_finished())))]);
+    gauge(
+        "dexopt_jobs_done_total",
+        "Jobs completed.",
+        "counter",
+        &[(String::new(), c.done as f64)],
+    );
+    gauge(
+        "dexopt_jobs_failed_total",
+        "Jobs given up after repeated failures.",
+        "counter",
+        &[(String::new(), c.failed as f64)],
+    );
+    gauge(
+        "dexopt_jobs_requeued_total",
+        "Leases that expired and were re-queued.",
+        "counter",
+        &[(String::new(), c.requeued as f64)],
+    );
+    gauge(
+        "dexopt_evaluations_per_second",
+        "Evaluations stored per second since start.",
+        "gauge",
+        &[(String::new(), p.evaluations_per_s)],
+    );
+    gauge(
+        "dexopt_workers_connected",
+        "Workers seen within the lease timeout.",
+        "gauge",
+        &[(String::new(), workers as f64)],
+    );
+    gauge(
+        "dexopt_worker_slots",
+        "Job slots of the connected workers.",
+        "gauge",
+        &[(String::new(), slots as f64)],
+    );
+    gauge(
+        "dexopt_iteration",
+        "Last decided iteration.",
+        "gauge",
+        &[(String::new(), p.iteration as f64)],
+    );
+    gauge(
+        "dexopt_best_rvdsa_sr",
+        "Best objective so far (RVDSA, sr, or voxel coverage).",
+        "gauge",
+        &[(String::new(), p.best_objective)],
+    );
+    gauge(
+        "dexopt_run_finished",
+        "1 once the run is over.",
+        "gauge",
+        &[(String::new(), f64::from(u8::from(hub.is_finished())))],
+    );
     out
 }
 
 async fn metrics(State(hub): State<Arc<Hub>>) -> ([(&'static str, &'static str); 1], String) {
-    ([("content-type", "text/plain; version=0.0.4")], render(&hub))
+    (
+        [("content-type", "text/plain; version=0.0.4")],
+        render(&hub),
+    )
 }
 
 /// Serves `/metrics` and `/healthz` on `addr` until the task is dropped.
-pub async fn serve_metrics(hub: Arc<Hub>, addr: SocketAddr) -> Result<(SocketAddr, tokio::task::JoinHandle<()>)> {
+pub async fn serve_metrics(
+    hub: Arc<Hub>,
+    addr: SocketAddr,
+) -> Result<(SocketAddr, tokio::task::JoinHandle<()>)> {
     let listener = TcpListener::bind(addr)
         .await
         .map_err(|e| CoordinatorError::Transport(format!("cannot listen on {addr}: {e}")))?;

@@ -55,20 +55,38 @@ pub fn run(cmd: BenchCmd) -> Result<()> {
             }
             dexopt_worker::bench::evaluate_table(&cfg, &mut std::io::stdout())?
         }
-        BenchCmd::Coordinator { workers, seconds, db } => {
+        BenchCmd::Coordinator {
+            workers,
+            seconds,
+            db,
+        } => {
             let db = db.unwrap_or_else(|| {
                 std::env::temp_dir()
                     .join(format!("dexopt-bench-{}.db", std::process::id()))
                     .display()
                     .to_string()
             });
-            let cfg = dexopt_coordinator::bench::CoordinatorBench { db: db.clone(), workers, seconds };
-            let rt = tokio::runtime::Builder::new_multi_thread().enable_all().build()?;
+            let cfg = dexopt_coordinator::bench::CoordinatorBench {
+                db: db.clone(),
+                workers,
+                seconds,
+            };
+            let rt = tokio::runtime::Builder::new_multi_thread()
+                .enable_all()
+                .build()?;
             let r = rt.block_on(dexopt_coordinator::bench::run(&cfg))?;
             println!("database         {db}");
             println!("fake workers     {}", r.workers);
-            println!("results          {} in {:.1} s: {:.0} jobs/s", r.results, r.seconds, r.results as f64 / r.seconds);
-            println!("stored           {} evaluations, {} iterations decided", r.stored, r.iterations);
+            println!(
+                "results          {} in {:.1} s: {:.0} jobs/s",
+                r.results,
+                r.seconds,
+                r.results as f64 / r.seconds
+            );
+            println!(
+                "stored           {} evaluations, {} iterations decided",
+                r.stored, r.iterations
+            );
             println!(
                 "a 100-worker cluster whose jobs take 10 s asks for 10 jobs/s: headroom {:.0}x",
                 r.results as f64 / r.seconds / 10.0

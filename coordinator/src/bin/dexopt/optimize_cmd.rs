@@ -467,7 +467,11 @@ pub fn run_health(a: HealthArgs) -> Result<()> {
             .with_context(|| format!("no liveness file {}", f.display()))?
             .elapsed()
             .unwrap_or_default();
-        anyhow::ensure!(age.as_secs() <= a.max_age_s, "liveness file is {} s old", age.as_secs());
+        anyhow::ensure!(
+            age.as_secs() <= a.max_age_s,
+            "liveness file is {} s old",
+            age.as_secs()
+        );
     }
     if let Some(url) = a.url.clone() {
         runtime()?.block_on(async move {
@@ -479,7 +483,9 @@ pub fn run_health(a: HealthArgs) -> Result<()> {
                 .with_context(|| format!("cannot reach {url}"))?;
             let mut c = tonic_health::pb::health_client::HealthClient::new(channel);
             let r = c
-                .check(tonic_health::pb::HealthCheckRequest { service: String::new() })
+                .check(tonic_health::pb::HealthCheckRequest {
+                    service: String::new(),
+                })
                 .await?
                 .into_inner();
             anyhow::ensure!(r.status == 1, "not serving (status {})", r.status);
