@@ -80,7 +80,7 @@ fn identical_for_any_thread_count() {
         };
         let base = run(synthetic(n), [20.0, 20.0, 30.0], 12_000, 5, planner, 1);
         assert!(base.arms.iter().all(|a| a.roadmap_nodes > 100));
-        for threads in [2, 3, 8] {
+        for threads in [2, 3, 8, 128] {
             let other = run(
                 synthetic(n),
                 [20.0, 20.0, 30.0],
@@ -356,6 +356,8 @@ fn golden_scores() {
     let bits: Vec<u64> = e.arms.iter().map(|a| a.rvdsa_sr.to_bits()).collect();
     println!("golden: {got:?} {bits:?}");
     assert_eq!(got, GOLDEN_CELLS_NODES, "golden scores changed");
-    assert_eq!(bits, [4587125259088789171, 4586899385422205558]);
+    assert_eq!(bits, [4595276020691067297, 4594558662657380451]);
 }
-const GOLDEN_CELLS_NODES: &[(u64, u64)] = &[(1665, 17163), (1611, 17443)];
+// Updated when the defaults moved to the sweep's choice (alpha_null 0.1 -> 1) and edge
+// checks got per-edge displacement bounds.
+const GOLDEN_CELLS_NODES: &[(u64, u64)] = &[(5841, 14883), (5155, 15145)];
