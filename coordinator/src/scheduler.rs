@@ -294,3 +294,72 @@ impl Scheduler {
             .retain(|_, j| !(j.priority.0 < iteration && matches!(j.state, JobState::Done)));
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use dexopt_common::robot::Design;
+    use dexopt_worker::{EvalRequest, Objective, PlannerSettings};
+
+    fn job(id: &str) -> JobSpec {
+        JobSpec {
+            job_id: id.into(),
+            run: "r".into(),
+            iteration: 1,
+            candidate: 0,
+            anatomy_hash: "h".into(),
+            request: EvalRequest {
+                design: Design::new([1.0, 2.0, 3.0]).unwrap(),
+                budget: 10,
+                seed: 1,
+                planner: PlannerSettings::default(),
+                objective: Objective::Rvdsa,
+            },
+        }
+    }
+
+    #[test]
+    fn leases_in_priority_order_and_expire_without_counting_as_failures() {
+        let mut s = Scheduler::new(Duration::from_millis(0), 2);
+        let w = s.register("w", 4, 2);
+        s.enqueue(job("b"), (2, 0));
+        s.enqueue(job("a"), (1, 0));
+        let got: Vec<String> = s.lease(&w, 5).into_iter().map(|j| j.job_id).collect();
+        assert_eq!(got, vec!["a", "b"]);
+        assert_eq!(s.counts().leased, 2);
+        let expired = s.expire(Instant::now() + Duration::from_millis(5));
+        assert_eq!(expired.len(), 2);
+        assert_eq!(s.counts().queued, 2);
+        assert_eq!(s.counts().failed, 0);
+        assert!(s.complete("a"));
+        assert!(!s.complete("a"), "a second result is not a first result");
+    }
+
+    #[test]
+    fn repeated_failures_give_up_and_cancelled_leases_are_dropped() {
+        let mut s = Scheduler::new(Duration::from_secs(60), 2);
+        let w = s.register("w", 4, 1);
+        s.enqueue(job("x"), (1, 0));
+        s.lease(&w, 1);
+        assert_eq!(
+            s.fail("x", "boom"),
+            FailureOutcome::Requeued { failures: 1 }
+        );
+        s.lease(&w, 1);
+        assert_eq!(
+            s.fail("x", "boom again"),
+            FailureOutcome::GaveUp {
+                failures: 2,
+                error: "boom again".into()
+            }
+        );
+        assert_eq!(s.fail("nope", "?"), FailureOutcome::Unknown);
+        s.enqueue(job("y"), (2, 0));
+        s.lease(&w, 1);
+        s.cancel("y");
+        assert_eq!(s.heartbeat(&w, &["y".to_string()]), vec!["y".to_string()]);
+        s.enqueue(job("z"), (3, 0));
+        s.cancel("z");
+        assert_eq!(s.counts().queued, 0);
+    }
+}
