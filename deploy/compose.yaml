@@ -51,7 +51,7 @@ services:
       DEXOPT_DB: ${DEXOPT_DB:-sqlite:///data/dexopt.db}
       DEXOPT_RUN: ${DEXOPT_RUN:-study}
       DEXOPT_ANATOMIES: ${DEXOPT_ANATOMIES:-synthetic-0,synthetic-1,synthetic-2,synthetic-3,synthetic-4}
-      DEXOPT_ITERATIONS: ${DEXOPT_ITERATIONS:-150}
+      DEXOPT_ITERATIONS: ${DEXOPT_ITERATIONS:-110}
       DEXOPT_SEED: ${DEXOPT_SEED:-1}
       DEXOPT_INITIAL_BUDGET: ${DEXOPT_INITIAL_BUDGET:-20000}
       DEXOPT_BUDGET_STEP: ${DEXOPT_BUDGET_STEP:-150}

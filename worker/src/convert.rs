@@ -58,6 +58,7 @@ impl TryFrom<&pb::PlannerSettings> for PlannerSettings {
             max_neighbours: p.max_neighbours,
             tip_contact: p.tip_contact,
             connect_linked_walks: p.connect_linked_walks,
+            refresh_origins: p.refresh_origins,
         };
         s.validate().map_err(|e| invalid("planner", e))?;
         Ok(s)
@@ -80,6 +81,7 @@ impl From<&PlannerSettings> for pb::PlannerSettings {
             max_neighbours: s.max_neighbours,
             tip_contact: s.tip_contact,
             connect_linked_walks: s.connect_linked_walks,
+            refresh_origins: s.refresh_origins,
         }
     }
 }

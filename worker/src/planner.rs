@@ -35,6 +35,10 @@ use crate::settings::{PlannerSettings, Strategy};
 
 const NONE: u32 = u32::MAX;
 
+/// Marks a neighbour that is a node of the current batch (flat index of the batch's free
+/// nodes) rather than a frozen roadmap node.
+const BATCH: u32 = 1 << 31;
+
 /// Points kept in a forest's linear buffer before they become a tree.
 const FOREST_BUFFER: usize = 128;
 
@@ -49,9 +53,33 @@ struct Step {
     linked: bool,
 }
 
+/// Where a walk starts.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+enum Origin {
+    /// A random sample.
+    None,
+    /// A node of the roadmap frozen at the batch start.
+    Frozen(u32),
+    /// Step `step` of an earlier walk of the same batch (see the origin refresh).
+    Batch { slot: u32, step: u32 },
+}
+
 /// One sample's output, reused across batches (no allocation per sample).
 struct Slot {
-    origin: u32,
+    origin: Origin,
+    /// The goal voxel of a walk.
+    goal: u32,
+    /// The frozen roadmap's node nearest the goal: `(squared distance, id)`.
+    frozen: (f64, u32),
+    /// The sample's random stream just after its kind and goal were drawn (a walk that is
+    /// re-run from a fresher origin replays the same draws).
+    rng: Stream,
+    /// The origin configuration a refreshed walk restarts from.
+    restart: Option<(Config, ArmShape)>,
+    /// Whether the origin is known to be in the start component.
+    origin_in_start: bool,
+    /// Node ids of the steps, filled when the batch is applied.
+    ids: Vec<u32>,
     steps: Vec<Step>,
     collide_ns: u64,
     edge_ns: u64,
@@ -142,7 +170,13 @@ pub fn run_arm(
 
     let mut slots: Vec<Slot> = (0..batch)
         .map(|_| Slot {
-            origin: NONE,
+            origin: Origin::None,
+            goal: 0,
+            frozen: (f64::INFINITY, NONE),
+            rng: Stream::new(&[0]),
+            restart: None,
+            origin_in_start: false,
+            ids: Vec::with_capacity(walk),
             steps: Vec::with_capacity(walk),
             collide_ns: 0,
             edge_ns: 0,
@@ -152,8 +186,12 @@ pub fn run_arm(
         .collect();
     let max_new = batch * walk;
     let mut free_index: Vec<(u32, u32)> = Vec::with_capacity(max_new);
+    let mut batch_tips: Vec<(u32, u32, [f64; 3])> = Vec::with_capacity(max_new);
+    let mut refresh: Vec<Option<(u32, u32)>> = vec![None; batch];
     let mut queries: Vec<[f64; 8]> = Vec::with_capacity(max_new);
     let mut query_of: Vec<u32> = Vec::with_capacity(max_new);
+    let mut free_emb: Vec<[f64; 8]> = Vec::with_capacity(max_new);
+    let mut free_in_start: Vec<bool> = Vec::with_capacity(max_new);
     let mut neighbours: Vec<Neighbours> = vec![Neighbours::default(); max_new];
     let mut accepted: Vec<Accepted> = vec![Accepted::default(); max_new];
     let mut new8: Vec<(u32, [f64; 8])> = Vec::with_capacity(max_new);
@@ -180,11 +218,23 @@ pub fn run_arm(
             let roadmap = &roadmap;
             let forest3 = &forest3;
             slots.par_iter_mut().enumerate().for_each(|(i, slot)| {
-                let mut rng = Stream::new(&[opts.seed, arm.index(), b, i as u64]);
+                let rng = Stream::new(&[opts.seed, arm.index(), b, i as u64]);
                 sample(
-                    env, kin, settings, &rule, &edge, roadmap, forest3, &mut rng, slot,
+                    env, kin, settings, &rule, &edge, roadmap, forest3, rng, slot,
                 );
             });
+        }
+        if settings.refresh_origins && batch > 1 {
+            refresh_origins(
+                env,
+                kin,
+                settings,
+                &rule,
+                &edge,
+                &mut slots,
+                &mut batch_tips,
+                &mut refresh,
+            );
         }
         let phase1 = t1.elapsed().as_secs_f64();
         let (mut c_ns, mut e_ns, mut all_ns) = (0u64, 0u64, 0u64);
@@ -206,13 +256,22 @@ pub fn run_arm(
         queries.clear();
         query_of.clear();
         let start_root = roadmap.find_frozen(START);
+        for si in 0..slots.len() {
+            let in_start = match slots[si].origin {
+                Origin::None => false,
+                Origin::Frozen(id) => roadmap.find_frozen(id) == start_root,
+                Origin::Batch { slot, step } => {
+                    let o = &slots[slot as usize];
+                    o.origin_in_start && o.steps[..=step as usize].iter().all(|s| s.linked)
+                }
+            };
+            slots[si].origin_in_start = in_start;
+        }
         for (si, slot) in slots.iter().enumerate() {
             // Walk steps joined link by link to an origin in the start component are in the
             // start component already; their neighbours could only merge other components,
             // which the other samples' connections do. They skip the query (docs/MODEL.md).
-            let in_start = slot.origin != NONE
-                && !settings.connect_linked_walks
-                && roadmap.find_frozen(slot.origin) == start_root;
+            let in_start = slot.origin_in_start && !settings.connect_linked_walks;
             let mut chain = true;
             for (j, st) in slot.steps.iter().enumerate() {
                 chain &= st.linked;
@@ -227,6 +286,16 @@ pub fn run_arm(
                 }
             }
         }
+        // Every free node of the batch, for connections to earlier samples of the same batch.
+        free_emb.clear();
+        free_in_start.clear();
+        for &(si, j) in &free_index {
+            let slot = &slots[si as usize];
+            let st = &slot.steps[j as usize];
+            free_emb.push(embed(&st.q, settings.w_rot, settings.w_k));
+            free_in_start
+                .push(slot.origin_in_start && slot.steps[..=j as usize].iter().all(|s| s.linked));
+        }
         let k = prm_star_k(roadmap.len(), settings.max_neighbours as usize);
         forest8.nearest_n_batch(&queries, k, &mut neighbours);
         neighbour_queries += queries.len() as u64;
@@ -240,6 +309,8 @@ pub fn run_arm(
             let free_index = &free_index;
             let query_of = &query_of;
             let neighbours = &neighbours;
+            let free_emb = &free_emb;
+            let free_in_start = &free_in_start;
             accepted[..free_index.len()]
                 .par_iter_mut()
                 .enumerate()
@@ -254,17 +325,51 @@ pub fn run_arm(
                     let mut joined = [NONE; MAX_K + 1];
                     let mut nj = 0usize;
                     // A walk step linked all the way back to its origin is in its component.
-                    if slot.origin != NONE && slot.steps[..=j as usize].iter().all(|s| s.linked) {
-                        joined[0] = roadmap.find_frozen(slot.origin);
-                        nj = 1;
+                    if slot.steps[..=j as usize].iter().all(|s| s.linked) {
+                        let root = match slot.origin {
+                            Origin::Frozen(id) => Some(roadmap.find_frozen(id)),
+                            Origin::Batch { .. } if slot.origin_in_start => {
+                                Some(roadmap.find_frozen(START))
+                            }
+                            _ => None,
+                        };
+                        if let Some(r) = root {
+                            joined[0] = r;
+                            nj = 1;
+                        }
                     }
-                    for &(_, nb) in nbs.as_slice() {
-                        let root = roadmap.find_frozen(nb);
+                    // The k nearest among the frozen roadmap and the earlier samples' nodes.
+                    let mut cands = *nbs;
+                    let me = &free_emb[n];
+                    for (m, e) in free_emb[..n].iter().enumerate() {
+                        if free_index[m].0 == si {
+                            break;
+                        }
+                        let mut d = 0.0;
+                        for a in 0..8 {
+                            let x = e[a] - me[a];
+                            d += x * x;
+                        }
+                        cands.offer(k, (d, BATCH | m as u32));
+                    }
+                    for &(_, nb) in cands.as_slice() {
+                        let (root, qn, sn) = if nb & BATCH == 0 {
+                            let qn = roadmap.q[nb as usize];
+                            (roadmap.find_frozen(nb), qn, kin.shape(&qn))
+                        } else {
+                            let m = (nb & !BATCH) as usize;
+                            let (sm, km) = free_index[m];
+                            let o = &slots[sm as usize].steps[km as usize];
+                            let root = if free_in_start[m] {
+                                roadmap.find_frozen(START)
+                            } else {
+                                nb
+                            };
+                            (root, o.q, o.shape)
+                        };
                         if joined[..nj].contains(&root) {
                             continue;
                         }
-                        let qn = roadmap.q[nb as usize];
-                        let sn = kin.shape(&qn);
                         if edge.check(kin, grid, &rule, &st.q, &st.shape, &qn, &sn, &mut acc.edges)
                         {
                             acc.ids[acc.len] = nb;
@@ -286,25 +391,42 @@ pub fn run_arm(
         new8.clear();
         new3.clear();
         let mut n = 0usize;
-        'apply: for slot in &slots {
-            let mut prev = slot.origin;
+        for slot in slots.iter_mut() {
+            slot.ids.clear();
+        }
+        'apply: for si in 0..slots.len() {
+            let (before, rest) = slots.split_at_mut(si);
+            let slot = &mut rest[0];
+            let mut prev = match slot.origin {
+                Origin::None => NONE,
+                Origin::Frozen(id) => id,
+                Origin::Batch { slot, step } => before[slot as usize].ids[step as usize],
+            };
             for st in &slot.steps {
                 if evaluated == opts.budget {
                     break 'apply;
                 }
                 evaluated += 1;
+                slot.ids.push(NONE);
                 if st.free {
                     let id = roadmap.add(st.q, st.shape.tip.into(), st.cell);
+                    *slot.ids.last_mut().unwrap() = id;
                     if st.linked && prev != NONE {
                         roadmap.union(id, prev);
                     }
                     let acc = &accepted[n];
                     for &nb in &acc.ids[..acc.len] {
-                        roadmap.union(id, nb);
+                        let other = if nb & BATCH == 0 {
+                            nb
+                        } else {
+                            let (sm, km) = free_index[(nb & !BATCH) as usize];
+                            before[sm as usize].ids[km as usize]
+                        };
+                        roadmap.union(id, other);
                     }
+                    new8.push((id, free_emb[n]));
                     n += 1;
                     prev = id;
-                    new8.push((id, embed(&st.q, settings.w_rot, settings.w_k)));
                     new3.push((id, st.shape.tip.into()));
                 }
                 while next_cp < checkpoints.len() && evaluated >= checkpoints[next_cp] {
@@ -374,7 +496,8 @@ fn forest_bytes(n: usize) -> usize {
     n * (8 * 8 + 3 * 8 + 2 * 4 + 32)
 }
 
-/// Phase 1 for one sample.
+/// Phase 1 for one sample: a random configuration, or a walk from the frozen roadmap's node
+/// nearest a random goal voxel.
 #[allow(clippy::too_many_arguments)]
 fn sample(
     env: &Environment,
@@ -384,31 +507,28 @@ fn sample(
     edge: &EdgeChecker,
     roadmap: &Roadmap,
     forest3: &Forest<3>,
-    rng: &mut Stream,
+    mut rng: Stream,
     slot: &mut Slot,
 ) {
     let t0 = Instant::now();
     slot.steps.clear();
-    slot.origin = NONE;
+    slot.origin = Origin::None;
+    slot.restart = None;
     slot.collide_ns = 0;
     slot.edge_ns = 0;
+    slot.total_ns = 0;
     slot.edges = EdgeStats::default();
-    let grid = &env.clearance;
     let random = match settings.strategy {
         Strategy::RandomOnly => true,
         Strategy::JacobianOnly => false,
         Strategy::Combined => rng.uniform() < settings.random_fraction,
     };
-    let collide = |shape: &ArmShape, slot: &mut Slot| {
-        let t = Instant::now();
-        let c = grid.collides(shape, rule);
-        slot.collide_ns += t.elapsed().as_nanos() as u64;
-        c
-    };
     if random {
-        let q = kin.limits.sample(rng);
+        let q = kin.limits.sample(&mut rng);
         let shape = kin.shape(&q);
-        let free = !collide(&shape, slot);
+        let t = Instant::now();
+        let free = !env.clearance.collides(&shape, rule);
+        slot.collide_ns += t.elapsed().as_nanos() as u64;
         let cell = if free { env.cell_of(&shape) } else { NO_CELL };
         slot.steps.push(Step {
             q,
@@ -417,17 +537,143 @@ fn sample(
             cell,
             linked: false,
         });
-        slot.total_ns = t0.elapsed().as_nanos() as u64;
+        slot.total_ns += t0.elapsed().as_nanos() as u64;
         return;
     }
-    let g = rng.below(env.goal_count() as u64) as u32;
-    let goal = env.goals[g as usize];
-    let (_, origin) = forest3
+    slot.goal = rng.below(env.goal_count() as u64) as u32;
+    let goal = env.goals[slot.goal as usize];
+    slot.frozen = forest3
         .nearest_one(&[goal.x, goal.y, goal.z])
         .expect("the roadmap holds the start node");
-    slot.origin = origin;
-    let mut q = roadmap.q[origin as usize];
-    let mut shape = kin.shape(&q);
+    slot.origin = Origin::Frozen(slot.frozen.1);
+    slot.rng = rng;
+    let q = roadmap.q[slot.frozen.1 as usize];
+    let shape = kin.shape(&q);
+    walk(env, kin, settings, rule, edge, q, shape, slot);
+    slot.total_ns += t0.elapsed().as_nanos() as u64;
+}
+
+/// The origin refresh: a walk whose goal is nearer to the end effector of a node made by an
+/// earlier walk of the same batch than to any frozen node is re-run from that node, as the
+/// sequential planner would have done. Decided in parallel against the first results, then
+/// resolved in sample order: a walk does not restart from a walk that is itself re-run, so
+/// every reference stays valid.
+#[allow(clippy::too_many_arguments)]
+fn refresh_origins(
+    env: &Environment,
+    kin: &ArmKinematics,
+    settings: &PlannerSettings,
+    rule: &CollisionRule,
+    edge: &EdgeChecker,
+    slots: &mut [Slot],
+    batch_tips: &mut Vec<(u32, u32, [f64; 3])>,
+    refresh: &mut [Option<(u32, u32)>],
+) {
+    batch_tips.clear();
+    for (si, slot) in slots.iter().enumerate() {
+        for (k, st) in slot.steps.iter().enumerate() {
+            if st.free {
+                batch_tips.push((si as u32, k as u32, st.shape.tip.into()));
+            }
+        }
+    }
+    for _pass in 0..REFRESH_PASSES {
+        // Walks that others restart from are pinned: changing them would invalidate the reference.
+        let mut pinned = vec![false; slots.len()];
+        for slot in slots.iter() {
+            if let Origin::Batch { slot: j, .. } = slot.origin {
+                pinned[j as usize] = true;
+            }
+        }
+        if _pass > 0 {
+            batch_tips.clear();
+            for (si, slot) in slots.iter().enumerate() {
+                for (k, st) in slot.steps.iter().enumerate() {
+                    if st.free {
+                        batch_tips.push((si as u32, k as u32, st.shape.tip.into()));
+                    }
+                }
+            }
+        }
+        {
+            let slots = &*slots;
+            let tips = &*batch_tips;
+            let pinned = &pinned;
+            refresh.par_iter_mut().enumerate().for_each(|(i, r)| {
+                *r = None;
+                let slot = &slots[i];
+                if matches!(slot.origin, Origin::None) || pinned[i] {
+                    return;
+                }
+                let g = env.goals[slot.goal as usize];
+                let current = match slot.origin {
+                    Origin::Batch { slot: j, step: k } => {
+                        let t = slots[j as usize].steps[k as usize].shape.tip;
+                        (t - g).norm_squared()
+                    }
+                    _ => slot.frozen.0,
+                };
+                let mut best = current;
+                for &(sj, k, t) in tips {
+                    if sj as usize >= i {
+                        break;
+                    }
+                    let d = (t[0] - g.x) * (t[0] - g.x)
+                        + (t[1] - g.y) * (t[1] - g.y)
+                        + (t[2] - g.z) * (t[2] - g.z);
+                    if d < best {
+                        best = d;
+                        *r = Some((sj, k));
+                    }
+                }
+            });
+        }
+        for i in 0..slots.len() {
+            if let Some((j, k)) = refresh[i] {
+                if refresh[j as usize].is_some() {
+                    refresh[i] = None;
+                    continue;
+                }
+                let st = &slots[j as usize].steps[k as usize];
+                slots[i].restart = Some((st.q, st.shape));
+                slots[i].origin = Origin::Batch { slot: j, step: k };
+            }
+        }
+        let changed = refresh.iter().filter(|r| r.is_some()).count();
+        slots.par_iter_mut().for_each(|slot| {
+            if let Some((q, shape)) = slot.restart.take() {
+                let t0 = Instant::now();
+                slot.steps.clear();
+                walk(env, kin, settings, rule, edge, q, shape, slot);
+                slot.total_ns += t0.elapsed().as_nanos() as u64;
+            }
+        });
+        if changed == 0 {
+            break;
+        }
+    }
+}
+
+/// Refresh passes per batch.
+const REFRESH_PASSES: usize = 3;
+
+/// A goal-directed walk from `(q, shape)` towards the slot's goal, drawing from a copy of the
+/// slot's stream.
+#[allow(clippy::too_many_arguments)]
+fn walk(
+    env: &Environment,
+    kin: &ArmKinematics,
+    settings: &PlannerSettings,
+    rule: &CollisionRule,
+    edge: &EdgeChecker,
+    mut q: Config,
+    mut shape: ArmShape,
+    slot: &mut Slot,
+) {
+    let grid = &env.clearance;
+    let g = slot.goal;
+    let goal = env.goals[g as usize];
+    let mut rng = slot.rng.clone();
     let mut coeffs = [0.0f64; 6];
     for _ in 0..settings.walk_length {
         let jac = ArmKinematics::jacobian_at(&shape);
@@ -449,7 +695,10 @@ fn sample(
         }
         kin.limits.clamp(&mut qn);
         let sn = kin.shape(&qn);
-        if collide(&sn, slot) {
+        let t = Instant::now();
+        let collides = grid.collides(&sn, rule);
+        slot.collide_ns += t.elapsed().as_nanos() as u64;
+        if collides {
             slot.steps.push(Step {
                 q: qn,
                 shape: sn,
@@ -475,5 +724,4 @@ fn sample(
         q = qn;
         shape = sn;
     }
-    slot.total_ns = t0.elapsed().as_nanos() as u64;
 }

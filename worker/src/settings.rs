@@ -123,6 +123,9 @@ pub struct PlannerSettings {
     /// Also query neighbours for walk steps already joined to the start component through
     /// their walk (they can then only merge other components into it).
     pub connect_linked_walks: bool,
+    /// Re-run a walk from a node of an earlier walk of the same batch when that node is
+    /// nearer its goal than every frozen node (what the sequential planner would do).
+    pub refresh_origins: bool,
 }
 
 impl Default for PlannerSettings {
@@ -141,6 +144,7 @@ impl Default for PlannerSettings {
             max_neighbours: 48,
             tip_contact: None,
             connect_linked_walks: false,
+            refresh_origins: true,
         }
     }
 }

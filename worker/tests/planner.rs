@@ -356,8 +356,9 @@ fn golden_scores() {
     let bits: Vec<u64> = e.arms.iter().map(|a| a.rvdsa_sr.to_bits()).collect();
     println!("golden: {got:?} {bits:?}");
     assert_eq!(got, GOLDEN_CELLS_NODES, "golden scores changed");
-    assert_eq!(bits, [4595276020691067297, 4594558662657380451]);
+    assert_eq!(bits, [4595651431090620617, 4594924661654159454]);
 }
 // Updated when the defaults moved to the sweep's choice (alpha_null 0.1 -> 1) and edge
-// checks got per-edge displacement bounds.
-const GOLDEN_CELLS_NODES: &[(u64, u64)] = &[(5841, 14883), (5155, 15145)];
+// checks got per-edge displacement bounds; then when walks gained the origin refresh and
+// connections to earlier samples of the same batch (closer to the sequential planner).
+const GOLDEN_CELLS_NODES: &[(u64, u64)] = &[(6200, 14947), (5505, 15171)];

@@ -29,6 +29,9 @@ pub struct PlannerArgs {
     /// Self-motion step size.
     #[arg(long, env = "DEXOPT_ALPHA_NULL")]
     pub alpha_null: Option<f64>,
+    /// Query neighbours for every new node, walk steps joined to the start component included.
+    #[arg(long, env = "DEXOPT_CONNECT_LINKED_WALKS")]
+    pub connect_linked_walks: bool,
     /// The paper's Algorithm 1 exactly (batch 1, walk 1, alpha 0.01); other flags override it.
     #[arg(long, env = "DEXOPT_PAPER")]
     pub paper: bool,
@@ -54,6 +57,7 @@ impl PlannerArgs {
         if let Some(v) = self.alpha_null {
             s.alpha_null = v;
         }
+        s.connect_linked_walks |= self.connect_linked_walks;
         s
     }
 }

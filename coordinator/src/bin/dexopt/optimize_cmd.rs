@@ -36,7 +36,7 @@ pub struct RunArgs {
     )]
     pub anatomies: Vec<String>,
     /// Design iterations after the initial design.
-    #[arg(long, default_value_t = 150, env = "DEXOPT_ITERATIONS")]
+    #[arg(long, default_value_t = 110, env = "DEXOPT_ITERATIONS")]
     pub iterations: u64,
     #[arg(long, default_value_t = 1, env = "DEXOPT_SEED")]
     pub seed: u64,
