@@ -148,37 +148,66 @@ impl ClearanceGrid {
     /// The accelerated rule: the same verdict as [`Self::collides_plain`].
     #[inline]
     pub fn collides(&self, shape: &ArmShape, rule: &CollisionRule) -> bool {
+        self.collides_from(shape, rule, 0.0)
+    }
+
+    /// The rule restricted to the tip and the samples at arc lengths `s >= from` (the edge
+    /// checker uses it once the samples below `from` are certified for a whole edge).
+    #[inline]
+    pub fn collides_from(&self, shape: &ArmShape, rule: &CollisionRule, from: f64) -> bool {
         let r_max = shape.outer_radius.max(shape.inner_radius);
-        !self.all_clear(shape, 0.0, r_max, |s| self.required(shape, rule, s))
+        !self.clear_range(shape, from, f64::INFINITY, Some(0.0), r_max, |s| {
+            self.required(shape, rule, s)
+        })
     }
 
     /// Whether every sample point (the tip included) has `clearance >= radius`: the test that
     /// certifies a local path (see the worker's edge checker).
     #[inline]
     pub fn clear_with_radius(&self, shape: &ArmShape, radius: f64) -> bool {
-        self.all_clear(shape, radius, radius, |_| radius)
+        self.clear_range(shape, 0.0, f64::INFINITY, Some(radius), radius, |_| radius)
     }
 
-    /// Skip-ahead walk: every sample `s` must satisfy `clearance >= required(s)`, the tip
-    /// `>= tip_required`; `r_max` bounds `required` from above.
+    /// Whether the sample points at arc lengths `s < to` (not the tip) have
+    /// `clearance >= radius`.
     #[inline]
-    fn all_clear(
+    pub fn clear_below(&self, shape: &ArmShape, to: f64, radius: f64) -> bool {
+        self.clear_range(shape, 0.0, to, None, radius, |_| radius)
+    }
+
+    /// Skip-ahead walk over the samples with `from <= s < to` (and `s < L`): each must satisfy
+    /// `clearance >= required(s)`; the tip, if `tip_required` is given, must satisfy
+    /// `clearance >= tip_required`; `r_max` bounds `required` from above.
+    #[inline]
+    fn clear_range(
         &self,
         shape: &ArmShape,
-        tip_required: f64,
+        from: f64,
+        to: f64,
+        tip_required: Option<f64>,
         r_max: f64,
         required: impl Fn(f64) -> f64,
     ) -> bool {
-        if !passes(self.edt_at(&shape.tip), self.half_spacing, tip_required) {
+        if let Some(t) = tip_required
+            && !passes(self.edt_at(&shape.tip), self.half_spacing, t)
+        {
             return false;
         }
-        let total = shape.length();
+        let end = shape.length().min(to);
         let bound = 2.0 * self.half_diagonal + self.half_spacing + r_max + SKIP_EPS;
         let inv_step = 1.0 / self.step;
-        let mut i = 0u32;
+        // The first sample index with i * step >= from (same arithmetic as the plain rule).
+        let mut i = if from > 0.0 {
+            (from * inv_step) as u32
+        } else {
+            0
+        };
+        while f64::from(i) * self.step < from {
+            i += 1;
+        }
         loop {
             let s = f64::from(i) * self.step;
-            if s >= total {
+            if s >= end {
                 return true;
             }
             let p = shape.point_at(s);

@@ -10,7 +10,9 @@
 //! least `r_max + 2 half_diagonal + D_sub / 2` at every sample point is certified free
 //! (any configuration between them lies within `D_sub / 2` of one of them), otherwise its
 //! midpoint is collision-checked with the full rule and both halves recurse, down to single
-//! steps.
+//! steps. When the *body* (the samples that are never within tip contact of the tip anywhere on
+//! the edge) is clear by `r_max + 2 half_diagonal + D / 2` at both ends, it is certified for the
+//! whole edge and the midpoints only check the tip region.
 
 use dexopt_common::collision::{ClearanceGrid, CollisionRule};
 use dexopt_common::kinematics::{ArmKinematics, ArmShape, SegmentLengths};
@@ -124,6 +126,26 @@ impl EdgeChecker {
             return true;
         }
         let n = n.min(f64::from(u32::MAX / 2)) as u32;
+        // The body: samples that are never within tip contact of the tip anywhere on the edge
+        // (the arm is never shorter than at the smaller insertions). If both ends have them
+        // clear by the certification radius, they are free along the whole edge and only the
+        // tip region needs checking in between.
+        let shortest = SegmentLengths::new(
+            &self.design,
+            qa[0].min(qb[0]),
+            qa[3].min(qb[3]),
+            self.insertion_max,
+        )
+        .total();
+        let tc = rule.tip_contact.unwrap_or(kin.params.inner_radius);
+        let body = shortest - tc - 1e-9;
+        let cert = self.cert_radius + 0.5 * d;
+        let from =
+            if body > 0.0 && grid.clear_below(sa, body, cert) && grid.clear_below(sb, body, cert) {
+                body
+            } else {
+                0.0
+            };
         let path = Path {
             kin,
             grid,
@@ -132,6 +154,7 @@ impl EdgeChecker {
             delta: &delta,
             n,
             step: d / f64::from(n),
+            from,
         };
         self.bisect(&path, 0, sa, n, sb, stats)
     }
@@ -161,7 +184,7 @@ impl EdgeChecker {
         let qm = Self::at(p.qa, p.delta, f64::from(mid) / f64::from(p.n));
         let sm = p.kin.shape(&qm);
         stats.configurations += 1;
-        if p.grid.collides(&sm, p.rule) {
+        if p.grid.collides_from(&sm, p.rule, p.from) {
             return false;
         }
         self.bisect(p, i0, s0, mid, &sm, stats) && self.bisect(p, mid, &sm, i1, s1, stats)
@@ -177,11 +200,14 @@ struct Path<'a> {
     delta: &'a Config,
     n: u32,
     step: f64,
+    /// Samples below this arc length are certified for the whole edge.
+    from: f64,
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+    use dexopt_common::collision::CollisionRule;
     use dexopt_common::rng::Stream;
     use dexopt_common::robot::{Arm, Design, RobotModel};
     use nalgebra::Vector3;
@@ -234,5 +260,68 @@ mod tests {
                 assert!((st.length() - sa.length()).abs() <= lim);
             }
         }
+    }
+
+    /// Oracle: bisection with certification accepts an edge exactly when every one of its
+    /// `n - 1` interior resolution steps passes the full collision rule.
+    #[test]
+    fn bisection_equals_checking_every_step() {
+        let model = RobotModel::default();
+        let mut rng = Stream::new(&[82]);
+        let rule = CollisionRule::default();
+        let (mut accepted, mut rejected) = (0, 0);
+        for n in [0u64, 2, 4] {
+            let anatomy = dexopt_common::anatomy::synthetic::build(n).unwrap();
+            let grid = ClearanceGrid::new(&anatomy);
+            let mut trials = 0;
+            while trials < 1500 {
+                let d = Design::new([
+                    rng.range(0.0, 50.0),
+                    rng.range(0.0, 50.0),
+                    rng.range(0.0, 50.0),
+                ])
+                .unwrap();
+                let kin = ArmKinematics::new(
+                    &model,
+                    if trials % 2 == 0 {
+                        Arm::Left
+                    } else {
+                        Arm::Right
+                    },
+                    d,
+                );
+                let ec = EdgeChecker::new(&kin, &grid, 1.0);
+                let qa = kin.limits.sample(&mut rng);
+                let mut qb = qa;
+                let scale = [0.02, 0.1, 0.5][trials % 3];
+                for i in 0..6 {
+                    qb[i] += scale * rng.range(-1.0, 1.0) * (kin.limits.hi[i] - kin.limits.lo[i]);
+                }
+                kin.limits.clamp(&mut qb);
+                let (sa, sb) = (kin.shape(&qa), kin.shape(&qb));
+                if grid.collides(&sa, &rule) || grid.collides(&sb, &rule) {
+                    continue;
+                }
+                trials += 1;
+                let delta = EdgeChecker::delta(&qa, &qb);
+                let dist = ec.displacement(&qa, &qb, &delta);
+                let steps = (dist / ec.resolution).ceil().max(1.0) as u32;
+                let brute = (1..steps).all(|i| {
+                    let q = EdgeChecker::at(&qa, &delta, f64::from(i) / f64::from(steps));
+                    !grid.collides(&kin.shape(&q), &rule)
+                });
+                let mut stats = EdgeStats::default();
+                let got = ec.check(&kin, &grid, &rule, &qa, &sa, &qb, &sb, &mut stats);
+                assert_eq!(
+                    got, brute,
+                    "seed 82 anatomy {n} trial {trials}: qa={qa:?} qb={qb:?}"
+                );
+                if got { accepted += 1 } else { rejected += 1 }
+            }
+        }
+        assert!(
+            accepted > 500 && rejected > 100,
+            "{accepted} accepted, {rejected} rejected"
+        );
     }
 }
