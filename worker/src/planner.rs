@@ -569,15 +569,8 @@ fn refresh_origins(
     batch_tips: &mut Vec<(u32, u32, [f64; 3])>,
     refresh: &mut [Option<(u32, u32)>],
 ) {
-    batch_tips.clear();
-    for (si, slot) in slots.iter().enumerate() {
-        for (k, st) in slot.steps.iter().enumerate() {
-            if st.free {
-                batch_tips.push((si as u32, k as u32, st.shape.tip.into()));
-            }
-        }
-    }
-    for _pass in 0..REFRESH_PASSES {
+    collect_batch_tips(slots, batch_tips);
+    for pass in 0..REFRESH_PASSES {
         // Walks that others restart from are pinned: changing them would invalidate the reference.
         let mut pinned = vec![false; slots.len()];
         for slot in slots.iter() {
@@ -585,15 +578,8 @@ fn refresh_origins(
                 pinned[j as usize] = true;
             }
         }
-        if _pass > 0 {
-            batch_tips.clear();
-            for (si, slot) in slots.iter().enumerate() {
-                for (k, st) in slot.steps.iter().enumerate() {
-                    if st.free {
-                        batch_tips.push((si as u32, k as u32, st.shape.tip.into()));
-                    }
-                }
-            }
+        if pass > 0 {
+            collect_batch_tips(slots, batch_tips);
         }
         {
             let slots = &*slots;
@@ -650,6 +636,18 @@ fn refresh_origins(
         });
         if changed == 0 {
             break;
+        }
+    }
+}
+
+/// The free steps of the batch, the candidate walk origins of the refresh.
+fn collect_batch_tips(slots: &[Slot], out: &mut Vec<(u32, u32, [f64; 3])>) {
+    out.clear();
+    for (si, slot) in slots.iter().enumerate() {
+        for (k, st) in slot.steps.iter().enumerate() {
+            if st.free {
+                out.push((si as u32, k as u32, st.shape.tip.into()));
+            }
         }
     }
 }
