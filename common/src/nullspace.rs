@@ -113,7 +113,9 @@ pub fn null_space(j: &Matrix3x6<f64>) -> NullSpace {
     }
     let smax = sv.iter().cloned().fold(0.0, f64::max);
     // Orthonormal basis of the row space.
-    let mut span: Vec<[f64; 6]> = Vec::with_capacity(6);
+    // A fixed array, not a Vec: this runs for every self-motion step (no allocation per sample).
+    let mut span = [[0.0f64; 6]; 6];
+    let mut spanned = 0usize;
     let mut order = [0usize, 1, 2];
     order.sort_by(|&x, &y| sv[y].total_cmp(&sv[x]).then(x.cmp(&y)));
     for &i in &order {
@@ -122,10 +124,11 @@ pub fn null_space(j: &Matrix3x6<f64>) -> NullSpace {
             for x in &mut u {
                 *x /= sv[i];
             }
-            span.push(u);
+            span[spanned] = u;
+            spanned += 1;
         }
     }
-    let rank = span.len();
+    let rank = spanned;
     // Complete to R^6: repeatedly take the unit vector e_k with the largest residual.
     let mut basis = [[0.0; 6]; 6];
     let dim = 6 - rank;
@@ -137,7 +140,7 @@ pub fn null_space(j: &Matrix3x6<f64>) -> NullSpace {
             v[k] = 1.0;
             // Two passes of Gram-Schmidt for orthogonality to working precision.
             for _ in 0..2 {
-                for u in &span {
+                for u in &span[..spanned] {
                     let d = dot6(&v, u);
                     for i in 0..6 {
                         v[i] -= d * u[i];
@@ -154,7 +157,8 @@ pub fn null_space(j: &Matrix3x6<f64>) -> NullSpace {
             *x /= best_norm;
         }
         *slot = best;
-        span.push(best);
+        span[spanned] = best;
+        spanned += 1;
     }
     let mut singular_values = [sv[order[0]], sv[order[1]], sv[order[2]]];
     for s in &mut singular_values {

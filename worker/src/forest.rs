@@ -10,9 +10,7 @@
 //! by `(distance, id)`; distances equal a linear scan's, and among exactly tied points the
 //! choice is fixed by the trees' structure, a function of the insertion history alone.
 
-use std::num::NonZeroUsize;
-
-use kiddo::{ImmutableKdTree, SquaredEuclidean};
+use kiddo::{Eytzinger, ImmutableKdTree, QueryScratch, SquaredEuclidean};
 use rayon::prelude::*;
 
 /// Largest neighbour count a query returns.
@@ -175,36 +173,59 @@ impl<const K: usize> Forest<K> {
     }
 
     /// The `k` nearest points to each query, written to `out[i]` (ascending by distance, then
-    /// id). Runs on the current rayon pool.
+    /// id, exactly as a linear scan orders them). Runs on the current rayon pool and allocates
+    /// nothing per query: each tree is searched with kiddo's allocation-free radius visit
+    /// (reusable scratch per rayon job), the radius being the current k-th distance, or for the
+    /// first tree a multiple of the nearest distance, widened until `k` points are inside.
     pub fn nearest_n_batch(&self, queries: &[[f64; K]], k: usize, out: &mut [Neighbours]) {
         assert!((1..=MAX_K).contains(&k));
         assert!(out.len() >= queries.len());
         let out = &mut out[..queries.len()];
-        out.par_iter_mut().for_each(|n| n.len = 0);
-        if queries.is_empty() {
-            return;
-        }
-        for t in &self.trees {
-            let kk = NonZeroUsize::new(k.min(t.size()).max(1)).unwrap();
-            let groups = t
-                .query_batch(queries)
-                .nearest_n::<SquaredEuclidean<f64>>(kk)
-                .execute();
-            out.par_iter_mut().enumerate().for_each(|(i, n)| {
-                let mut tmp = [(0.0, 0u32); MAX_K];
-                let g = groups.get(i).unwrap_or(&[]);
-                for (t, r) in tmp.iter_mut().zip(g) {
-                    *t = (r.distance, r.item);
-                }
-                n.merge(k, &mut tmp[..g.len().min(MAX_K)]);
-            });
-        }
+        let trees = &self.trees;
         let buffer = &self.buffer;
-        out.par_iter_mut().enumerate().for_each(|(i, n)| {
-            for (id, q) in buffer {
-                n.offer(k, (sq_dist(&queries[i], q), *id));
-            }
-        });
+        out.par_iter_mut().enumerate().for_each_init(
+            || None::<QueryScratch<Eytzinger, f64, K>>,
+            |scratch, (i, n)| {
+                let q = &queries[i];
+                n.len = 0;
+                for (id, p) in buffer {
+                    n.offer(k, (sq_dist(q, p), *id));
+                }
+                for t in trees {
+                    let sc =
+                        scratch.get_or_insert_with(|| t.create_scratch::<SquaredEuclidean<f64>>());
+                    let mut radius = if n.len == k {
+                        n.items[k - 1].0
+                    } else {
+                        let d1 = t
+                            .query(q)
+                            .nearest_one::<SquaredEuclidean<f64>>()
+                            .execute()
+                            .distance;
+                        (3.0 * d1).max(1e-9)
+                    };
+                    let saved = *n;
+                    loop {
+                        let mut seen = 0usize;
+                        t.query(q)
+                            .within::<SquaredEuclidean<f64>>(radius)
+                            .unsorted()
+                            .with_scratch(sc)
+                            .visit(|r| {
+                                seen += 1;
+                                n.offer(k, (r.distance, r.item));
+                            });
+                        // Complete once the k-th best lies inside the searched radius (points
+                        // outside it cannot beat it), or the whole tree was seen.
+                        if (n.len == k && n.items[k - 1].0 <= radius) || seen >= t.size() {
+                            break;
+                        }
+                        *n = saved;
+                        radius *= 2.0;
+                    }
+                }
+            },
+        );
     }
 }
 
@@ -282,17 +303,8 @@ mod tests {
                 f.nearest_n_batch(&queries, k, &mut out);
                 for (q, n) in queries.iter().zip(&out) {
                     let want = linear(&all, q, k);
-                    // Distances must agree exactly; ids may differ only among equal distances
-                    // at the cut-off, where both orders are by id within each tree.
-                    let got: Vec<f64> = n.as_slice().iter().map(|x| x.0).collect();
-                    let exp: Vec<f64> = want.iter().map(|x| x.0).collect();
-                    assert_eq!(got, exp, "seed 61 batch {batch} k {k}");
-                    let cut = exp.last().copied().unwrap_or(0.0);
-                    for (a, b) in n.as_slice().iter().zip(&want) {
-                        if a.0 < cut {
-                            assert_eq!(a.1, b.1);
-                        }
-                    }
+                    // Identical to the linear scan, ties (by id) included.
+                    assert_eq!(n.as_slice(), &want[..], "seed 61 batch {batch} k {k}");
                 }
             }
             let q = queries[0];
@@ -350,7 +362,7 @@ mod tests {
                     (b.item, b.distance),
                     "threads {threads}"
                 );
-                let k = NonZeroUsize::new(20).unwrap();
+                let k = std::num::NonZeroUsize::new(20).unwrap();
                 let an: Vec<u32> = serial
                     .query(&q)
                     .nearest_n::<SquaredEuclidean<f64>>(k)
