@@ -181,3 +181,123 @@ fn anatomy_info_generate_render_round_trip() {
     assert_ne!(code, 0);
     assert!(err.contains("unknown anatomy"), "{err}");
 }
+
+#[test]
+fn evaluate_prints_json_and_witnesses_and_refuses_bad_input() {
+    let d = tmp("eval");
+    let w = d.join("w.jsonl");
+    let (code, out, err) = dexopt(&[
+        "evaluate",
+        "--design",
+        "20,20,30",
+        "--anatomy",
+        "synthetic-3",
+        "--budget",
+        "3000",
+        "--json",
+        "--threads",
+        "2",
+        "--witnesses",
+        w.to_str().unwrap(),
+    ]);
+    assert_eq!(code, 0, "{err}");
+    let v: serde_json::Value = serde_json::from_str(&out).unwrap();
+    assert!(v["rvdsa_sr"].as_f64().unwrap() >= 0.0);
+    let arms = v["arms"].as_array().unwrap();
+    assert_eq!(arms.len(), 2);
+    for a in arms {
+        assert!(a["arm"].is_string() && a["rvdsa_sr"].is_number());
+        assert_eq!(a["triangle_coverage"].as_array().unwrap().len(), 320);
+        assert!(!a["convergence"].as_array().unwrap().is_empty());
+    }
+    let cells: u64 = arms
+        .iter()
+        .map(|a| a["reached_cells"].as_u64().unwrap())
+        .sum();
+    let lines = std::fs::read_to_string(&w).unwrap();
+    assert_eq!(lines.lines().count() as u64, cells);
+    if let Some(first) = lines.lines().next() {
+        let x: serde_json::Value = serde_json::from_str(first).unwrap();
+        for key in ["arm", "voxel", "triangle", "q", "direction"] {
+            assert!(x.get(key).is_some(), "witness lacks {key}");
+        }
+        assert_eq!(x["q"].as_array().unwrap().len(), 6);
+    }
+    // The table form.
+    let (code, out, _) = dexopt(&[
+        "evaluate",
+        "--design",
+        "20,20,30",
+        "--anatomy",
+        "synthetic-3",
+        "--budget",
+        "500",
+    ]);
+    assert_eq!(code, 0);
+    assert!(out.contains("RVDSA"));
+    for args in [
+        vec![
+            "evaluate",
+            "--design",
+            "20,20,30",
+            "--anatomy",
+            "nowhere",
+            "--budget",
+            "10",
+        ],
+        vec![
+            "evaluate",
+            "--design",
+            "20,NaN,30",
+            "--anatomy",
+            "synthetic-0",
+            "--budget",
+            "10",
+        ],
+        vec![
+            "evaluate",
+            "--design",
+            "20,20,60",
+            "--anatomy",
+            "synthetic-0",
+            "--budget",
+            "10",
+        ],
+        vec![
+            "evaluate",
+            "--design",
+            "20,20,30",
+            "--anatomy",
+            "synthetic-0",
+            "--budget",
+            "0",
+        ],
+        vec![
+            "evaluate",
+            "--design",
+            "20,20,30",
+            "--anatomy",
+            "synthetic-0",
+            "--budget",
+            "10",
+            "--threads",
+            "0",
+        ],
+        vec![
+            "evaluate",
+            "--design",
+            "20,20,30",
+            "--anatomy",
+            "synthetic-0",
+            "--budget",
+            "10",
+            "--strategy",
+            "magic",
+        ],
+    ] {
+        let (code, out, err) = dexopt(&args);
+        assert_ne!(code, 0, "{args:?}");
+        assert!(out.is_empty(), "{args:?}: {out}");
+        assert_eq!(err.trim().lines().count(), 1, "{args:?}: {err}");
+    }
+}
