@@ -235,66 +235,26 @@ fn evaluate_prints_json_and_witnesses_and_refuses_bad_input() {
     ]);
     assert_eq!(code, 0);
     assert!(out.contains("RVDSA"));
-    for args in [
-        vec![
+    // (design, anatomy, budget, extra flags): each one bad input.
+    let bad: [(&str, &str, &str, &[&str]); 6] = [
+        ("20,20,30", "nowhere", "10", &[]),
+        ("20,NaN,30", "synthetic-0", "10", &[]),
+        ("20,20,60", "synthetic-0", "10", &[]),
+        ("20,20,30", "synthetic-0", "0", &[]),
+        ("20,20,30", "synthetic-0", "10", &["--threads", "0"]),
+        ("20,20,30", "synthetic-0", "10", &["--strategy", "magic"]),
+    ];
+    for (design, anatomy, budget, extra) in bad {
+        let mut args = vec![
             "evaluate",
             "--design",
-            "20,20,30",
+            design,
             "--anatomy",
-            "nowhere",
+            anatomy,
             "--budget",
-            "10",
-        ],
-        vec![
-            "evaluate",
-            "--design",
-            "20,NaN,30",
-            "--anatomy",
-            "synthetic-0",
-            "--budget",
-            "10",
-        ],
-        vec![
-            "evaluate",
-            "--design",
-            "20,20,60",
-            "--anatomy",
-            "synthetic-0",
-            "--budget",
-            "10",
-        ],
-        vec![
-            "evaluate",
-            "--design",
-            "20,20,30",
-            "--anatomy",
-            "synthetic-0",
-            "--budget",
-            "0",
-        ],
-        vec![
-            "evaluate",
-            "--design",
-            "20,20,30",
-            "--anatomy",
-            "synthetic-0",
-            "--budget",
-            "10",
-            "--threads",
-            "0",
-        ],
-        vec![
-            "evaluate",
-            "--design",
-            "20,20,30",
-            "--anatomy",
-            "synthetic-0",
-            "--budget",
-            "10",
-            "--strategy",
-            "magic",
-        ],
-    ] {
+            budget,
+        ];
+        args.extend_from_slice(extra);
         let (code, out, err) = dexopt(&args);
         assert_ne!(code, 0, "{args:?}");
         assert!(out.is_empty(), "{args:?}: {out}");
