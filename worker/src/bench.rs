@@ -132,6 +132,8 @@ pub struct EvaluateBench {
     pub sweep_budget: u64,
     /// Budget of the batch-versus-sequential comparison.
     pub batch_budget: u64,
+    /// Seeds of the batch-versus-sequential comparison (`seed ..= seed + batch_seeds - 1`).
+    pub batch_seeds: u64,
     pub anatomies: Vec<u64>,
     pub seed: u64,
     pub out_dir: std::path::PathBuf,
@@ -155,7 +157,8 @@ impl EvaluateBench {
             threads,
             max_budget: 1_000_000,
             sweep_budget: 100_000,
-            batch_budget: 200_000,
+            batch_budget: 100_000,
+            batch_seeds: 8,
             anatomies: (0..5).collect(),
             seed: 1,
             out_dir,
@@ -168,6 +171,7 @@ impl EvaluateBench {
             max_budget: 100_000,
             sweep_budget: 20_000,
             batch_budget: 30_000,
+            batch_seeds: 2,
             ..Self::full(out_dir)
         }
     }
@@ -437,53 +441,74 @@ pub fn evaluate_table(cfg: &EvaluateBench, out: &mut dyn Write) -> std::io::Resu
     writeln!(out)?;
     std::fs::write(cfg.out_dir.join("sweep.csv"), csv)?;
 
-    // D. Batch versus sequential.
+    // D. Batch versus sequential, paired by seed: streams are keyed by the global sample
+    // number, so both runs draw the same samples; what separates them is the batching alone,
+    // plus the chaotic divergence of two roadmaps that differ anywhere.
     writeln!(
         out,
-        "D. batching: default batch ({} samples) versus sequential (batch 1), budget {} per arm",
-        def.batch_size, cfg.batch_budget
+        "D. batching: default batch ({} samples) versus sequential (batch 1), budget {} per arm, \
+         seeds {}..={} (paired)",
+        def.batch_size,
+        cfg.batch_budget,
+        cfg.seed,
+        cfg.seed + cfg.batch_seeds - 1
     )?;
     writeln!(
         out,
-        "{:<12} {:>11} {:>11} {:>10} {:>14}",
-        "anatomy", "sequential", "batched", "change", "batch evals"
+        "{:<12} {:>11} {:>11} {:>10} {:>10} {:>10}",
+        "anatomy", "sequential", "batched", "change", "+- s.e.", "mean ratio"
     )?;
-    let mut csv = String::from("anatomy,sequential_rvdsa_sr,batched_rvdsa_sr,relative_change\n");
-    let mut worst: f64 = 0.0;
+    let mut csv =
+        String::from("anatomy,seed,sequential_rvdsa_sr,batched_rvdsa_sr,relative_change\n");
+    let mut worst: f64 = f64::INFINITY;
     for env in &envs {
-        let seq = run(
-            env,
-            PlannerSettings {
-                batch_size: 1,
-                ..def
-            },
-            cfg.batch_budget,
-            vec![],
-            &big_pool,
-        )?;
-        let bat = run(env, def, cfg.batch_budget, vec![], &big_pool)?;
-        let change = bat.rvdsa_sr / seq.rvdsa_sr.max(1e-12) - 1.0;
-        worst = worst.min(change);
-        // Evaluations per batch: samples times the mean walk.
-        let per_batch =
-            def.batch_size as f64 * (1.0 - def.random_fraction) * def.walk_length as f64;
+        let (mut seq_sum, mut bat_sum) = (0.0, 0.0);
+        let mut changes = Vec::new();
+        for seed in cfg.seed..cfg.seed + cfg.batch_seeds {
+            let at = |batch_size| {
+                let req = EvalRequest {
+                    design: cfg.design,
+                    budget: cfg.batch_budget,
+                    seed,
+                    planner: PlannerSettings { batch_size, ..def },
+                    objective: Objective::Rvdsa,
+                };
+                evaluate(env, &model, &req, &EvalOptions::default(), &big_pool, None)
+                    .map_err(std::io::Error::other)
+            };
+            let seq = at(1)?.rvdsa_sr;
+            let bat = at(def.batch_size)?.rvdsa_sr;
+            let change = bat / seq.max(1e-12) - 1.0;
+            seq_sum += seq;
+            bat_sum += bat;
+            changes.push(change);
+            csv += &format!("{},{seed},{seq:.6},{bat:.6},{change:.6}\n", env.name);
+        }
+        let n = changes.len() as f64;
+        let mean = changes.iter().sum::<f64>() / n;
+        let se = if changes.len() > 1 {
+            (changes.iter().map(|c| (c - mean) * (c - mean)).sum::<f64>() / (n - 1.0) / n).sqrt()
+        } else {
+            f64::NAN
+        };
+        // The change of the means, the figure the target is about.
+        let ratio = bat_sum / seq_sum.max(1e-12) - 1.0;
+        worst = worst.min(ratio);
         writeln!(
             out,
-            "{:<12} {:>11.4} {:>11.4} {:>9.1}% {:>14.0}",
+            "{:<12} {:>11.4} {:>11.4} {:>9.1}% {:>9.1}% {:>9.1}%",
             env.name,
-            seq.rvdsa_sr,
-            bat.rvdsa_sr,
-            100.0 * change,
-            per_batch
+            seq_sum / n,
+            bat_sum / n,
+            100.0 * mean,
+            100.0 * se,
+            100.0 * ratio
         )?;
-        csv += &format!(
-            "{},{:.6},{:.6},{change:.6}\n",
-            env.name, seq.rvdsa_sr, bat.rvdsa_sr
-        );
     }
     writeln!(
         out,
-        "worst change {:.1}% (target: within 5%)",
+        "worst change of the mean score {:.1}% (target: within 5%; single runs of different \
+         seeds differ by ~10%, so read it with the standard errors)",
         100.0 * worst
     )?;
     std::fs::write(cfg.out_dir.join("batch.csv"), csv)?;

@@ -1,7 +1,8 @@
 //! The batch-parallel, deterministic PRM of SPEC section 5 for one arm.
 //!
 //! Each batch of `batch_size` samples runs in five phases:
-//! 1. *sample* (parallel): each sample draws from its own stream `(seed, arm, batch, index)`,
+//! 1. *sample* (parallel): each sample draws from its own stream keyed by `(seed, arm, s)`,
+//!    `s = batch * batch_size + index` its global sample number,
 //!    and is either a uniformly random configuration or a goal-directed walk of up to
 //!    `walk_length` damped-least-squares / self-motion steps from the roadmap node whose end
 //!    effector is nearest the goal; every step is collision-checked, and joined to the previous
@@ -76,6 +77,10 @@ struct Slot {
     rng: Stream,
     /// The origin configuration a refreshed walk restarts from.
     restart: Option<(Config, ArmShape)>,
+    /// Bumped whenever the walk is re-run (its steps change).
+    version: u32,
+    /// For an origin in an earlier walk of the batch: that walk's version when it was chosen.
+    origin_version: u32,
     /// Whether the origin is known to be in the start component.
     origin_in_start: bool,
     /// Node ids of the steps, filled when the batch is applied.
@@ -175,6 +180,8 @@ pub fn run_arm(
             frozen: (f64::INFINITY, NONE),
             rng: Stream::new(&[0]),
             restart: None,
+            version: 0,
+            origin_version: 0,
             origin_in_start: false,
             ids: Vec::with_capacity(walk),
             steps: Vec::with_capacity(walk),
@@ -187,7 +194,7 @@ pub fn run_arm(
     let max_new = batch * walk;
     let mut free_index: Vec<(u32, u32)> = Vec::with_capacity(max_new);
     let mut batch_tips: Vec<(u32, u32, [f64; 3])> = Vec::with_capacity(max_new);
-    let mut refresh: Vec<Option<(u32, u32)>> = vec![None; batch];
+    let mut refresh: Vec<Option<Origin>> = vec![None; batch];
     let mut queries: Vec<[f64; 8]> = Vec::with_capacity(max_new);
     let mut query_of: Vec<u32> = Vec::with_capacity(max_new);
     let mut free_emb: Vec<[f64; 8]> = Vec::with_capacity(max_new);
@@ -218,7 +225,9 @@ pub fn run_arm(
             let roadmap = &roadmap;
             let forest3 = &forest3;
             slots.par_iter_mut().enumerate().for_each(|(i, slot)| {
-                let rng = Stream::new(&[opts.seed, arm.index(), b, i as u64]);
+                // Keyed by the global sample number `batch * batch_size + index`, so runs with
+                // different batch sizes draw the same samples (paired comparisons).
+                let rng = Stream::new(&[opts.seed, arm.index(), b * batch as u64 + i as u64]);
                 sample(
                     env, kin, settings, &rule, &edge, roadmap, forest3, rng, slot,
                 );
@@ -231,6 +240,7 @@ pub fn run_arm(
                 settings,
                 &rule,
                 &edge,
+                &roadmap,
                 &mut slots,
                 &mut batch_tips,
                 &mut refresh,
@@ -514,6 +524,8 @@ fn sample(
     slot.steps.clear();
     slot.origin = Origin::None;
     slot.restart = None;
+    slot.version = 0;
+    slot.origin_version = 0;
     slot.collide_ns = 0;
     slot.edge_ns = 0;
     slot.total_ns = 0;
@@ -553,11 +565,14 @@ fn sample(
     slot.total_ns += t0.elapsed().as_nanos() as u64;
 }
 
-/// The origin refresh: a walk whose goal is nearer to the end effector of a node made by an
-/// earlier walk of the same batch than to any frozen node is re-run from that node, as the
-/// sequential planner would have done. Decided in parallel against the first results, then
-/// resolved in sample order: a walk does not restart from a walk that is itself re-run, so
-/// every reference stays valid.
+/// The origin refresh: every walk should start where the sequential planner would start it,
+/// from the node nearest its goal among the frozen roadmap *and the nodes of the earlier
+/// samples of the batch*. The first walks ran from frozen nodes; each pass (in parallel)
+/// re-decides every walk's origin against the current steps of the earlier walks and re-runs
+/// the walks whose origin changed or whose origin walk was itself re-run. Walks before the
+/// first change are final, so the passes converge to the sequential choice of origins; after
+/// the last pass, a walk whose origin walk changed under it restarts from its frozen origin
+/// (resolved in sample order), so every reference is valid.
 #[allow(clippy::too_many_arguments)]
 fn refresh_origins(
     env: &Environment,
@@ -565,41 +580,29 @@ fn refresh_origins(
     settings: &PlannerSettings,
     rule: &CollisionRule,
     edge: &EdgeChecker,
+    roadmap: &Roadmap,
     slots: &mut [Slot],
     batch_tips: &mut Vec<(u32, u32, [f64; 3])>,
-    refresh: &mut [Option<(u32, u32)>],
+    refresh: &mut [Option<Origin>],
 ) {
-    collect_batch_tips(slots, batch_tips);
-    for pass in 0..REFRESH_PASSES {
-        // Walks that others restart from are pinned: changing them would invalidate the reference.
-        let mut pinned = vec![false; slots.len()];
-        for slot in slots.iter() {
-            if let Origin::Batch { slot: j, .. } = slot.origin {
-                pinned[j as usize] = true;
-            }
-        }
-        if pass > 0 {
-            collect_batch_tips(slots, batch_tips);
-        }
+    let stale = |slots: &[Slot], i: usize| match slots[i].origin {
+        Origin::Batch { slot: j, .. } => slots[j as usize].version != slots[i].origin_version,
+        _ => false,
+    };
+    for _ in 0..REFRESH_PASSES {
+        collect_batch_tips(slots, batch_tips);
         {
             let slots = &*slots;
             let tips = &*batch_tips;
-            let pinned = &pinned;
             refresh.par_iter_mut().enumerate().for_each(|(i, r)| {
                 *r = None;
                 let slot = &slots[i];
-                if matches!(slot.origin, Origin::None) || pinned[i] {
+                if matches!(slot.origin, Origin::None) {
                     return;
                 }
                 let g = env.goals[slot.goal as usize];
-                let current = match slot.origin {
-                    Origin::Batch { slot: j, step: k } => {
-                        let t = slots[j as usize].steps[k as usize].shape.tip;
-                        (t - g).norm_squared()
-                    }
-                    _ => slot.frozen.0,
-                };
-                let mut best = current;
+                let mut best = slot.frozen.0;
+                let mut choice = Origin::Frozen(slot.frozen.1);
                 for &(sj, k, t) in tips {
                     if sj as usize >= i {
                         break;
@@ -609,35 +612,85 @@ fn refresh_origins(
                         + (t[2] - g.z) * (t[2] - g.z);
                     if d < best {
                         best = d;
-                        *r = Some((sj, k));
+                        choice = Origin::Batch { slot: sj, step: k };
                     }
+                }
+                if choice != slot.origin || stale(slots, i) {
+                    *r = Some(choice);
                 }
             });
         }
+        let mut changed = 0usize;
         for i in 0..slots.len() {
-            if let Some((j, k)) = refresh[i] {
-                if refresh[j as usize].is_some() {
+            if let Some(o) = refresh[i] {
+                changed += 1;
+                // An origin in a walk that is re-run in this pass is decided again next pass.
+                if let Origin::Batch { slot: j, .. } = o
+                    && refresh[j as usize].is_some()
+                {
                     refresh[i] = None;
                     continue;
                 }
-                let st = &slots[j as usize].steps[k as usize];
-                slots[i].restart = Some((st.q, st.shape));
-                slots[i].origin = Origin::Batch { slot: j, step: k };
+                restart_from(roadmap, kin, slots, i, o);
             }
         }
-        let changed = refresh.iter().filter(|r| r.is_some()).count();
-        slots.par_iter_mut().for_each(|slot| {
-            if let Some((q, shape)) = slot.restart.take() {
-                let t0 = Instant::now();
-                slot.steps.clear();
-                walk(env, kin, settings, rule, edge, q, shape, slot);
-                slot.total_ns += t0.elapsed().as_nanos() as u64;
-            }
-        });
+        rerun(env, kin, settings, rule, edge, slots);
         if changed == 0 {
-            break;
+            return;
         }
     }
+    // Out of passes: walks whose origin walk changed since restart from their frozen origin
+    // (in sample order, so a reset propagates to the walks that started from it).
+    let mut reset = false;
+    for i in 0..slots.len() {
+        if stale(slots, i) {
+            let o = Origin::Frozen(slots[i].frozen.1);
+            restart_from(roadmap, kin, slots, i, o);
+            reset = true;
+        }
+    }
+    if reset {
+        rerun(env, kin, settings, rule, edge, slots);
+    }
+}
+
+/// Points walk `i` at a new origin, to be re-run.
+fn restart_from(roadmap: &Roadmap, kin: &ArmKinematics, slots: &mut [Slot], i: usize, o: Origin) {
+    let (q, shape, version) = match o {
+        Origin::Batch { slot: j, step: k } => {
+            let st = &slots[j as usize].steps[k as usize];
+            (st.q, st.shape, slots[j as usize].version)
+        }
+        Origin::Frozen(id) => {
+            let q = roadmap.q[id as usize];
+            (q, kin.shape(&q), 0)
+        }
+        Origin::None => unreachable!("random samples have no origin"),
+    };
+    let slot = &mut slots[i];
+    slot.origin = o;
+    slot.origin_version = version;
+    slot.version += 1;
+    slot.restart = Some((q, shape));
+}
+
+/// Re-runs, in parallel, the walks given a new origin.
+fn rerun(
+    env: &Environment,
+    kin: &ArmKinematics,
+    settings: &PlannerSettings,
+    rule: &CollisionRule,
+    edge: &EdgeChecker,
+    slots: &mut [Slot],
+) {
+    slots.par_iter_mut().for_each(|slot| {
+        if let Some((q, shape)) = slot.restart.take() {
+            let t0 = Instant::now();
+            slot.steps.clear();
+            walk(env, kin, settings, rule, edge, q, shape, slot);
+            slot.total_ns += t0.elapsed().as_nanos() as u64;
+        }
+    });
 }
 
 /// The free steps of the batch, the candidate walk origins of the refresh.
@@ -653,7 +706,7 @@ fn collect_batch_tips(slots: &[Slot], out: &mut Vec<(u32, u32, [f64; 3])>) {
 }
 
 /// Refresh passes per batch.
-const REFRESH_PASSES: usize = 3;
+const REFRESH_PASSES: usize = 8;
 
 /// A goal-directed walk from `(q, shape)` towards the slot's goal, drawing from a copy of the
 /// slot's stream.

@@ -356,9 +356,36 @@ fn golden_scores() {
     let bits: Vec<u64> = e.arms.iter().map(|a| a.rvdsa_sr.to_bits()).collect();
     println!("golden: {got:?} {bits:?}");
     assert_eq!(got, GOLDEN_CELLS_NODES, "golden scores changed");
-    assert_eq!(bits, [4595651431090620617, 4594924661654159454]);
+    assert_eq!(bits, [4592555359033720229, 4593725230656143693]);
 }
 // Updated when the defaults moved to the sweep's choice (alpha_null 0.1 -> 1) and edge
 // checks got per-edge displacement bounds; then when walks gained the origin refresh and
-// connections to earlier samples of the same batch (closer to the sequential planner).
-const GOLDEN_CELLS_NODES: &[(u64, u64)] = &[(6200, 14947), (5505, 15171)];
+// connections to earlier samples of the same batch (closer to the sequential planner); then
+// when sample streams were keyed by the global sample number (paired batch comparisons) and
+// the origin refresh was iterated to the sequential planner's choice of origins.
+const GOLDEN_CELLS_NODES: &[(u64, u64)] = &[(3773, 13045), (4358, 14179)];
+
+/// Streams are keyed by the global sample number, so a batch of two draws the same samples as
+/// the sequential planner, and the origin refresh and batch neighbours make the second sample
+/// of each batch see the first one's nodes, as the sequential planner does: the two agree bit
+/// for bit here (a PRM* `k` step falling inside a batch could separate them elsewhere).
+#[test]
+fn batch_of_two_reproduces_the_sequential_planner() {
+    for strategy in [Strategy::JacobianOnly, Strategy::Combined] {
+        let settings = |batch_size| PlannerSettings {
+            strategy,
+            batch_size,
+            ..PlannerSettings::default()
+        };
+        let one = run(synthetic(2), [20.0, 20.0, 30.0], 20_000, 5, settings(1), 2);
+        let two = run(synthetic(2), [20.0, 20.0, 30.0], 20_000, 5, settings(2), 2);
+        for (a, b) in one.arms.iter().zip(&two.arms) {
+            assert_eq!(
+                (a.rvdsa_sr.to_bits(), a.reached_cells, a.roadmap_nodes),
+                (b.rvdsa_sr.to_bits(), b.reached_cells, b.roadmap_nodes),
+                "seed 5 {strategy:?} arm {:?}",
+                a.arm
+            );
+        }
+    }
+}
