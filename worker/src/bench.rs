@@ -456,7 +456,7 @@ pub fn evaluate_table(cfg: &EvaluateBench, out: &mut dyn Write) -> std::io::Resu
     writeln!(
         out,
         "{:<12} {:>11} {:>11} {:>10} {:>10} {:>10}",
-        "anatomy", "sequential", "batched", "change", "+- s.e.", "mean ratio"
+        "anatomy", "sequential", "batched", "change", "+- s.e.", "of means"
     )?;
     let mut csv =
         String::from("anatomy,seed,sequential_rvdsa_sr,batched_rvdsa_sr,relative_change\n");
@@ -507,8 +507,8 @@ pub fn evaluate_table(cfg: &EvaluateBench, out: &mut dyn Write) -> std::io::Resu
     }
     writeln!(
         out,
-        "worst change of the mean score {:.1}% (target: within 5%; single runs of different \
-         seeds differ by ~10%, so read it with the standard errors)",
+        "largest loss of the mean score {:.1}% (target: within 5%; \"change\" is the mean of the \
+         per-seed changes; single runs of different seeds differ by ~10%)",
         100.0 * worst
     )?;
     std::fs::write(cfg.out_dir.join("batch.csv"), csv)?;
