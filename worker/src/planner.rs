@@ -164,6 +164,13 @@ pub fn run_arm(
         return ArmResult::empty(arm, goals, opts.budget, goals > 0);
     }
     let edge = EdgeChecker::new(kin, grid, settings.edge_resolution);
+    let cx = WalkContext {
+        env,
+        kin,
+        settings,
+        rule: &rule,
+        edge: &edge,
+    };
     let batch = settings.batch_size as usize;
     let walk = settings.walk_length as usize;
     let mut roadmap = Roadmap::new(goals, 0, opts.witnesses);
@@ -222,29 +229,18 @@ pub fn run_arm(
         // Phase 1: samples and walks against the frozen roadmap.
         let t1 = Instant::now();
         {
+            let cx = &cx;
             let roadmap = &roadmap;
             let forest3 = &forest3;
             slots.par_iter_mut().enumerate().for_each(|(i, slot)| {
                 // Keyed by the global sample number `batch * batch_size + index`, so runs with
                 // different batch sizes draw the same samples (paired comparisons).
                 let rng = Stream::new(&[opts.seed, arm.index(), b * batch as u64 + i as u64]);
-                sample(
-                    env, kin, settings, &rule, &edge, roadmap, forest3, rng, slot,
-                );
+                sample(cx, roadmap, forest3, rng, slot);
             });
         }
         if settings.refresh_origins && batch > 1 {
-            refresh_origins(
-                env,
-                kin,
-                settings,
-                &rule,
-                &edge,
-                &roadmap,
-                &mut slots,
-                &mut batch_tips,
-                &mut refresh,
-            );
+            refresh_origins(&cx, &roadmap, &mut slots, &mut batch_tips, &mut refresh);
         }
         let phase1 = t1.elapsed().as_secs_f64();
         let (mut c_ns, mut e_ns, mut all_ns) = (0u64, 0u64, 0u64);
@@ -506,20 +502,32 @@ fn forest_bytes(n: usize) -> usize {
     n * (8 * 8 + 3 * 8 + 2 * 4 + 32)
 }
 
+/// What every sample and walk of one arm's run reads.
+#[derive(Clone, Copy)]
+struct WalkContext<'a> {
+    env: &'a Environment,
+    kin: &'a ArmKinematics,
+    settings: &'a PlannerSettings,
+    rule: &'a CollisionRule,
+    edge: &'a EdgeChecker,
+}
+
 /// Phase 1 for one sample: a random configuration, or a walk from the frozen roadmap's node
 /// nearest a random goal voxel.
-#[allow(clippy::too_many_arguments)]
 fn sample(
-    env: &Environment,
-    kin: &ArmKinematics,
-    settings: &PlannerSettings,
-    rule: &CollisionRule,
-    edge: &EdgeChecker,
+    cx: &WalkContext<'_>,
     roadmap: &Roadmap,
     forest3: &Forest<3>,
     mut rng: Stream,
     slot: &mut Slot,
 ) {
+    let WalkContext {
+        env,
+        kin,
+        settings,
+        rule,
+        ..
+    } = *cx;
     let t0 = Instant::now();
     slot.steps.clear();
     slot.origin = Origin::None;
@@ -561,7 +569,7 @@ fn sample(
     slot.rng = rng;
     let q = roadmap.q[slot.frozen.1 as usize];
     let shape = kin.shape(&q);
-    walk(env, kin, settings, rule, edge, q, shape, slot);
+    walk(cx, q, shape, slot);
     slot.total_ns += t0.elapsed().as_nanos() as u64;
 }
 
@@ -573,18 +581,14 @@ fn sample(
 /// first change are final, so the passes converge to the sequential choice of origins; after
 /// the last pass, a walk whose origin walk changed under it restarts from its frozen origin
 /// (resolved in sample order), so every reference is valid.
-#[allow(clippy::too_many_arguments)]
 fn refresh_origins(
-    env: &Environment,
-    kin: &ArmKinematics,
-    settings: &PlannerSettings,
-    rule: &CollisionRule,
-    edge: &EdgeChecker,
+    cx: &WalkContext<'_>,
     roadmap: &Roadmap,
     slots: &mut [Slot],
     batch_tips: &mut Vec<(u32, u32, [f64; 3])>,
     refresh: &mut [Option<Origin>],
 ) {
+    let WalkContext { env, kin, .. } = *cx;
     let stale = |slots: &[Slot], i: usize| match slots[i].origin {
         Origin::Batch { slot: j, .. } => slots[j as usize].version != slots[i].origin_version,
         _ => false,
@@ -634,7 +638,7 @@ fn refresh_origins(
                 restart_from(roadmap, kin, slots, i, o);
             }
         }
-        rerun(env, kin, settings, rule, edge, slots);
+        rerun(cx, slots);
         if changed == 0 {
             return;
         }
@@ -650,7 +654,7 @@ fn refresh_origins(
         }
     }
     if reset {
-        rerun(env, kin, settings, rule, edge, slots);
+        rerun(cx, slots);
     }
 }
 
@@ -675,19 +679,12 @@ fn restart_from(roadmap: &Roadmap, kin: &ArmKinematics, slots: &mut [Slot], i: u
 }
 
 /// Re-runs, in parallel, the walks given a new origin.
-fn rerun(
-    env: &Environment,
-    kin: &ArmKinematics,
-    settings: &PlannerSettings,
-    rule: &CollisionRule,
-    edge: &EdgeChecker,
-    slots: &mut [Slot],
-) {
+fn rerun(cx: &WalkContext<'_>, slots: &mut [Slot]) {
     slots.par_iter_mut().for_each(|slot| {
         if let Some((q, shape)) = slot.restart.take() {
             let t0 = Instant::now();
             slot.steps.clear();
-            walk(env, kin, settings, rule, edge, q, shape, slot);
+            walk(cx, q, shape, slot);
             slot.total_ns += t0.elapsed().as_nanos() as u64;
         }
     });
@@ -710,17 +707,14 @@ const REFRESH_PASSES: usize = 8;
 
 /// A goal-directed walk from `(q, shape)` towards the slot's goal, drawing from a copy of the
 /// slot's stream.
-#[allow(clippy::too_many_arguments)]
-fn walk(
-    env: &Environment,
-    kin: &ArmKinematics,
-    settings: &PlannerSettings,
-    rule: &CollisionRule,
-    edge: &EdgeChecker,
-    mut q: Config,
-    mut shape: ArmShape,
-    slot: &mut Slot,
-) {
+fn walk(cx: &WalkContext<'_>, mut q: Config, mut shape: ArmShape, slot: &mut Slot) {
+    let WalkContext {
+        env,
+        kin,
+        settings,
+        rule,
+        edge,
+    } = *cx;
     let grid = &env.clearance;
     let g = slot.goal;
     let goal = env.goals[g as usize];
