@@ -21,6 +21,9 @@ use crate::volume::{LUMEN, nearest_index};
 /// Safety margin of the skip bound, mm (f32 rounding of EDTs up to ~1 m is below 1e-4 mm).
 const SKIP_EPS: f64 = 1e-3;
 
+/// Samples evaluated ahead of the skip-ahead walk (see [`ClearanceGrid::clear_range`]).
+const LOOK_AHEAD: usize = 4;
+
 /// The clearance field of an anatomy's region of interest, addressed in the scope frame.
 #[derive(Clone, Debug)]
 pub struct ClearanceGrid {
@@ -205,21 +208,42 @@ impl ClearanceGrid {
         while f64::from(i) * self.step < from {
             i += 1;
         }
+        // Near walls almost every sample is visited, and each visit is one long dependency
+        // chain (point, voxel, EDT load, skip); evaluating the next few samples ahead as
+        // independent chains lets them overlap. The verdict is unchanged: samples are still
+        // tested in order and skipped only by the bound; a look-ahead value that a skip
+        // jumps over is simply unused.
+        let mut ahead = [0.0f64; LOOK_AHEAD];
+        let (mut first, mut filled) = (0u32, 0u32);
+        let mut dense = false;
         loop {
             let s = f64::from(i) * self.step;
             if s >= end {
                 return true;
             }
-            let p = shape.point_at(s);
-            let e = self.edt_at(&p);
+            if i < first || i >= first + filled {
+                first = i;
+                filled = 0;
+                let want = if dense { LOOK_AHEAD } else { 1 };
+                for e in ahead[..want].iter_mut() {
+                    let sj = f64::from(i + filled) * self.step;
+                    if sj >= end {
+                        break;
+                    }
+                    *e = self.edt_at(&shape.point_at(sj));
+                    filled += 1;
+                }
+            }
+            let e = ahead[(i - first) as usize];
             if !passes(e, self.half_spacing, required(s)) {
                 return false;
             }
             let slack = e - bound;
-            i += if slack >= self.step {
-                (slack * inv_step) as u32 + 1
-            } else {
+            dense = slack < self.step;
+            i += if dense {
                 1
+            } else {
+                (slack * inv_step) as u32 + 1
             };
         }
     }

@@ -188,6 +188,7 @@ fn peak_rss_mb() -> Option<f64> {
 /// strategies, the step-size and walk-length sweep, and batch versus sequential. Tables go to
 /// `out`, CSV files to `cfg.out_dir`.
 pub fn evaluate_table(cfg: &EvaluateBench, out: &mut dyn Write) -> std::io::Result<()> {
+    use crate::planner::{RunOptions, run_arm};
     use crate::settings::{Objective, PlannerSettings, Strategy};
     use crate::{EvalOptions, EvalRequest, evaluate, thread_pool};
     use dexopt_common::environment::Environment;
@@ -230,56 +231,82 @@ pub fn evaluate_table(cfg: &EvaluateBench, out: &mut dyn Write) -> std::io::Resu
         d.d1, d.d2, d.d3, cfg.seed, cfg.anatomies
     )?;
 
-    // A. Throughput and parallel efficiency.
+    // A. Throughput and parallel efficiency: a design evaluation (both arms at once, as every
+    // job runs, wall clock) and one arm alone (the planner's own scaling).
     writeln!(
         out,
         "A. throughput: combined strategy, default settings, budget {} per arm",
         cfg.throughput_budget
     )?;
-    write!(out, "{:<12}", "anatomy")?;
+    write!(out, "{:<12} {:<9}", "anatomy", "run")?;
     for t in &cfg.threads {
         write!(out, " {:>16}", format!("{t} thr nodes/s/thr"))?;
     }
     writeln!(out, " {:>11}", "efficiency")?;
-    let mut csv =
-        String::from("anatomy,threads,nodes_per_second,nodes_per_second_per_thread,efficiency\n");
-    let mut rates_all: Vec<Vec<f64>> = vec![Vec::new(); cfg.threads.len()];
+    let mut csv = String::from(
+        "anatomy,run,threads,nodes_per_second,nodes_per_second_per_thread,efficiency\n",
+    );
+    // [run kind][thread count] -> per-anatomy nodes/s/thread.
+    let mut rates_all: Vec<Vec<Vec<f64>>> = vec![vec![Vec::new(); cfg.threads.len()]; 2];
+    let kinds = ["design", "left arm"];
     for env in &envs {
-        write!(out, "{:<12}", env.name)?;
-        let mut base = 0.0;
-        let mut last_eff = 0.0;
-        for (ti, &t) in cfg.threads.iter().enumerate() {
-            let pool = thread_pool(t).map_err(std::io::Error::other)?;
-            let e = run(
-                env,
-                PlannerSettings::default(),
-                cfg.throughput_budget,
-                vec![],
-                &pool,
-            )?;
-            let nodes: u64 = e.arms.iter().map(|a| a.nodes_evaluated).sum();
-            let secs: f64 = e.arms.iter().map(|a| a.timings.total_s).sum();
-            let rate = nodes as f64 / secs;
-            let per = rate / t as f64;
-            if ti == 0 {
-                base = per;
+        for (kind, label) in kinds.iter().enumerate() {
+            write!(out, "{:<12} {:<9}", env.name, label)?;
+            let mut base = 0.0;
+            let mut last_eff = 0.0;
+            for (ti, &t) in cfg.threads.iter().enumerate() {
+                let pool = thread_pool(t).map_err(std::io::Error::other)?;
+                let (nodes, secs) = if kind == 0 {
+                    let e = run(
+                        env,
+                        PlannerSettings::default(),
+                        cfg.throughput_budget,
+                        vec![],
+                        &pool,
+                    )?;
+                    let nodes: u64 = e.arms.iter().map(|a| a.nodes_evaluated).sum();
+                    (nodes, e.elapsed_s)
+                } else {
+                    let kin = ArmKinematics::new(&model, Arm::Left, cfg.design);
+                    let opts = RunOptions {
+                        budget: cfg.throughput_budget,
+                        seed: cfg.seed,
+                        checkpoints: vec![],
+                        witnesses: false,
+                        progress: None,
+                    };
+                    let settings = PlannerSettings::default();
+                    let a = pool.install(|| run_arm(env, &kin, &settings, &opts));
+                    (a.nodes_evaluated, a.timings.total_s)
+                };
+                let rate = nodes as f64 / secs.max(1e-9);
+                let per = rate / t as f64;
+                if ti == 0 {
+                    base = per;
+                }
+                last_eff = per / base;
+                rates_all[kind][ti].push(per);
+                write!(out, " {per:>16.0}")?;
+                csv += &format!(
+                    "{},{label},{t},{rate:.0},{per:.0},{last_eff:.4}\n",
+                    env.name
+                );
             }
-            last_eff = per / base;
-            rates_all[ti].push(per);
-            write!(out, " {per:>16.0}")?;
-            csv += &format!("{},{t},{rate:.0},{per:.0},{last_eff:.4}\n", env.name);
+            writeln!(out, " {:>10.1}%", 100.0 * last_eff)?;
         }
-        writeln!(out, " {:>10.1}%", 100.0 * last_eff)?;
     }
-    write!(out, "{:<12}", "mean")?;
-    for r in &rates_all {
-        write!(out, " {:>16.0}", r.iter().sum::<f64>() / r.len() as f64)?;
+    for (kind, label) in kinds.iter().enumerate() {
+        let rates = &rates_all[kind];
+        write!(out, "{:<12} {:<9}", "mean", label)?;
+        for r in rates {
+            write!(out, " {:>16.0}", r.iter().sum::<f64>() / r.len() as f64)?;
+        }
+        let eff = rates.last().unwrap().iter().sum::<f64>() / rates[0].iter().sum::<f64>();
+        writeln!(out, " {:>10.1}%", 100.0 * eff)?;
     }
-    let eff = (rates_all.last().unwrap().iter().sum::<f64>()) / rates_all[0].iter().sum::<f64>();
     writeln!(
         out,
-        " {:>10.1}%   (target: 200000 nodes/s/thread, 90% at 2 threads)\n",
-        100.0 * eff
+        "(target: 200000 nodes/s/thread, 90% at 2 threads; \"design\" runs both arms at once on the pool, wall clock)\n"
     )?;
     std::fs::write(cfg.out_dir.join("throughput.csv"), csv)?;
 

@@ -102,7 +102,9 @@ impl Evaluation {
     }
 }
 
-/// Scores a design on an anatomy (both arms, one after the other, each on all of `pool`).
+/// Scores a design on an anatomy: both arms at once on `pool` (`rayon::join`, so each arm's
+/// parallel phases fill the threads the other arm's sequential phases leave idle; with one
+/// thread they run one after the other). Each arm's result depends only on its inputs.
 pub fn evaluate(
     env: &Environment,
     model: &RobotModel,
@@ -113,16 +115,15 @@ pub fn evaluate(
 ) -> Result<Evaluation> {
     req.validate()?;
     let start = std::time::Instant::now();
-    let done = AtomicU64::new(0);
+    let done = [AtomicU64::new(0), AtomicU64::new(0)];
     let total = 2 * req.budget;
-    let mut arms = Vec::with_capacity(2);
-    for (i, arm) in Arm::BOTH.into_iter().enumerate() {
+    let run_one = |i: usize, arm: Arm| {
         let kin = ArmKinematics::new(model, arm, req.design);
-        let offset = i as u64 * req.budget;
         let report = |e: u64, _b: u64| {
-            done.store(offset + e, Ordering::Relaxed);
+            done[i].store(e, Ordering::Relaxed);
             if let Some(p) = progress {
-                p(offset + e, total);
+                let sum = done[0].load(Ordering::Relaxed) + done[1].load(Ordering::Relaxed);
+                p(sum, total);
             }
         };
         let run = RunOptions {
@@ -136,8 +137,11 @@ pub fn evaluate(
             witnesses: opts.witnesses,
             progress: Some(&report),
         };
-        arms.push(pool.install(|| run_arm(env, &kin, &req.planner, &run)));
-    }
+        run_arm(env, &kin, &req.planner, &run)
+    };
+    let [first, second] = Arm::BOTH;
+    let (a, b) = pool.install(|| rayon::join(|| run_one(0, first), || run_one(1, second)));
+    let arms = vec![a, b];
     let mean = |f: fn(&ArmResult) -> f64| arms.iter().map(f).sum::<f64>() / arms.len() as f64;
     let rvdsa = mean(|a| a.rvdsa_sr);
     let voxel = mean(|a| a.voxel_coverage);

@@ -211,7 +211,7 @@ pub fn run(a: EvaluateArgs) -> Result<()> {
     };
     let nodes: u64 = ev.arms.iter().map(|a| a.nodes_evaluated).sum();
     println!(
-        "time {:.2} s on {threads} threads ({:.0} nodes/s): sampling {:.2} s, collision {:.2} s, neighbours {:.2} s, edges {:.2} s, bookkeeping {:.2} s",
+        "time {:.2} s on {threads} threads ({:.0} nodes/s; both arms at once); per-arm phase times, summed over arms: sampling {:.2} s, collision {:.2} s, neighbours {:.2} s, edges {:.2} s, bookkeeping {:.2} s",
         ev.elapsed_s,
         nodes as f64 / ev.elapsed_s.max(1e-9),
         t(|p| p.sampling_s),
