@@ -126,6 +126,9 @@ pub struct EvaluateBench {
     pub throughput_budget: u64,
     /// Thread counts of the throughput runs.
     pub threads: Vec<usize>,
+    /// Each throughput figure is the best of this many runs (shared machines are noisy; the
+    /// fastest run is the one least disturbed).
+    pub throughput_repeats: usize,
     /// Largest budget of the score-versus-budget runs (checkpoints at every power of ten).
     pub max_budget: u64,
     /// Budget of the step-size / walk-length sweep.
@@ -155,6 +158,7 @@ impl EvaluateBench {
             design: Design::new([20.0, 20.0, 30.0]).unwrap(),
             throughput_budget: 100_000,
             threads,
+            throughput_repeats: 3,
             max_budget: 1_000_000,
             sweep_budget: 100_000,
             batch_budget: 100_000,
@@ -235,8 +239,8 @@ pub fn evaluate_table(cfg: &EvaluateBench, out: &mut dyn Write) -> std::io::Resu
     // job runs, wall clock) and one arm alone (the planner's own scaling).
     writeln!(
         out,
-        "A. throughput: combined strategy, default settings, budget {} per arm",
-        cfg.throughput_budget
+        "A. throughput: combined strategy, default settings, budget {} per arm, best of {} runs",
+        cfg.throughput_budget, cfg.throughput_repeats
     )?;
     write!(out, "{:<12} {:<9}", "anatomy", "run")?;
     for t in &cfg.threads {
@@ -256,29 +260,36 @@ pub fn evaluate_table(cfg: &EvaluateBench, out: &mut dyn Write) -> std::io::Resu
             let mut last_eff = 0.0;
             for (ti, &t) in cfg.threads.iter().enumerate() {
                 let pool = thread_pool(t).map_err(std::io::Error::other)?;
-                let (nodes, secs) = if kind == 0 {
-                    let e = run(
-                        env,
-                        PlannerSettings::default(),
-                        cfg.throughput_budget,
-                        vec![],
-                        &pool,
-                    )?;
-                    let nodes: u64 = e.arms.iter().map(|a| a.nodes_evaluated).sum();
-                    (nodes, e.elapsed_s)
-                } else {
-                    let kin = ArmKinematics::new(&model, Arm::Left, cfg.design);
-                    let opts = RunOptions {
-                        budget: cfg.throughput_budget,
-                        seed: cfg.seed,
-                        checkpoints: vec![],
-                        witnesses: false,
-                        progress: None,
+                let mut best = (0u64, f64::INFINITY);
+                for _ in 0..cfg.throughput_repeats.max(1) {
+                    let (nodes, secs) = if kind == 0 {
+                        let e = run(
+                            env,
+                            PlannerSettings::default(),
+                            cfg.throughput_budget,
+                            vec![],
+                            &pool,
+                        )?;
+                        let nodes: u64 = e.arms.iter().map(|a| a.nodes_evaluated).sum();
+                        (nodes, e.elapsed_s)
+                    } else {
+                        let kin = ArmKinematics::new(&model, Arm::Left, cfg.design);
+                        let opts = RunOptions {
+                            budget: cfg.throughput_budget,
+                            seed: cfg.seed,
+                            checkpoints: vec![],
+                            witnesses: false,
+                            progress: None,
+                        };
+                        let settings = PlannerSettings::default();
+                        let a = pool.install(|| run_arm(env, &kin, &settings, &opts));
+                        (a.nodes_evaluated, a.timings.total_s)
                     };
-                    let settings = PlannerSettings::default();
-                    let a = pool.install(|| run_arm(env, &kin, &settings, &opts));
-                    (a.nodes_evaluated, a.timings.total_s)
-                };
+                    if secs < best.1 {
+                        best = (nodes, secs);
+                    }
+                }
+                let (nodes, secs) = best;
                 let rate = nodes as f64 / secs.max(1e-9);
                 let per = rate / t as f64;
                 if ti == 0 {
