@@ -4,6 +4,7 @@
 # mid-run, stops and restarts the coordinator container mid-run, lets the run finish, and
 # checks through `dexopt runs export` that the trajectory equals the same run done in one
 # process and that no evaluation was lost or duplicated. Exits 0 on success; cleans up.
+# DEXOPT_BIN (default: a fresh release build) is the binary under test, image and reference alike.
 set -euo pipefail
 ROOT=$(cd "$(dirname "$0")/../.." && pwd)
 cd "$ROOT"
@@ -69,9 +70,13 @@ docker run --rm -v "${PROJECT}_dexopt-data:/data" "$IMAGE" runs export ci --db "
 echo "$before" >"$WORK/before.json"
 
 log "the same run in one process, for reference"
-cargo build --release --bin dexopt -q
-target/release/dexopt optimize --db "$WORK/ref.db" --local-workers 2 --quiet >/dev/null
-target/release/dexopt runs export ci --db "$WORK/ref.db" --json >"$WORK/ref.json"
+BIN=${DEXOPT_BIN:-}
+if [ -z "$BIN" ]; then
+  cargo build --release --bin dexopt -q
+  BIN=target/release/dexopt
+fi
+"$BIN" optimize --db "$WORK/ref.db" --local-workers 2 --quiet >/dev/null
+"$BIN" runs export ci --db "$WORK/ref.db" --json >"$WORK/ref.json"
 
 python3 - "$WORK/compose.json" "$WORK/ref.json" "$WORK/before.json" <<'PY'
 import json, sys

@@ -116,14 +116,19 @@ pub fn evaluate(
     req.validate()?;
     let start = std::time::Instant::now();
     let done = [AtomicU64::new(0), AtomicU64::new(0)];
+    let shown = AtomicU64::new(0);
     let total = 2 * req.budget;
     let run_one = |i: usize, arm: Arm| {
         let kin = ArmKinematics::new(model, arm, req.design);
         let report = |e: u64, _b: u64| {
             done[i].store(e, Ordering::Relaxed);
             if let Some(p) = progress {
+                // The arms report from two threads; only a sum larger than any reported so
+                // far is passed on, so the count shown never goes back.
                 let sum = done[0].load(Ordering::Relaxed) + done[1].load(Ordering::Relaxed);
-                p(sum, total);
+                if shown.fetch_max(sum, Ordering::Relaxed) < sum {
+                    p(sum, total);
+                }
             }
         };
         let run = RunOptions {
