@@ -221,7 +221,7 @@ impl ClearanceGrid {
             if s >= end {
                 return true;
             }
-            if i < first || i >= first + filled {
+            if i >= first + filled {
                 first = i;
                 filled = 0;
                 let want = if dense { LOOK_AHEAD } else { 1 };

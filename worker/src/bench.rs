@@ -253,6 +253,26 @@ pub fn evaluate_table(cfg: &EvaluateBench, out: &mut dyn Write) -> std::io::Resu
     // [run kind][thread count] -> per-anatomy nodes/s/thread.
     let mut rates_all: Vec<Vec<Vec<f64>>> = vec![vec![Vec::new(); cfg.threads.len()]; 2];
     let kinds = ["design", "left arm"];
+    // One timed run: `(nodes evaluated, seconds)`; kind 0 a design evaluation (wall clock),
+    // kind 1 the left arm alone.
+    let once = |env: &Environment, kind: usize, pool: &rayon::ThreadPool| {
+        let settings = PlannerSettings::default();
+        if kind == 0 {
+            let e = run(env, settings, cfg.throughput_budget, vec![], pool)?;
+            let nodes: u64 = e.arms.iter().map(|a| a.nodes_evaluated).sum();
+            return Ok::<_, std::io::Error>((nodes, e.elapsed_s));
+        }
+        let kin = ArmKinematics::new(&model, Arm::Left, cfg.design);
+        let opts = RunOptions {
+            budget: cfg.throughput_budget,
+            seed: cfg.seed,
+            checkpoints: vec![],
+            witnesses: false,
+            progress: None,
+        };
+        let a = pool.install(|| run_arm(env, &kin, &settings, &opts));
+        Ok((a.nodes_evaluated, a.timings.total_s))
+    };
     for env in &envs {
         for (kind, label) in kinds.iter().enumerate() {
             write!(out, "{:<12} {:<9}", env.name, label)?;
@@ -262,29 +282,7 @@ pub fn evaluate_table(cfg: &EvaluateBench, out: &mut dyn Write) -> std::io::Resu
                 let pool = thread_pool(t).map_err(std::io::Error::other)?;
                 let mut best = (0u64, f64::INFINITY);
                 for _ in 0..cfg.throughput_repeats.max(1) {
-                    let (nodes, secs) = if kind == 0 {
-                        let e = run(
-                            env,
-                            PlannerSettings::default(),
-                            cfg.throughput_budget,
-                            vec![],
-                            &pool,
-                        )?;
-                        let nodes: u64 = e.arms.iter().map(|a| a.nodes_evaluated).sum();
-                        (nodes, e.elapsed_s)
-                    } else {
-                        let kin = ArmKinematics::new(&model, Arm::Left, cfg.design);
-                        let opts = RunOptions {
-                            budget: cfg.throughput_budget,
-                            seed: cfg.seed,
-                            checkpoints: vec![],
-                            witnesses: false,
-                            progress: None,
-                        };
-                        let settings = PlannerSettings::default();
-                        let a = pool.install(|| run_arm(env, &kin, &settings, &opts));
-                        (a.nodes_evaluated, a.timings.total_s)
-                    };
+                    let (nodes, secs) = once(env, kind, &pool)?;
                     if secs < best.1 {
                         best = (nodes, secs);
                     }
