@@ -35,12 +35,7 @@ impl SegmentLengths {
     /// `lC = max(0, lC_full + min(0, d1 + d2 - r1))`. Derivatives are one-sided at the kinks
     /// (taken from the side where the clamp is inactive only when strictly inside).
     pub fn new(design: &Design, q1: f64, q4: f64, insertion_max: f64) -> Self {
-        let r1 = insertion_max - q1;
-        let ea = design.d1 - r1;
-        let eb = design.d1 + design.d2 - r1;
-        let ec_full = design.d3 - (design.d2 - q4);
-        let c_full = ec_full.max(0.0);
-        let ec = c_full + eb.min(0.0);
+        let [ea, eb, ec_full, ec] = Self::arguments(design, q1, q4, insertion_max);
         let a = ea.max(0.0);
         let b = eb.clamp(0.0, design.d2);
         let c = ec.max(0.0);
@@ -54,6 +49,31 @@ impl SegmentLengths {
             dc_dq1: ind(ec > 0.0 && eb < 0.0),
             dc_dq4: ind(ec > 0.0 && ec_full > 0.0),
         }
+    }
+
+    /// The arguments of the formula's kinks: `d1 - r1`, `d1 + d2 - r1`, `lC_full`'s and
+    /// `lC`'s before clamping (all affine in `(q1, q4)` on each branch).
+    #[inline]
+    fn arguments(design: &Design, q1: f64, q4: f64, insertion_max: f64) -> [f64; 4] {
+        let r1 = insertion_max - q1;
+        let ea = design.d1 - r1;
+        let eb = design.d1 + design.d2 - r1;
+        let ec_full = design.d3 - (design.d2 - q4);
+        let ec = ec_full.max(0.0) + eb.min(0.0);
+        [ea, eb, ec_full, ec]
+    }
+
+    /// Which branch of every kink of the length formula `(q1, q4)` lies on. Each branch is an
+    /// intersection of half-planes, so a straight path whose two ends share the key stays on
+    /// it, and there every length is one affine function of the path parameter.
+    #[inline]
+    pub fn branch(design: &Design, q1: f64, q4: f64, insertion_max: f64) -> u8 {
+        let [ea, eb, ec_full, ec] = Self::arguments(design, q1, q4, insertion_max);
+        u8::from(ea > 0.0)
+            | u8::from(eb > 0.0) << 1
+            | u8::from(eb < design.d2) << 2
+            | u8::from(ec_full > 0.0) << 3
+            | u8::from(ec > 0.0) << 4
     }
 
     /// Total exposed length `L`.
@@ -114,6 +134,25 @@ impl Arc {
     pub fn point(&self, t: f64) -> Vector3<f64> {
         let (x, z) = planar(self.k, t);
         Vector3::new(self.cos_phi * x, self.sin_phi * x, z)
+    }
+
+    /// The point and the unit tangent at arc length `t` in the segment's base frame.
+    #[inline]
+    pub fn point_tangent(&self, t: f64) -> (Vector3<f64>, Vector3<f64>) {
+        let theta = self.k * t;
+        // `planar` and `bend` from one half-angle sine and cosine.
+        let (x, z, s, c) = if theta.abs() < 1e-9 {
+            (0.5 * theta * t, t, theta, 1.0 - 0.5 * theta * theta)
+        } else {
+            let (sh, ch) = libm::sincos(0.5 * theta);
+            let v = 2.0 * sh * sh;
+            let w = 2.0 * sh * ch;
+            (v / self.k, w / self.k, w, 1.0 - v)
+        };
+        (
+            Vector3::new(self.cos_phi * x, self.sin_phi * x, z),
+            Vector3::new(self.cos_phi * s, self.sin_phi * s, c),
+        )
     }
 
     /// The rotation at the end of the segment, `Rz(phi) Ry(k l) Rz(-phi)`.
@@ -332,6 +371,23 @@ impl ArmShape {
             self.a_end + self.rot_a.column(2) * (s - la)
         } else {
             self.b_end + self.rot_a * self.arc_c.point(s - lab)
+        }
+    }
+
+    /// The centerline point and unit tangent at arc length `s`, `0 <= s <= L`.
+    #[inline]
+    pub fn point_tangent_at(&self, s: f64) -> (Vector3<f64>, Vector3<f64>) {
+        let la = self.len.a;
+        let lab = la + self.len.b;
+        if s <= la {
+            let (p, t) = self.arc_a.point_tangent(s);
+            (self.base + p, t)
+        } else if s <= lab {
+            let t = self.rot_a.column(2).into_owned();
+            (self.a_end + t * (s - la), t)
+        } else {
+            let (p, t) = self.arc_c.point_tangent(s - lab);
+            (self.b_end + self.rot_a * p, self.rot_a * t)
         }
     }
 
@@ -556,5 +612,87 @@ mod tests {
             assert!((a1 - a2).abs() < 1e-12 && (b1 - b2).abs() < 1e-12, "t={t}");
         }
         assert_eq!(dk_series(0.0), (0.5, 0.0));
+    }
+
+    /// On one branch of the length formula every segment length is affine along a straight
+    /// path in `(q1, q4)`: the premise of the edge checker's second-order bound.
+    #[test]
+    fn lengths_are_affine_between_ends_on_one_branch() {
+        let mut rng = Stream::new(&[17]);
+        let mut same = 0;
+        for trial in 0..20_000 {
+            let d = Design::new([
+                rng.range(0.0, 50.0),
+                rng.range(0.0, 50.0),
+                rng.range(0.0, 50.0),
+            ])
+            .unwrap();
+            let a = (rng.range(0.0, 28.0), rng.range(0.0, d.d2));
+            let f = [1.0, 0.1, 0.01][trial % 3];
+            let b = (
+                a.0 + f * (rng.range(0.0, 28.0) - a.0),
+                a.1 + f * (rng.range(0.0, d.d2) - a.1),
+            );
+            if SegmentLengths::branch(&d, a.0, a.1, 28.0)
+                != SegmentLengths::branch(&d, b.0, b.1, 28.0)
+            {
+                continue;
+            }
+            same += 1;
+            let (la, lb) = (
+                SegmentLengths::new(&d, a.0, a.1, 28.0),
+                SegmentLengths::new(&d, b.0, b.1, 28.0),
+            );
+            for k in 1..10 {
+                let t = k as f64 / 10.0;
+                let l = SegmentLengths::new(&d, a.0 + t * (b.0 - a.0), a.1 + t * (b.1 - a.1), 28.0);
+                for (x, xa, xb) in [(l.a, la.a, lb.a), (l.b, la.b, lb.b), (l.c, la.c, lb.c)] {
+                    assert!(
+                        (x - (xa + t * (xb - xa))).abs() < 1e-9,
+                        "seed 17 trial {trial} t {t}: {l:?} between {la:?} and {lb:?}"
+                    );
+                }
+            }
+        }
+        assert!(same > 15_000, "{same}");
+    }
+
+    /// `point_tangent_at` agrees with `point_at`, its tangent with a central difference of
+    /// it, and it ends at the tip.
+    #[test]
+    fn point_tangent_matches_points_and_their_derivative() {
+        let mut rng = Stream::new(&[19]);
+        for trial in 0..500 {
+            let k = kin(
+                if trial % 2 == 0 {
+                    Arm::Left
+                } else {
+                    Arm::Right
+                },
+                [
+                    rng.range(0.0, 50.0),
+                    rng.range(0.0, 50.0),
+                    rng.range(0.0, 50.0),
+                ],
+            );
+            let q = k.limits.sample(&mut rng);
+            let sh = k.shape(&q);
+            let total = sh.length();
+            let (p, _) = sh.point_tangent_at(total);
+            assert!((p - sh.tip).norm() < 1e-9, "seed 19 trial {trial}");
+            for j in 1..50 {
+                let s = total * j as f64 / 50.0;
+                let (p, t) = sh.point_tangent_at(s);
+                assert!((p - sh.point_at(s)).norm() < 1e-12, "seed 19 trial {trial}");
+                let h = 1e-5;
+                let fd = (sh.point_at((s + h).min(total)) - sh.point_at(s - h))
+                    / ((s + h).min(total) - s + h);
+                assert!((t.norm() - 1.0).abs() < 1e-12);
+                assert!(
+                    (t - fd).norm() < 1e-6,
+                    "seed 19 trial {trial} s {s}: {t} vs {fd}"
+                );
+            }
+        }
     }
 }

@@ -3,10 +3,14 @@
 //! certified collision-free by the clearance field, or lies within `edge_resolution` mm of arm
 //! motion of a configuration that was checked and found free.
 //!
-//! `D(qa, qb) = sum_j B_j |dq_j|` bounds how far any centerline point (at a fixed arc length)
-//! moves between `qa` and `qb`, plus how far the arm's end extends (see `docs/MODEL.md` for
-//! the per-joint constants `B_j`). The edge is split into `n = ceil(D / resolution)` equal
-//! steps and bisected: a sub-interval whose two end configurations both have clearance at
+//! `D(qa, qb)` bounds how far any centerline point (at a fixed arc length) moves per unit of
+//! the path parameter, plus how far the arm's end extends: the smaller of the first-order
+//! bound `sum_j B_j |dq_j|` (per-joint constants `B_j`) and, when the path stays on one branch
+//! of the segment-length formula, a second-order bound: the measured largest difference of the
+//! two ends' points plus half a bound on the second derivative of any point along the path
+//! (`docs/MODEL.md`, "Local paths", has both derivations). The edge is split into
+//! `n = ceil(D / resolution)` equal steps; a long edge first checks eight anchor steps spread
+//! along it (a colliding edge is then usually rejected early); then each gap is bisected: a sub-interval whose two end configurations both have clearance at
 //! least `r_max + 2 half_diagonal + D_sub / 2` at every sample point is certified free
 //! (any configuration between them lies within `D_sub / 2` of one of them), otherwise its
 //! midpoint is collision-checked with the full rule and both halves recurse, down to single
@@ -26,6 +30,38 @@ pub struct EdgeChecker {
     pub resolution: f64,
     /// `r_max + 2 half_diagonal` of the certification test.
     cert_radius: f64,
+}
+
+/// Anchors of the coarse pass over a long edge, and the order they are checked in (each
+/// splits the largest unchecked gap).
+const ANCHORS: usize = 8;
+const ANCHOR_ORDER: [usize; ANCHORS - 1] = [4, 2, 6, 1, 3, 5, 7];
+
+/// Knot spacing (mm) of [`EdgeChecker::end_difference`].
+const KNOT_SPACING: f64 = 2.5;
+
+/// The parts of the second-order bound of one edge, per unit of the path parameter.
+#[derive(Clone, Copy, Debug)]
+pub struct SecondOrder {
+    /// Bound on the largest displacement of a centerline point between the two ends.
+    pub ends: f64,
+    /// Bound `M2` on the second derivative of any point's position along the path.
+    pub remainder: f64,
+    /// `|L_b - L_a|`, the rate at which the arm's length changes.
+    pub length: f64,
+    /// Bound on the angular velocity of the centerline frame at any arc length.
+    pub rotation: f64,
+}
+
+impl SecondOrder {
+    /// `D = (ends + M2 / 2) + length (1 + rotation)`: points at fixed arc length move at most
+    /// `ends + M2/2` per unit path parameter (the interpolation remainder's derivative is at
+    /// most `M2/2`), points beyond the shorter end's length at most `length * rotation` faster,
+    /// and the tip moves with the length besides. A relative margin absorbs rounding.
+    pub fn total(&self) -> f64 {
+        let d = self.ends + 0.5 * self.remainder + self.length * (1.0 + self.rotation);
+        d * (1.0 + 1e-9) + 1e-9
+    }
 }
 
 /// Counters of edge work.
@@ -94,6 +130,109 @@ impl EdgeChecker {
         s
     }
 
+    /// The bound `D` the checker uses: the smaller of [`Self::displacement`] and, where the
+    /// path stays on one branch of the length formula, [`Self::second_order`].
+    #[inline]
+    pub fn bound(
+        &self,
+        qa: &Config,
+        sa: &ArmShape,
+        qb: &Config,
+        sb: &ArmShape,
+        delta: &Config,
+    ) -> f64 {
+        let first = self.displacement(qa, qb, delta);
+        if first <= self.resolution {
+            // One step: nothing between the ends is checked either way.
+            return first;
+        }
+        match self.second_order(qa, sa, qb, sb, delta) {
+            Some(b) => b.total().min(first),
+            None => first,
+        }
+    }
+
+    /// A bound from the exact motion of the ends plus a second-order remainder (derivation in
+    /// `docs/MODEL.md`, "Local paths"). `None` when the path crosses a kink of the segment
+    /// lengths (a point's velocity jumps there), where only [`Self::displacement`] holds.
+    pub fn second_order(
+        &self,
+        qa: &Config,
+        sa: &ArmShape,
+        qb: &Config,
+        sb: &ArmShape,
+        delta: &Config,
+    ) -> Option<SecondOrder> {
+        let im = self.insertion_max;
+        if SegmentLengths::branch(&self.design, qa[0], qa[3], im)
+            != SegmentLengths::branch(&self.design, qb[0], qb[3], im)
+        {
+            return None;
+        }
+        let (la, lb) = (&sa.len, &sb.len);
+        // On one branch the lengths move at constant rates along the path.
+        let ua = lb.a - la.a;
+        let uab = ua + (lb.b - la.b);
+        let (ua, uab) = (ua.abs(), uab.abs());
+        let (ma, mb, mc) = (la.a.max(lb.a), la.b.max(lb.b), la.c.max(lb.c));
+        let ka = qa[2].abs().max(qb[2].abs());
+        let kc = qa[5].abs().max(qb[5].abs());
+        let (a2, a3, a5, a6) = (
+            delta[1].abs(),
+            delta[2].abs(),
+            delta[4].abs(),
+            delta[5].abs(),
+        );
+        // Bounds on the angular velocity |w| and its derivative |w'| of the centerline frame
+        // at a fixed arc length, per region; |R'' e_z| <= |w'| + |w|^2.
+        let w1 = a2 * ka + a3; // region A: |w| <= sigma w1
+        let wb = ma * w1 + ka * ua;
+        let dwb = a2 * wb + 2.0 * a3 * ua + a2 * (a3 * ma + ka * ua);
+        let wc = a5 * kc * mc + a6 * mc + kc * uab;
+        let dwc = a5 * wc + 2.0 * a6 * uab + a5 * (a6 * mc + kc * uab);
+        let region_a = a2 * (w1 + a3) * ma * ma / 2.0 + w1 * w1 * ma * ma * ma / 3.0;
+        let region_b = mb * (dwb + wb * wb);
+        let region_c = mc * (dwb + wb * wc + dwc + (wb + wc) * (wb + wc));
+        // Where a region boundary moves, the frame's velocity jumps across it.
+        let boundaries = ka * ua * ua + kc * uab * uab;
+        let curvature = qa[2].abs().max(qa[5].abs()) + qb[2].abs().max(qb[5].abs());
+        Some(SecondOrder {
+            ends: Self::end_difference(sa, sb, curvature),
+            remainder: region_a + region_b + region_c + boundaries,
+            length: (sb.length() - sa.length()).abs(),
+            rotation: wb + wc,
+        })
+    }
+
+    /// An upper bound on `max_s |p_b(s) - p_a(s)|` over `0 <= s <= min(L_a, L_b)`, from the
+    /// differences of points `e` and tangents `tau` at knots: between knots `|e'| = |tau|`
+    /// grows at most by the two curvatures' sum `k` per mm, so within `u` of a knot
+    /// `|e| <= |e_knot| + u |tau_knot| + k u^2 / 2`, and every point is within half a knot
+    /// spacing of one.
+    fn end_difference(sa: &ArmShape, sb: &ArmShape, curvature: f64) -> f64 {
+        let end = sa.length().min(sb.length());
+        let m = (end / KNOT_SPACING).ceil().max(1.0);
+        let half = 0.5 * end / m;
+        let slack = 0.5 * curvature * half * half;
+        // At s = 0 both arms leave the same channel along its axis: e = 0, tau = 0.
+        let mut prev = 0.0f64;
+        let mut best = 0.0f64;
+        let m = m as u32;
+        for j in 1..=m {
+            let s = if j == m {
+                end
+            } else {
+                end * f64::from(j) / f64::from(m)
+            };
+            let (pa, ta) = sa.point_tangent_at(s);
+            let (pb, tb) = sb.point_tangent_at(s);
+            let here = (pb - pa).norm() + half * (tb - ta).norm();
+            best = best.max(prev.max(here));
+            prev = here;
+        }
+        best + slack
+    }
+
     #[inline]
     fn at(qa: &Config, delta: &Config, t: f64) -> Config {
         let mut q = [0.0; 6];
@@ -120,7 +259,7 @@ impl EdgeChecker {
     ) -> bool {
         stats.edges += 1;
         let delta = Self::delta(qa, qb);
-        let d = self.displacement(qa, qb, &delta);
+        let d = self.bound(qa, sa, qb, sb, &delta);
         let n = (d / self.resolution).ceil();
         if n <= 1.0 {
             return true;
@@ -156,7 +295,47 @@ impl EdgeChecker {
             step: d / f64::from(n),
             from,
         };
-        self.bisect(&path, 0, sa, n, sb, stats)
+        if (n as usize) < 2 * ANCHORS {
+            return self.bisect(&path, 0, sa, n, sb, stats);
+        }
+        // Long edges: first the whole-edge certificate (as the bisection would try it), then
+        // a coarse pass over anchors spread along the edge, most informative first, so that a
+        // colliding edge is usually rejected after a few checks instead of after the
+        // depth-first bisection has exhausted the part before its collision. The anchors are
+        // steps of the edge, so the verdict is unchanged: all steps free.
+        if self.certified(&path, 0, sa, n, sb) {
+            return true;
+        }
+        let mut anchors = [*sa; ANCHORS + 1];
+        anchors[ANCHORS] = *sb;
+        let step_of = |j: usize| (u64::from(n) * j as u64 / ANCHORS as u64) as u32;
+        for &j in &ANCHOR_ORDER {
+            let qj = Self::at(qa, &delta, f64::from(step_of(j)) / f64::from(n));
+            anchors[j] = kin.shape(&qj);
+            stats.configurations += 1;
+            if grid.collides_from(&anchors[j], rule, from) {
+                return false;
+            }
+        }
+        (0..ANCHORS).all(|j| {
+            self.bisect(
+                &path,
+                step_of(j),
+                &anchors[j],
+                step_of(j + 1),
+                &anchors[j + 1],
+                stats,
+            )
+        })
+    }
+
+    /// Whether every configuration strictly between steps `i0` and `i1` is certified free by
+    /// the clearance of the two ends.
+    #[inline]
+    fn certified(&self, p: &Path<'_>, i0: u32, s0: &ArmShape, i1: u32, s1: &ArmShape) -> bool {
+        let half = 0.5 * p.step * f64::from(i1 - i0);
+        p.grid.clear_with_radius(s0, self.cert_radius + half)
+            && p.grid.clear_with_radius(s1, self.cert_radius + half)
     }
 
     /// Checks the configurations strictly between steps `i0` and `i1` (whose shapes are
@@ -171,13 +350,7 @@ impl EdgeChecker {
         s1: &ArmShape,
         stats: &mut EdgeStats,
     ) -> bool {
-        if i1 - i0 <= 1 {
-            return true;
-        }
-        let half = 0.5 * p.step * f64::from(i1 - i0);
-        if p.grid.clear_with_radius(s0, self.cert_radius + half)
-            && p.grid.clear_with_radius(s1, self.cert_radius + half)
-        {
+        if i1 - i0 <= 1 || self.certified(p, i0, s0, i1, s1) {
             return true;
         }
         let mid = i0 + (i1 - i0) / 2;
@@ -210,56 +383,139 @@ mod tests {
     use dexopt_common::collision::CollisionRule;
     use dexopt_common::rng::Stream;
     use dexopt_common::robot::{Arm, Design, RobotModel};
-    use nalgebra::Vector3;
 
-    /// The displacement bound really bounds the motion of every centerline point at a fixed
-    /// arc length, and the extension of the arm's end, along straight-line paths.
+    /// A random edge for the bound tests: mostly short, like roadmap neighbours and walk
+    /// steps, some across the whole joint range.
+    fn random_edge(
+        model: &RobotModel,
+        rng: &mut Stream,
+        trial: usize,
+    ) -> (ArmKinematics, Config, Config) {
+        let arm = if trial.is_multiple_of(2) {
+            Arm::Left
+        } else {
+            Arm::Right
+        };
+        let d = Design::new([
+            rng.range(0.0, 50.0),
+            rng.range(0.0, 50.0),
+            rng.range(0.0, 50.0),
+        ])
+        .unwrap();
+        let kin = ArmKinematics::new(model, arm, d);
+        let qa = kin.limits.sample(rng);
+        let qb = kin.limits.sample(rng);
+        let f = [1.0, 0.1, 0.03, 0.01][trial % 4];
+        let da = EdgeChecker::delta(&qa, &qb);
+        (kin, qa, EdgeChecker::at(&qa, &da, f))
+    }
+
+    /// Both bounds really bound the motion, between any two configurations of the path, of
+    /// every centerline point at a fixed arc length, of the tip, of points beyond the shorter
+    /// one's length (against its tip), and of the arm's length.
     #[test]
-    fn displacement_bound_holds() {
+    fn displacement_bounds_hold() {
         let model = RobotModel::default();
         let mut rng = Stream::new(&[81]);
         let grid_stub = dexopt_common::anatomy::synthetic::build(0).unwrap();
         let grid = ClearanceGrid::new(&grid_stub);
-        for trial in 0..3000 {
-            let arm = if trial % 2 == 0 {
-                Arm::Left
-            } else {
-                Arm::Right
-            };
-            let d = Design::new([
-                rng.range(0.0, 50.0),
-                rng.range(0.0, 50.0),
-                rng.range(0.0, 50.0),
-            ])
-            .unwrap();
-            let kin = ArmKinematics::new(&model, arm, d);
+        let (mut second, mut tighter) = (0, 0);
+        let trials = 3000;
+        for trial in 0..trials {
+            let (kin, qa, qb) = random_edge(&model, &mut rng, trial);
             let ec = EdgeChecker::new(&kin, &grid, 0.5);
-            let qa = kin.limits.sample(&mut rng);
-            let mut qb = kin.limits.sample(&mut rng);
-            // Mostly short edges, like roadmap neighbours and walk steps.
-            let f = [1.0, 0.1, 0.01][trial % 3];
-            let da = EdgeChecker::delta(&qa, &qb);
-            qb = EdgeChecker::at(&qa, &da, f);
             let delta = EdgeChecker::delta(&qa, &qb);
-            let bound = ec.displacement(&qa, &qb, &delta);
-            let sa = kin.shape(&qa);
-            for k in 1..=20 {
-                let t = k as f64 / 20.0;
-                let qt = EdgeChecker::at(&qa, &delta, t);
-                let st = kin.shape(&qt);
-                let lim = bound * t + 1e-9;
-                for j in 0..=40 {
-                    let s = sa.length().min(st.length()) * j as f64 / 40.0;
-                    let (pa, pt): (Vector3<f64>, Vector3<f64>) = (sa.point_at(s), st.point_at(s));
-                    assert!(
-                        (pa - pt).norm() <= lim,
-                        "seed 81 trial {trial}: moved {} > {lim}",
-                        (pa - pt).norm()
-                    );
+            let (sa, sb) = (kin.shape(&qa), kin.shape(&qb));
+            let first = ec.displacement(&qa, &qb, &delta);
+            let used = ec.bound(&qa, &sa, &qb, &sb, &delta);
+            if let Some(so) = ec.second_order(&qa, &sa, &qb, &sb, &delta) {
+                second += 1;
+                tighter += usize::from(so.total() < first);
+            }
+            let ts: Vec<f64> = (0..=10).map(|k| k as f64 / 10.0).collect();
+            let shapes: Vec<ArmShape> = ts
+                .iter()
+                .map(|&t| kin.shape(&EdgeChecker::at(&qa, &delta, t)))
+                .collect();
+            for (bound, name) in [(first, "first-order"), (used, "used")] {
+                for i in 0..ts.len() {
+                    for j in i + 1..ts.len() {
+                        let (s1, s2) = (&shapes[i], &shapes[j]);
+                        let lim = bound * (ts[j] - ts[i]) + 1e-9;
+                        let fail = |what: &str, moved: f64| {
+                            format!("seed 81 trial {trial} {name}: {what} moved {moved} > {lim}")
+                        };
+                        let (l1, l2) = (s1.length(), s2.length());
+                        let moved = (l2 - l1).abs();
+                        assert!(moved <= lim, "{}", fail("length", moved));
+                        let moved = (s2.tip - s1.tip).norm();
+                        assert!(moved <= lim, "{}", fail("tip", moved));
+                        for k in 0..=40 {
+                            let s = l1.max(l2) * k as f64 / 40.0;
+                            let p1 = if s < l1 { s1.point_at(s) } else { s1.tip };
+                            let p2 = if s < l2 { s2.point_at(s) } else { s2.tip };
+                            let moved = (p2 - p1).norm();
+                            assert!(moved <= lim, "{}", fail("point", moved));
+                        }
+                    }
                 }
-                assert!((st.length() - sa.length()).abs() <= lim);
             }
         }
+        // The second-order bound applies to most edges and is usually the tighter one.
+        assert!(second > trials * 6 / 10, "{second} of {trials}");
+        assert!(tighter > second / 2, "{tighter} of {second}");
+    }
+
+    /// Oracles for the parts of the second-order bound: `ends` is at least the largest
+    /// difference of the two ends' points on a fine grid, and `remainder` at least the second
+    /// derivative of points along the path by central differences.
+    #[test]
+    fn second_order_parts_bound_their_oracles() {
+        let model = RobotModel::default();
+        let mut rng = Stream::new(&[83]);
+        let grid_stub = dexopt_common::anatomy::synthetic::build(0).unwrap();
+        let grid = ClearanceGrid::new(&grid_stub);
+        let mut checked = 0;
+        for trial in 0..2000 {
+            let (kin, qa, qb) = random_edge(&model, &mut rng, trial);
+            let ec = EdgeChecker::new(&kin, &grid, 0.5);
+            let delta = EdgeChecker::delta(&qa, &qb);
+            let (sa, sb) = (kin.shape(&qa), kin.shape(&qb));
+            let Some(so) = ec.second_order(&qa, &sa, &qb, &sb, &delta) else {
+                continue;
+            };
+            checked += 1;
+            let end = sa.length().min(sb.length());
+            for k in 0..=400 {
+                let s = end * k as f64 / 400.0;
+                let e = (sb.point_tangent_at(s).0 - sa.point_tangent_at(s).0).norm();
+                assert!(
+                    e <= so.ends + 1e-9,
+                    "seed 83 trial {trial}: ends {e} > {}",
+                    so.ends
+                );
+            }
+            let h = 1e-3;
+            for k in 1..20 {
+                let t = k as f64 / 20.0;
+                let sh = |t: f64| kin.shape(&EdgeChecker::at(&qa, &delta, t));
+                let (sm, s0, sp) = (sh(t - h), sh(t), sh(t + h));
+                let end = sm.length().min(s0.length()).min(sp.length());
+                for j in 0..=40 {
+                    let s = end * j as f64 / 40.0;
+                    let acc = (sp.point_tangent_at(s).0 - 2.0 * s0.point_tangent_at(s).0
+                        + sm.point_tangent_at(s).0)
+                        / (h * h);
+                    assert!(
+                        acc.norm() <= so.remainder * (1.0 + 1e-3) + 1e-3,
+                        "seed 83 trial {trial} t {t} s {s}: |p''| {} > {}",
+                        acc.norm(),
+                        so.remainder
+                    );
+                }
+            }
+        }
+        assert!(checked > 1000, "{checked}");
     }
 
     /// Oracle: bisection with certification accepts an edge exactly when every one of its
@@ -270,6 +526,8 @@ mod tests {
         let mut rng = Stream::new(&[82]);
         let rule = CollisionRule::default();
         let (mut accepted, mut rejected) = (0, 0);
+        // Rejected and accepted edges long enough for the coarse pass over anchors.
+        let mut long = [0usize; 2];
         for n in [0u64, 2, 4] {
             let anatomy = dexopt_common::anatomy::synthetic::build(n).unwrap();
             let grid = ClearanceGrid::new(&anatomy);
@@ -304,7 +562,7 @@ mod tests {
                 }
                 trials += 1;
                 let delta = EdgeChecker::delta(&qa, &qb);
-                let dist = ec.displacement(&qa, &qb, &delta);
+                let dist = ec.bound(&qa, &sa, &qb, &sb, &delta);
                 let steps = (dist / ec.resolution).ceil().max(1.0) as u32;
                 let brute = (1..steps).all(|i| {
                     let q = EdgeChecker::at(&qa, &delta, f64::from(i) / f64::from(steps));
@@ -316,12 +574,20 @@ mod tests {
                     got, brute,
                     "seed 82 anatomy {n} trial {trials}: qa={qa:?} qb={qb:?}"
                 );
-                if got { accepted += 1 } else { rejected += 1 }
+                if got {
+                    accepted += 1
+                } else {
+                    rejected += 1
+                }
+                if steps as usize >= 2 * ANCHORS {
+                    long[usize::from(got)] += 1;
+                }
             }
         }
         assert!(
             accepted > 500 && rejected > 100,
             "{accepted} accepted, {rejected} rejected"
         );
+        assert!(long[0] > 100 && long[1] > 100, "long edges {long:?}");
     }
 }

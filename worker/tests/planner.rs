@@ -356,14 +356,16 @@ fn golden_scores() {
     let bits: Vec<u64> = e.arms.iter().map(|a| a.rvdsa_sr.to_bits()).collect();
     println!("golden: {got:?} {bits:?}");
     assert_eq!(got, GOLDEN_CELLS_NODES, "golden scores changed");
-    assert_eq!(bits, [4592555359033720229, 4593725230656143693]);
+    assert_eq!(bits, [4592559541879397702, 4593592704761733860]);
 }
 // Updated when the defaults moved to the sweep's choice (alpha_null 0.1 -> 1) and edge
 // checks got per-edge displacement bounds; then when walks gained the origin refresh and
 // connections to earlier samples of the same batch (closer to the sequential planner); then
 // when sample streams were keyed by the global sample number (paired batch comparisons) and
-// the origin refresh was iterated to the sequential planner's choice of origins.
-const GOLDEN_CELLS_NODES: &[(u64, u64)] = &[(3773, 13045), (4358, 14179)];
+// the origin refresh was iterated to the sequential planner's choice of origins; then when
+// edges took the smaller of the first-order and the second-order displacement bound (fewer
+// resolution steps on most edges, so a different set of checked configurations).
+const GOLDEN_CELLS_NODES: &[(u64, u64)] = &[(3775, 13148), (4269, 13961)];
 
 /// Streams are keyed by the global sample number, so a batch of two draws the same samples as
 /// the sequential planner, and the origin refresh and batch neighbours make the second sample
