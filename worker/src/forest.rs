@@ -1,17 +1,26 @@
-//! Growing nearest-neighbour indexes from kiddo's `ImmutableKdTree` (Bentley-Saxe).
+//! Growing nearest-neighbour indexes from static kd-trees (Bentley-Saxe).
 //!
 //! kiddo's mutable tree fails to split leaves once more than a bucket's worth of points share a
 //! coordinate on the split axis, which clamped joint limits produce constantly, and its queries
-//! degrade in 6-8D; the immutable tree has neither problem but cannot grow. So each forest is a
-//! list of immutable trees of geometrically decreasing size plus a small linearly scanned
+//! degrade in 6-8D; static trees have neither problem but cannot grow. So each forest is a
+//! list of static trees of geometrically decreasing size plus a small linearly scanned
 //! buffer. Inserting a batch appends to the buffer; a full buffer becomes a tree, and trees of
 //! similar size are merged and rebuilt, so there are O(log n) trees and each point is rebuilt
 //! O(log n) times. Queries visit every tree and the buffer and keep the best results ordered
-//! by `(distance, id)`; distances equal a linear scan's, and among exactly tied points the
-//! choice is fixed by the trees' structure, a function of the insertion history alone.
+//! by `(distance, id)`; distances equal a linear scan's.
+//!
+//! Two kinds of tree: end-effector positions ([`TipForest`], 3D, nearest-one queries for goal
+//! voxels) use kiddo's `ImmutableKdTree`, where among exactly tied points the choice is fixed
+//! by the trees' structure, a function of the insertion history alone; the configuration
+//! embedding ([`ConfigForest`], 8D, k-NN queries for roadmap neighbours) uses our
+//! [`KdTree`], whose bounded depth-first search is exact, allocation-free and carries one
+//! neighbour list through all trees (kiddo's allocation-free radius visits were 2-3x slower
+//! in 8D: `docs/MODEL.md`, "Neighbour search").
 
-use kiddo::{Eytzinger, ImmutableKdTree, QueryScratch, SquaredEuclidean};
+use kiddo::{ImmutableKdTree, SquaredEuclidean};
 use rayon::prelude::*;
+
+pub use crate::kdtree::{KdTree, sq_dist};
 
 /// Largest neighbour count a query returns.
 pub const MAX_K: usize = 64;
@@ -34,7 +43,7 @@ impl Default for Neighbours {
 
 impl Neighbours {
     #[inline]
-    fn better(a: (f64, u32), b: (f64, u32)) -> bool {
+    pub fn better(a: (f64, u32), b: (f64, u32)) -> bool {
         a.0 < b.0 || (a.0 == b.0 && a.1 < b.1)
     }
 
@@ -89,25 +98,61 @@ impl Neighbours {
     }
 }
 
-#[inline]
-fn sq_dist<const K: usize>(a: &[f64; K], b: &[f64; K]) -> f64 {
-    let mut s = 0.0;
-    for i in 0..K {
-        let d = a[i] - b[i];
-        s += d * d;
-    }
-    s
+/// A static index a [`Forest`] is made of.
+pub trait StaticTree<const K: usize>: Sized + Send + Sync {
+    fn build(entries: &[(u32, [f64; K])]) -> Self;
+    fn size(&self) -> usize;
+    /// Appends the tree's entries (in any order) to `out`.
+    fn extend_entries(&self, out: &mut Vec<(u32, [f64; K])>);
 }
 
+impl<const K: usize> StaticTree<K> for ImmutableKdTree<f64, K> {
+    fn build(entries: &[(u32, [f64; K])]) -> Self {
+        ImmutableKdTree::<f64, K>::builder()
+            .with_parallel_construction_threshold(PARALLEL_BUILD)
+            .build_from_entries(entries)
+            .expect("finite coordinates build a tree")
+    }
+
+    fn size(&self) -> usize {
+        ImmutableKdTree::size(self)
+    }
+
+    fn extend_entries(&self, out: &mut Vec<(u32, [f64; K])>) {
+        out.extend(self.iter());
+    }
+}
+
+impl<const K: usize> StaticTree<K> for KdTree<K> {
+    fn build(entries: &[(u32, [f64; K])]) -> Self {
+        KdTree::build(entries)
+    }
+
+    fn size(&self) -> usize {
+        KdTree::size(self)
+    }
+
+    fn extend_entries(&self, out: &mut Vec<(u32, [f64; K])>) {
+        out.extend(self.entries());
+    }
+}
+
+/// End-effector positions: nearest-one queries on kiddo trees.
+pub type TipForest = Forest<3, ImmutableKdTree<f64, 3>>;
+
+/// The configuration embedding: k-NN queries on [`KdTree`]s.
+pub type ConfigForest = Forest<8, KdTree<8>>;
+
 /// A growing point set with nearest-neighbour queries.
-pub struct Forest<const K: usize> {
-    trees: Vec<ImmutableKdTree<f64, K>>,
+pub struct Forest<const K: usize, T: StaticTree<K>> {
+    /// Geometrically decreasing sizes, the largest first.
+    trees: Vec<T>,
     buffer: Vec<(u32, [f64; K])>,
     buffer_max: usize,
     len: usize,
 }
 
-impl<const K: usize> Forest<K> {
+impl<const K: usize, T: StaticTree<K>> Forest<K, T> {
     pub fn new(buffer_max: usize) -> Self {
         Self {
             trees: Vec::new(),
@@ -125,7 +170,7 @@ impl<const K: usize> Forest<K> {
         self.len == 0
     }
 
-    /// Number of immutable trees (for tests and diagnostics).
+    /// Number of static trees (for tests and diagnostics).
     pub fn tree_count(&self) -> usize {
         self.trees.len()
     }
@@ -139,20 +184,23 @@ impl<const K: usize> Forest<K> {
         }
         let fresh = std::mem::take(&mut self.buffer);
         self.buffer = Vec::with_capacity(self.buffer_max);
-        let mut tree = build(&fresh);
+        let mut tree = T::build(&fresh);
         while let Some(last) = self.trees.last() {
             if last.size() > 2 * tree.size() {
                 break;
             }
             let last = self.trees.pop().unwrap();
-            let mut all: Vec<(u32, [f64; K])> = last.iter().collect();
-            all.extend(tree.iter());
+            let mut all: Vec<(u32, [f64; K])> = Vec::with_capacity(last.size() + tree.size());
+            last.extend_entries(&mut all);
+            tree.extend_entries(&mut all);
             all.sort_unstable_by_key(|e| e.0);
-            tree = build(&all);
+            tree = T::build(&all);
         }
         self.trees.push(tree);
     }
+}
 
+impl<const K: usize> Forest<K, ImmutableKdTree<f64, K>> {
     /// The nearest point to `p`: `(squared distance, id)`. Among exactly tied points the
     /// answer is fixed by the trees' structure, which depends only on the insertion history.
     pub fn nearest_one(&self, p: &[f64; K]) -> Option<(f64, u32)> {
@@ -171,73 +219,32 @@ impl<const K: usize> Forest<K> {
         }
         best
     }
+}
 
+impl<const K: usize> Forest<K, KdTree<K>> {
     /// The `k` nearest points to each query, written to `out[i]` (ascending by distance, then
     /// id, exactly as a linear scan orders them). Runs on the current rayon pool and allocates
-    /// nothing per query: each tree is searched with kiddo's allocation-free radius visit
-    /// (reusable scratch per rayon job), the radius being the current k-th distance, or for the
-    /// first tree a multiple of the nearest distance, widened until `k` points are inside.
+    /// nothing per query: one list is carried from the largest tree to the smallest and then
+    /// through the buffer, each search pruned by the k-th distance the earlier ones left.
     pub fn nearest_n_batch(&self, queries: &[[f64; K]], k: usize, out: &mut [Neighbours]) {
         assert!((1..=MAX_K).contains(&k));
         assert!(out.len() >= queries.len());
         let out = &mut out[..queries.len()];
-        let trees = &self.trees;
-        let buffer = &self.buffer;
-        out.par_iter_mut().enumerate().for_each_init(
-            || None::<QueryScratch<Eytzinger, f64, K>>,
-            |scratch, (i, n)| {
-                let q = &queries[i];
-                n.len = 0;
-                for (id, p) in buffer {
-                    n.offer(k, (sq_dist(q, p), *id));
-                }
-                for t in trees {
-                    let sc =
-                        scratch.get_or_insert_with(|| t.create_scratch::<SquaredEuclidean<f64>>());
-                    let mut radius = if n.len == k {
-                        n.items[k - 1].0
-                    } else {
-                        let d1 = t
-                            .query(q)
-                            .nearest_one::<SquaredEuclidean<f64>>()
-                            .execute()
-                            .distance;
-                        (3.0 * d1).max(1e-9)
-                    };
-                    let saved = *n;
-                    loop {
-                        let mut seen = 0usize;
-                        t.query(q)
-                            .within::<SquaredEuclidean<f64>>(radius)
-                            .unsorted()
-                            .with_scratch(sc)
-                            .visit(|r| {
-                                seen += 1;
-                                n.offer(k, (r.distance, r.item));
-                            });
-                        // Complete once the k-th best lies inside the searched radius (points
-                        // outside it cannot beat it), or the whole tree was seen.
-                        if (n.len == k && n.items[k - 1].0 <= radius) || seen >= t.size() {
-                            break;
-                        }
-                        *n = saved;
-                        radius *= 2.0;
-                    }
-                }
-            },
-        );
+        out.par_iter_mut().enumerate().for_each(|(i, n)| {
+            let q = &queries[i];
+            n.len = 0;
+            for t in &self.trees {
+                t.knn_into(q, k, n);
+            }
+            for (id, p) in &self.buffer {
+                n.offer(k, (sq_dist(q, p), *id));
+            }
+        });
     }
 }
 
 /// Trees at least this large are built with rayon (the same recursion, so the same tree).
 const PARALLEL_BUILD: usize = 16_384;
-
-fn build<const K: usize>(entries: &[(u32, [f64; K])]) -> ImmutableKdTree<f64, K> {
-    ImmutableKdTree::<f64, K>::builder()
-        .with_parallel_construction_threshold(PARALLEL_BUILD)
-        .build_from_entries(entries)
-        .expect("finite coordinates build a tree")
-}
 
 #[cfg(test)]
 mod tests {
@@ -278,12 +285,14 @@ mod tests {
     #[test]
     fn knn_equals_linear_scan_with_duplicates_and_clamping() {
         let mut rng = Stream::new(&[61]);
-        let mut f: Forest<8> = Forest::new(64);
+        let mut f = ConfigForest::new(64);
+        let mut tips = Forest::<8, ImmutableKdTree<f64, 8>>::new(64);
         let mut all = Vec::new();
         for batch in 0..40 {
             let count = 1 + rng.below(300) as usize;
             let pts = clamped_points::<8>(&mut rng, count, all.len() as u32);
             f.insert(&pts);
+            tips.insert(&pts);
             all.extend_from_slice(&pts);
             let queries: Vec<[f64; 8]> = (0..50)
                 .map(|j| {
@@ -308,7 +317,7 @@ mod tests {
                 }
             }
             let q = queries[0];
-            let one = f.nearest_one(&q).unwrap();
+            let one = tips.nearest_one(&q).unwrap();
             assert_eq!(one.0, linear(&all, &q, 1)[0].0);
         }
         assert!(f.tree_count() <= 12, "{} trees", f.tree_count());
@@ -317,7 +326,7 @@ mod tests {
 
     #[test]
     fn nearest_one_among_duplicates_is_a_tied_point() {
-        let mut f: Forest<3> = Forest::new(4);
+        let mut f = TipForest::new(4);
         let pts: Vec<(u32, [f64; 3])> = (0..100).map(|i| (i, [1.0, 2.0, 3.0])).collect();
         f.insert(&pts[..50]);
         f.insert(&pts[50..]);

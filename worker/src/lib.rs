@@ -16,6 +16,7 @@ pub mod error;
 pub mod evaluate;
 pub mod forest;
 pub mod job_loop;
+pub mod kdtree;
 pub mod planner;
 pub mod result;
 pub mod roadmap;

@@ -29,7 +29,7 @@ use dexopt_common::robot::Config;
 use rayon::prelude::*;
 
 use crate::edge::{EdgeChecker, EdgeStats};
-use crate::forest::{Forest, MAX_K, Neighbours};
+use crate::forest::{ConfigForest, MAX_K, Neighbours, TipForest};
 use crate::result::{ArmResult, ConvergencePoint, PhaseTimes, Witness};
 use crate::roadmap::{Roadmap, START};
 use crate::settings::{PlannerSettings, Strategy};
@@ -175,8 +175,8 @@ pub fn run_arm(
     let walk = settings.walk_length as usize;
     let mut roadmap = Roadmap::new(goals, 0, opts.witnesses);
     roadmap.add(q0, s0.tip.into(), env.cell_of(&s0));
-    let mut forest8: Forest<8> = Forest::new(FOREST_BUFFER);
-    let mut forest3: Forest<3> = Forest::new(FOREST_BUFFER);
+    let mut forest8 = ConfigForest::new(FOREST_BUFFER);
+    let mut forest3 = TipForest::new(FOREST_BUFFER);
     forest8.insert(&[(START, embed(&q0, settings.w_rot, settings.w_k))]);
     forest3.insert(&[(START, s0.tip.into())]);
 
@@ -517,7 +517,7 @@ struct WalkContext<'a> {
 fn sample(
     cx: &WalkContext<'_>,
     roadmap: &Roadmap,
-    forest3: &Forest<3>,
+    forest3: &TipForest,
     mut rng: Stream,
     slot: &mut Slot,
 ) {

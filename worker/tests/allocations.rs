@@ -78,9 +78,9 @@ fn allocations_per_node_are_negligible() {
 
 #[test]
 fn kd_forest_queries() {
-    use dexopt_worker::forest::{Forest, Neighbours};
-    let mut f3: Forest<3> = Forest::new(128);
-    let mut f8: Forest<8> = Forest::new(128);
+    use dexopt_worker::forest::{ConfigForest, Neighbours, TipForest};
+    let mut f3 = TipForest::new(128);
+    let mut f8 = ConfigForest::new(128);
     let mut rng = dexopt_common::rng::Stream::new(&[5]);
     for b in 0..20u32 {
         let p3: Vec<(u32, [f64; 3])> = (0..1000)

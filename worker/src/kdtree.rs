@@ -1,0 +1,337 @@
+//! A static kd-tree for exact k-nearest-neighbour queries in the configuration embedding.
+//!
+//! kiddo's allocation-free query is a radius visit, so an exact k-NN query with it has to guess
+//! a radius and start again when fewer than `k` points fall inside; in 8D the ball's volume
+//! grows with the eighth power of the guess and the guesses cost two to three times a
+//! best-bound search (`docs/MODEL.md`, "Neighbour search"). This tree answers k-NN queries
+//! depth first, nearer child first, pruning with the current k-th distance of a caller-owned
+//! [`Neighbours`] list, so that one list can be carried through every tree of a forest (each
+//! tree then starts from the bound the larger trees left) and nothing is allocated per query.
+//!
+//! Splits are at the median of the dimension of largest spread, ordered by `(coordinate, id)`,
+//! so the tree is a function of its point set alone (not of the input order or of how many
+//! threads built it). Pruning is exact: the bound of a cell is summed like a point's distance
+//! ([`sq_dist`]), from per-dimension offsets that are never larger than the point's own, so
+//! by the monotonicity of rounded arithmetic it never exceeds the computed distance of any
+//! point in the cell, and a pruned cell holds no point that could enter the list.
+
+use crate::forest::Neighbours;
+
+/// Points per leaf at most (16 measured best for the 8D embedding, against 8 and 32).
+const LEAF: usize = 16;
+
+/// Subtrees at least this large are built on two rayon tasks (the same tree).
+const PARALLEL_BUILD: usize = 16_384;
+
+/// Marks a leaf in [`Node::dim`].
+const IS_LEAF: u32 = u32::MAX;
+
+/// The squared Euclidean distance, summed in dimension order. Everything that compares
+/// neighbour distances uses this one function, so equal inputs give equal bits.
+#[inline]
+pub fn sq_dist<const K: usize>(a: &[f64; K], b: &[f64; K]) -> f64 {
+    let mut s = 0.0;
+    for i in 0..K {
+        let d = a[i] - b[i];
+        s += d * d;
+    }
+    s
+}
+
+#[derive(Clone, Copy, Debug, Default)]
+struct Node {
+    /// Split dimension, or [`IS_LEAF`].
+    dim: u32,
+    /// Index of the right child (the left child follows its parent).
+    right: u32,
+    /// Leaf: the point range `start..end`.
+    start: u32,
+    end: u32,
+    /// Left points have `coordinate <= split`, right points `>= split`.
+    split: f64,
+}
+
+/// A static kd-tree over `(id, point)` entries.
+#[derive(Clone, Debug)]
+pub struct KdTree<const K: usize> {
+    points: Vec<[f64; K]>,
+    ids: Vec<u32>,
+    nodes: Vec<Node>,
+}
+
+/// Nodes of a subtree over `m` points (a function of `m` alone, so subtrees can be laid out in
+/// pre-order before they are built).
+fn node_count(m: usize) -> usize {
+    if m <= LEAF {
+        1
+    } else {
+        1 + node_count(m / 2) + node_count(m - m / 2)
+    }
+}
+
+impl<const K: usize> KdTree<K> {
+    /// Builds the tree; coordinates must be finite.
+    pub fn build(entries: &[(u32, [f64; K])]) -> Self {
+        let mut e = entries.to_vec();
+        let mut nodes = vec![Node::default(); node_count(e.len().max(1))];
+        build_rec(&mut e, 0, 0, &mut nodes);
+        Self {
+            points: e.iter().map(|x| x.1).collect(),
+            ids: e.iter().map(|x| x.0).collect(),
+            nodes,
+        }
+    }
+
+    pub fn size(&self) -> usize {
+        self.ids.len()
+    }
+
+    /// The tree's entries, in leaf order.
+    pub fn entries(&self) -> impl Iterator<Item = (u32, [f64; K])> + '_ {
+        self.ids.iter().copied().zip(self.points.iter().copied())
+    }
+
+    /// Heap bytes held.
+    pub fn heap_bytes(&self) -> usize {
+        self.points.capacity() * std::mem::size_of::<[f64; K]>()
+            + self.ids.capacity() * 4
+            + self.nodes.capacity() * std::mem::size_of::<Node>()
+    }
+
+    /// Offers every point that can enter `nb` (the `k` best by `(distance, id)`) to it.
+    #[inline]
+    pub fn knn_into(&self, q: &[f64; K], k: usize, nb: &mut Neighbours) {
+        if self.ids.is_empty() {
+            return;
+        }
+        let mut off = [0.0; K];
+        self.search(0, &mut off, q, k, nb);
+    }
+
+    fn search(&self, n: usize, off: &mut [f64; K], q: &[f64; K], k: usize, nb: &mut Neighbours) {
+        let node = self.nodes[n];
+        if node.dim == IS_LEAF {
+            for i in node.start as usize..node.end as usize {
+                let d = sq_dist(q, &self.points[i]);
+                nb.offer(k, (d, self.ids[i]));
+            }
+            return;
+        }
+        let dim = node.dim as usize;
+        let diff = q[dim] - node.split;
+        let (near, far) = if diff < 0.0 {
+            (n + 1, node.right as usize)
+        } else {
+            (node.right as usize, n + 1)
+        };
+        self.search(near, off, q, k, nb);
+        let old = off[dim];
+        off[dim] = diff;
+        // The far cell's bound, summed like a distance (see the module docs).
+        let mut bound = 0.0;
+        for d in off.iter() {
+            bound += d * d;
+        }
+        if nb.len < k || bound <= nb.items[k - 1].0 {
+            self.search(far, off, q, k, nb);
+        }
+        off[dim] = old;
+    }
+}
+
+/// Builds the subtree over `e` (points `offset..offset + e.len()` of the tree) into
+/// `nodes[0..node_count(e.len())]`.
+fn build_rec<const K: usize>(
+    e: &mut [(u32, [f64; K])],
+    offset: usize,
+    me: usize,
+    nodes: &mut [Node],
+) {
+    let m = e.len();
+    if m <= LEAF {
+        nodes[0] = Node {
+            dim: IS_LEAF,
+            right: 0,
+            start: offset as u32,
+            end: (offset + m) as u32,
+            split: 0.0,
+        };
+        return;
+    }
+    let mut lo = [f64::INFINITY; K];
+    let mut hi = [f64::NEG_INFINITY; K];
+    for (_, p) in e.iter() {
+        for d in 0..K {
+            lo[d] = lo[d].min(p[d]);
+            hi[d] = hi[d].max(p[d]);
+        }
+    }
+    let mut dim = 0;
+    for d in 1..K {
+        if hi[d] - lo[d] > hi[dim] - lo[dim] {
+            dim = d;
+        }
+    }
+    let mid = m / 2;
+    // A total order, so the two halves are the same sets whatever the selection algorithm.
+    e.select_nth_unstable_by(mid, |a, b| {
+        a.1[dim].total_cmp(&b.1[dim]).then(a.0.cmp(&b.0))
+    });
+    let split = e[mid].1[dim];
+    let left_nodes = node_count(mid);
+    let (head, rest) = nodes.split_at_mut(1);
+    let (left_n, right_n) = rest.split_at_mut(left_nodes);
+    head[0] = Node {
+        dim: dim as u32,
+        right: (me + 1 + left_nodes) as u32,
+        start: 0,
+        end: 0,
+        split,
+    };
+    let (l, r) = e.split_at_mut(mid);
+    if m >= PARALLEL_BUILD {
+        rayon::join(
+            || build_rec(l, offset, me + 1, left_n),
+            || build_rec(r, offset + mid, me + 1 + left_nodes, right_n),
+        );
+    } else {
+        build_rec(l, offset, me + 1, left_n);
+        build_rec(r, offset + mid, me + 1 + left_nodes, right_n);
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use dexopt_common::rng::Stream;
+
+    fn linear<const K: usize>(pts: &[(u32, [f64; K])], q: &[f64; K], k: usize) -> Vec<(f64, u32)> {
+        let mut v: Vec<(f64, u32)> = pts.iter().map(|(id, p)| (sq_dist(q, p), *id)).collect();
+        v.sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
+        v.truncate(k);
+        v
+    }
+
+    /// Random points on a coarse lattice (many exact ties and duplicates) or continuous.
+    fn points<const K: usize>(rng: &mut Stream, n: usize, lattice: bool) -> Vec<(u32, [f64; K])> {
+        (0..n)
+            .map(|i| {
+                let mut p = [0.0; K];
+                for c in p.iter_mut() {
+                    *c = if lattice {
+                        rng.below(5) as f64
+                    } else {
+                        rng.range(-10.0, 10.0)
+                    };
+                }
+                // Ids not in insertion order.
+                ((i as u32).wrapping_mul(2_654_435_761) >> 4, p)
+            })
+            .collect()
+    }
+
+    #[test]
+    fn knn_equals_a_linear_scan() {
+        for (seed, lattice) in [(71u64, false), (72, true)] {
+            let mut rng = Stream::new(&[seed]);
+            for n in [1usize, 7, 16, 17, 100, 3000] {
+                let pts = points::<8>(&mut rng, n, lattice);
+                let tree = KdTree::build(&pts);
+                assert_eq!(tree.size(), n);
+                for j in 0..60 {
+                    let q = if j % 3 == 0 {
+                        pts[rng.below(n as u64) as usize].1
+                    } else {
+                        let mut q = [0.0; 8];
+                        for c in q.iter_mut() {
+                            *c = rng.range(-12.0, 12.0);
+                        }
+                        q
+                    };
+                    for k in [1usize, 3, 34, 64] {
+                        let mut nb = Neighbours::default();
+                        tree.knn_into(&q, k, &mut nb);
+                        assert_eq!(
+                            nb.as_slice(),
+                            &linear(&pts, &q, k)[..],
+                            "seed {seed} n {n} k {k}"
+                        );
+                    }
+                }
+            }
+        }
+    }
+
+    /// One list carried through several trees gives the k best of their union.
+    #[test]
+    fn a_shared_list_merges_trees_exactly() {
+        let mut rng = Stream::new(&[73]);
+        let pts = points::<8>(&mut rng, 5000, true);
+        let trees: Vec<KdTree<8>> = [0..3000, 3000..4500, 4500..4990, 4990..5000]
+            .into_iter()
+            .map(|r| KdTree::build(&pts[r]))
+            .collect();
+        for _ in 0..200 {
+            let q = pts[rng.below(5000) as usize].1;
+            let mut nb = Neighbours::default();
+            for t in &trees {
+                t.knn_into(&q, 40, &mut nb);
+            }
+            assert_eq!(nb.as_slice(), &linear(&pts, &q, 40)[..], "seed 73");
+        }
+    }
+
+    /// The tree is a function of the point set: input order and thread count do not matter.
+    #[test]
+    fn structure_depends_on_the_point_set_alone() {
+        let mut rng = Stream::new(&[74]);
+        let pts = points::<8>(&mut rng, 40_000, true);
+        let serial = rayon::ThreadPoolBuilder::new()
+            .num_threads(1)
+            .build()
+            .unwrap()
+            .install(|| KdTree::build(&pts));
+        let mut reversed = pts.clone();
+        reversed.reverse();
+        let par = rayon::ThreadPoolBuilder::new()
+            .num_threads(3)
+            .build()
+            .unwrap()
+            .install(|| KdTree::build(&reversed));
+        let a: Vec<u32> = serial.entries().map(|e| e.0).collect();
+        let b: Vec<u32> = par.entries().map(|e| e.0).collect();
+        let leaves = |t: &KdTree<8>| {
+            t.nodes
+                .iter()
+                .map(|n| (n.dim, n.right, n.start, n.end, n.split.to_bits()))
+                .collect::<Vec<_>>()
+        };
+        assert_eq!(leaves(&serial), leaves(&par));
+        // Same leaves hold the same sets (their order inside a leaf may differ).
+        for n in serial.nodes.iter().filter(|n| n.dim == IS_LEAF) {
+            let r = n.start as usize..n.end as usize;
+            let mut x = a[r.clone()].to_vec();
+            let mut y = b[r].to_vec();
+            x.sort_unstable();
+            y.sort_unstable();
+            assert_eq!(x, y);
+        }
+    }
+
+    #[test]
+    fn node_count_matches_the_layout() {
+        for m in [1usize, 16, 17, 33, 1000, 12_345] {
+            let pts: Vec<(u32, [f64; 2])> = (0..m as u32).map(|i| (i, [i as f64, 0.0])).collect();
+            let t = KdTree::build(&pts);
+            assert_eq!(t.nodes.len(), node_count(m));
+            assert_eq!(
+                t.nodes
+                    .iter()
+                    .filter(|n| n.dim == IS_LEAF)
+                    .map(|n| n.end - n.start)
+                    .sum::<u32>() as usize,
+                m
+            );
+        }
+    }
+}
