@@ -17,8 +17,8 @@
 
 use crate::forest::Neighbours;
 
-/// Points per leaf at most (16 measured best for the 8D embedding, against 8 and 32).
-const LEAF: usize = 16;
+/// Points per leaf at most (32 measured best for the 8D embedding, against 8, 16 and 64).
+const LEAF: usize = 32;
 
 /// Subtrees at least this large are built on two rayon tasks (the same tree).
 const PARALLEL_BUILD: usize = 16_384;
@@ -234,7 +234,7 @@ mod tests {
     fn knn_equals_a_linear_scan() {
         for (seed, lattice) in [(71u64, false), (72, true)] {
             let mut rng = Stream::new(&[seed]);
-            for n in [1usize, 7, 16, 17, 100, 3000] {
+            for n in [1usize, 7, 32, 33, 100, 3000] {
                 let pts = points::<8>(&mut rng, n, lattice);
                 let tree = KdTree::build(&pts);
                 assert_eq!(tree.size(), n);
