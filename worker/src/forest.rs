@@ -100,17 +100,17 @@ impl Neighbours {
 
 /// A static index a [`Forest`] is made of.
 pub trait StaticTree<const K: usize>: Sized + Send + Sync {
-    fn build(entries: &[(u32, [f64; K])]) -> Self;
+    fn build(entries: Vec<(u32, [f64; K])>) -> Self;
     fn size(&self) -> usize;
     /// Appends the tree's entries (in any order) to `out`.
     fn extend_entries(&self, out: &mut Vec<(u32, [f64; K])>);
 }
 
 impl<const K: usize> StaticTree<K> for ImmutableKdTree<f64, K> {
-    fn build(entries: &[(u32, [f64; K])]) -> Self {
+    fn build(entries: Vec<(u32, [f64; K])>) -> Self {
         ImmutableKdTree::<f64, K>::builder()
             .with_parallel_construction_threshold(PARALLEL_BUILD)
-            .build_from_entries(entries)
+            .build_from_entries(&entries)
             .expect("finite coordinates build a tree")
     }
 
@@ -124,7 +124,7 @@ impl<const K: usize> StaticTree<K> for ImmutableKdTree<f64, K> {
 }
 
 impl<const K: usize> StaticTree<K> for KdTree<K> {
-    fn build(entries: &[(u32, [f64; K])]) -> Self {
+    fn build(entries: Vec<(u32, [f64; K])>) -> Self {
         KdTree::build(entries)
     }
 
@@ -133,7 +133,7 @@ impl<const K: usize> StaticTree<K> for KdTree<K> {
     }
 
     fn extend_entries(&self, out: &mut Vec<(u32, [f64; K])>) {
-        out.extend(self.entries());
+        out.extend_from_slice(self.entries());
     }
 }
 
@@ -182,21 +182,21 @@ impl<const K: usize, T: StaticTree<K>> Forest<K, T> {
         if self.buffer.len() < self.buffer_max {
             return;
         }
-        let fresh = std::mem::take(&mut self.buffer);
-        self.buffer = Vec::with_capacity(self.buffer_max);
-        let mut tree = T::build(&fresh);
+        let mut pending = std::mem::replace(&mut self.buffer, Vec::with_capacity(self.buffer_max));
+        // Trees of similar size are merged before anything is built (one build, and each
+        // merged tree is freed before the next one, which keeps the peak memory down); a
+        // merged set is built in id order, a fresh buffer in insertion order.
         while let Some(last) = self.trees.last() {
-            if last.size() > 2 * tree.size() {
+            if last.size() > 2 * pending.len() {
                 break;
             }
             let last = self.trees.pop().unwrap();
-            let mut all: Vec<(u32, [f64; K])> = Vec::with_capacity(last.size() + tree.size());
-            last.extend_entries(&mut all);
-            tree.extend_entries(&mut all);
-            all.sort_unstable_by_key(|e| e.0);
-            tree = T::build(&all);
+            pending.reserve(last.size());
+            last.extend_entries(&mut pending);
+            drop(last);
+            pending.sort_unstable_by_key(|e| e.0);
         }
-        self.trees.push(tree);
+        self.trees.push(T::build(pending));
     }
 }
 

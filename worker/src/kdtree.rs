@@ -54,8 +54,8 @@ struct Node {
 /// A static kd-tree over `(id, point)` entries.
 #[derive(Clone, Debug)]
 pub struct KdTree<const K: usize> {
-    points: Vec<[f64; K]>,
-    ids: Vec<u32>,
+    /// The entries, permuted into leaf order (built in place, so a build needs no copy).
+    entries: Vec<(u32, [f64; K])>,
     nodes: Vec<Node>,
 }
 
@@ -70,38 +70,32 @@ fn node_count(m: usize) -> usize {
 }
 
 impl<const K: usize> KdTree<K> {
-    /// Builds the tree; coordinates must be finite.
-    pub fn build(entries: &[(u32, [f64; K])]) -> Self {
-        let mut e = entries.to_vec();
-        let mut nodes = vec![Node::default(); node_count(e.len().max(1))];
-        build_rec(&mut e, 0, 0, &mut nodes);
-        Self {
-            points: e.iter().map(|x| x.1).collect(),
-            ids: e.iter().map(|x| x.0).collect(),
-            nodes,
-        }
+    /// Builds the tree over `entries`, reordering them in place; coordinates must be finite.
+    pub fn build(mut entries: Vec<(u32, [f64; K])>) -> Self {
+        let mut nodes = vec![Node::default(); node_count(entries.len().max(1))];
+        build_rec(&mut entries, 0, 0, &mut nodes);
+        Self { entries, nodes }
     }
 
     pub fn size(&self) -> usize {
-        self.ids.len()
+        self.entries.len()
     }
 
     /// The tree's entries, in leaf order.
-    pub fn entries(&self) -> impl Iterator<Item = (u32, [f64; K])> + '_ {
-        self.ids.iter().copied().zip(self.points.iter().copied())
+    pub fn entries(&self) -> &[(u32, [f64; K])] {
+        &self.entries
     }
 
     /// Heap bytes held.
     pub fn heap_bytes(&self) -> usize {
-        self.points.capacity() * std::mem::size_of::<[f64; K]>()
-            + self.ids.capacity() * 4
+        self.entries.capacity() * std::mem::size_of::<(u32, [f64; K])>()
             + self.nodes.capacity() * std::mem::size_of::<Node>()
     }
 
     /// Offers every point that can enter `nb` (the `k` best by `(distance, id)`) to it.
     #[inline]
     pub fn knn_into(&self, q: &[f64; K], k: usize, nb: &mut Neighbours) {
-        if self.ids.is_empty() {
+        if self.entries.is_empty() {
             return;
         }
         let mut off = [0.0; K];
@@ -111,9 +105,8 @@ impl<const K: usize> KdTree<K> {
     fn search(&self, n: usize, off: &mut [f64; K], q: &[f64; K], k: usize, nb: &mut Neighbours) {
         let node = self.nodes[n];
         if node.dim == IS_LEAF {
-            for i in node.start as usize..node.end as usize {
-                let d = sq_dist(q, &self.points[i]);
-                nb.offer(k, (d, self.ids[i]));
+            for (id, p) in &self.entries[node.start as usize..node.end as usize] {
+                nb.offer(k, (sq_dist(q, p), *id));
             }
             return;
         }
@@ -236,7 +229,7 @@ mod tests {
             let mut rng = Stream::new(&[seed]);
             for n in [1usize, 7, 32, 33, 100, 3000] {
                 let pts = points::<8>(&mut rng, n, lattice);
-                let tree = KdTree::build(&pts);
+                let tree = KdTree::build(pts.clone());
                 assert_eq!(tree.size(), n);
                 for j in 0..60 {
                     let q = if j % 3 == 0 {
@@ -269,7 +262,7 @@ mod tests {
         let pts = points::<8>(&mut rng, 5000, true);
         let trees: Vec<KdTree<8>> = [0..3000, 3000..4500, 4500..4990, 4990..5000]
             .into_iter()
-            .map(|r| KdTree::build(&pts[r]))
+            .map(|r| KdTree::build(pts[r].to_vec()))
             .collect();
         for _ in 0..200 {
             let q = pts[rng.below(5000) as usize].1;
@@ -290,16 +283,16 @@ mod tests {
             .num_threads(1)
             .build()
             .unwrap()
-            .install(|| KdTree::build(&pts));
+            .install(|| KdTree::build(pts.clone()));
         let mut reversed = pts.clone();
         reversed.reverse();
         let par = rayon::ThreadPoolBuilder::new()
             .num_threads(3)
             .build()
             .unwrap()
-            .install(|| KdTree::build(&reversed));
-        let a: Vec<u32> = serial.entries().map(|e| e.0).collect();
-        let b: Vec<u32> = par.entries().map(|e| e.0).collect();
+            .install(|| KdTree::build(reversed));
+        let a: Vec<u32> = serial.entries().iter().map(|e| e.0).collect();
+        let b: Vec<u32> = par.entries().iter().map(|e| e.0).collect();
         let leaves = |t: &KdTree<8>| {
             t.nodes
                 .iter()
@@ -322,7 +315,7 @@ mod tests {
     fn node_count_matches_the_layout() {
         for m in [1usize, 16, 17, 33, 1000, 12_345] {
             let pts: Vec<(u32, [f64; 2])> = (0..m as u32).map(|i| (i, [i as f64, 0.0])).collect();
-            let t = KdTree::build(&pts);
+            let t = KdTree::build(pts);
             assert_eq!(t.nodes.len(), node_count(m));
             assert_eq!(
                 t.nodes
