@@ -224,21 +224,27 @@ async fn one_and_three_workers_follow_the_sequential_trajectory() {
 async fn a_killed_worker_loses_nothing() {
     let (s, _) = settings(8);
     let want = reference(&s);
-    let mut c = cluster(2, 8, 150).await;
-    // Wait until both workers hold a job, then kill one of them.
+    // One worker alone, killed while it holds its first lease: the first iteration's job,
+    // which the run needs, so the lease must be re-queued. (Killing "one of two busy workers"
+    // raced: the victim could by then hold a speculative job that was later cancelled, whose
+    // expired lease is rightly dropped, not re-queued.) Jobs take milliseconds, so the lease
+    // is polled every millisecond.
+    let mut c = cluster(1, 8, 150).await;
     let t0 = std::time::Instant::now();
     loop {
-        let leased = c.hub.scheduler.lock().unwrap().counts().leased;
-        if leased >= 2 {
+        let counts = c.hub.scheduler.lock().unwrap().counts();
+        if counts.leased >= 1 {
+            assert_eq!(counts.done, 0, "the first lease was missed: {counts:?}");
             break;
         }
         assert!(
             t0.elapsed() < Duration::from_secs(60),
-            "workers never leased jobs"
+            "the worker never leased a job"
         );
-        tokio::time::sleep(Duration::from_millis(20)).await;
+        tokio::time::sleep(Duration::from_millis(1)).await;
     }
     c.workers.remove(0).abort();
+    c.workers.push(spawn_worker(c.addr, 1, c.stop.subscribe()));
     let state = c.driver.await.unwrap().unwrap();
     assert_eq!(state.iteration, 8);
     let counts = c.hub.scheduler.lock().unwrap().counts();
@@ -253,5 +259,4 @@ async fn a_killed_worker_loses_nothing() {
     assert_eq!(&trajectory(&*c.store).await, want);
     no_evaluation_missing_or_duplicated(&*c.store).await;
     let _ = c.stop.send(true);
-    let _ = c.addr;
 }
