@@ -186,6 +186,7 @@ impl<const K: usize, T: StaticTree<K>> Forest<K, T> {
         // Trees of similar size are merged before anything is built (one build, and each
         // merged tree is freed before the next one, which keeps the peak memory down); a
         // merged set is built in id order, a fresh buffer in insertion order.
+        let mut merged = false;
         while let Some(last) = self.trees.last() {
             if last.size() > 2 * pending.len() {
                 break;
@@ -193,7 +194,9 @@ impl<const K: usize, T: StaticTree<K>> Forest<K, T> {
             let last = self.trees.pop().unwrap();
             pending.reserve(last.size());
             last.extend_entries(&mut pending);
-            drop(last);
+            merged = true;
+        }
+        if merged {
             pending.sort_unstable_by_key(|e| e.0);
         }
         self.trees.push(T::build(pending));

@@ -29,7 +29,7 @@ use dexopt_common::robot::Config;
 use rayon::prelude::*;
 
 use crate::edge::{EdgeChecker, EdgeStats};
-use crate::forest::{ConfigForest, MAX_K, Neighbours, TipForest};
+use crate::forest::{ConfigForest, MAX_K, Neighbours, TipForest, sq_dist};
 use crate::result::{ArmResult, ConvergencePoint, PhaseTimes, Witness};
 use crate::roadmap::{Roadmap, START};
 use crate::settings::{PlannerSettings, Strategy};
@@ -351,12 +351,7 @@ pub fn run_arm(
                         if free_index[m].0 == si {
                             break;
                         }
-                        let mut d = 0.0;
-                        for a in 0..8 {
-                            let x = e[a] - me[a];
-                            d += x * x;
-                        }
-                        cands.offer(k, (d, BATCH | m as u32));
+                        cands.offer(k, (sq_dist(e, me), BATCH | m as u32));
                     }
                     for &(_, nb) in cands.as_slice() {
                         let (root, qn, sn) = if nb & BATCH == 0 {
