@@ -252,14 +252,8 @@ const PARALLEL_BUILD: usize = 16_384;
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::kdtree::linear;
     use dexopt_common::rng::Stream;
-
-    fn linear<const K: usize>(pts: &[(u32, [f64; K])], q: &[f64; K], k: usize) -> Vec<(f64, u32)> {
-        let mut v: Vec<(f64, u32)> = pts.iter().map(|(id, p)| (sq_dist(q, p), *id)).collect();
-        v.sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
-        v.truncate(k);
-        v
-    }
 
     /// Points with heavy duplication and clamped coordinates, as joint limits produce.
     fn clamped_points<const K: usize>(

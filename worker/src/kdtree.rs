@@ -193,17 +193,23 @@ fn build_rec<const K: usize>(
     }
 }
 
+/// The oracle of the neighbour tests: the `k` best `(distance, id)` by a linear scan.
+#[cfg(test)]
+pub(crate) fn linear<const K: usize>(
+    pts: &[(u32, [f64; K])],
+    q: &[f64; K],
+    k: usize,
+) -> Vec<(f64, u32)> {
+    let mut v: Vec<(f64, u32)> = pts.iter().map(|(id, p)| (sq_dist(q, p), *id)).collect();
+    v.sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
+    v.truncate(k);
+    v
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
     use dexopt_common::rng::Stream;
-
-    fn linear<const K: usize>(pts: &[(u32, [f64; K])], q: &[f64; K], k: usize) -> Vec<(f64, u32)> {
-        let mut v: Vec<(f64, u32)> = pts.iter().map(|(id, p)| (sq_dist(q, p), *id)).collect();
-        v.sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
-        v.truncate(k);
-        v
-    }
 
     /// Random points on a coarse lattice (many exact ties and duplicates) or continuous.
     fn points<const K: usize>(rng: &mut Stream, n: usize, lattice: bool) -> Vec<(u32, [f64; K])> {
