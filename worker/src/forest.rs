@@ -20,6 +20,7 @@
 use kiddo::{ImmutableKdTree, SquaredEuclidean};
 use rayon::prelude::*;
 
+use crate::kdtree::PARALLEL_BUILD;
 pub use crate::kdtree::{KdTree, sq_dist};
 
 /// Largest neighbour count a query returns.
@@ -245,9 +246,6 @@ impl<const K: usize> Forest<K, KdTree<K>> {
         });
     }
 }
-
-/// Trees at least this large are built with rayon (the same recursion, so the same tree).
-const PARALLEL_BUILD: usize = 16_384;
 
 #[cfg(test)]
 mod tests {

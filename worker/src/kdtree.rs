@@ -20,8 +20,9 @@ use crate::forest::Neighbours;
 /// Points per leaf at most (32 measured best for the 8D embedding, against 8, 16 and 64).
 const LEAF: usize = 32;
 
-/// Subtrees at least this large are built on two rayon tasks (the same tree).
-const PARALLEL_BUILD: usize = 16_384;
+/// Trees (ours: subtrees) at least this large are built on rayon tasks; both kinds of tree
+/// run the same recursion in parallel as serially, so they are the same trees.
+pub(crate) const PARALLEL_BUILD: usize = 16_384;
 
 /// Marks a leaf in [`Node::dim`].
 const IS_LEAF: u32 = u32::MAX;
