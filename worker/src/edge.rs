@@ -8,15 +8,18 @@
 //! bound `sum_j B_j |dq_j|` (per-joint constants `B_j`) and, when the path stays on one branch
 //! of the segment-length formula, a second-order bound: the measured largest difference of the
 //! two ends' points plus half a bound on the second derivative of any point along the path
-//! (`docs/MODEL.md`, "Local paths", has both derivations). The edge is split into
-//! `n = ceil(D / resolution)` equal steps; a long edge first checks eight anchor steps spread
-//! along it (a colliding edge is then usually rejected early); then each gap is bisected: a sub-interval whose two end configurations both have clearance at
-//! least `r_max + 2 half_diagonal + D_sub / 2` at every sample point is certified free
-//! (any configuration between them lies within `D_sub / 2` of one of them), otherwise its
-//! midpoint is collision-checked with the full rule and both halves recurse, down to single
-//! steps. When the *body* (the samples that are never within tip contact of the tip anywhere on
-//! the edge) is clear by `r_max + 2 half_diagonal + D / 2` at both ends, it is certified for the
-//! whole edge and the midpoints only check the tip region.
+//! (`docs/MODEL.md`, "Local paths", has both derivations). Where that remainder dominates,
+//! the edge is first halved at its middle configuration (checked), recursively, since a
+//! piece's remainder shrinks with its square (at most [`MAX_SPLIT_DEPTH`] levels). Each piece
+//! is divided into `n = ceil(D / resolution)` equal steps; a long piece first checks eight
+//! anchor steps spread along it (a colliding edge is then usually rejected early); then each
+//! gap is bisected: a sub-interval whose two end configurations both have clearance at least
+//! `r_max + 2 half_diagonal + D_sub / 2` at every sample point is certified free (any
+//! configuration between them lies within `D_sub / 2` of one of them), otherwise its midpoint
+//! is collision-checked with the full rule and both halves recurse, down to single steps.
+//! When the *body* (the samples that are never within tip contact of the tip anywhere on the
+//! piece) is clear by `r_max + 2 half_diagonal + D / 2` at both ends, it is certified for the
+//! whole piece and the midpoints only check the tip region.
 
 use dexopt_common::collision::{ClearanceGrid, CollisionRule};
 use dexopt_common::kinematics::{ArmKinematics, ArmShape, SegmentLengths};
@@ -37,8 +40,24 @@ pub struct EdgeChecker {
 const ANCHORS: usize = 8;
 const ANCHOR_ORDER: [usize; ANCHORS - 1] = [4, 2, 6, 1, 3, 5, 7];
 
+/// A piece of an edge is halved while half its second-order remainder exceeds this many times
+/// its measured end motion plus the resolution, at most this many times.
+const SPLIT_RATIO: f64 = 1.0;
+const MAX_SPLIT_DEPTH: u32 = 6;
+
+/// How one piece of an edge is checked.
+#[derive(Clone, Copy, Debug, PartialEq)]
+enum Piece {
+    /// Its bound is within one resolution step: nothing between the ends to check.
+    Trivial,
+    /// Checked at its middle configuration, then as two pieces.
+    Split,
+    /// `n` steps of at most `d / n <= resolution` each.
+    Steps { d: f64, n: u32 },
+}
+
 /// Knot spacing (mm) of [`EdgeChecker::end_difference`].
-const KNOT_SPACING: f64 = 2.5;
+const KNOT_SPACING: f64 = 4.0;
 
 /// The parts of the second-order bound of one edge, per unit of the path parameter.
 #[derive(Clone, Copy, Debug)]
@@ -189,10 +208,17 @@ impl EdgeChecker {
         let wb = ma * w1 + ka * ua;
         let dwb = a2 * wb + 2.0 * a3 * ua + a2 * (a3 * ma + ka * ua);
         let wc = a5 * kc * mc + a6 * mc + kc * uab;
-        let dwc = a5 * wc + 2.0 * a6 * uab + a5 * (a6 * mc + kc * uab);
         let region_a = a2 * (w1 + a3) * ma * ma / 2.0 + w1 * w1 * ma * ma * ma / 3.0;
         let region_b = mb * (dwb + wb * wb);
-        let region_c = mc * (dwb + wb * wc + dwc + (wb + wc) * (wb + wc));
+        // In region C the local terms grow linearly with the local arc length `sigma`:
+        // |w_C| <= c0 + g sigma and |w_C'| <= d0 + h sigma, so the integrand
+        // dwb + wb |w_C| + |w_C'| + (wb + |w_C|)^2 is integrated exactly over 0 ..= mc.
+        let (c0, g) = (kc * uab, a5 * kc + a6);
+        let (d0, h) = (2.0 * uab * (a5 * kc + a6), a5 * (g + a6));
+        let w0 = wb + c0;
+        let region_c = mc * (dwb + wb * c0 + d0 + w0 * w0)
+            + 0.5 * mc * mc * (wb * g + h + 2.0 * w0 * g)
+            + mc * mc * mc * g * g / 3.0;
         // Where a region boundary moves, the frame's velocity jumps across it.
         let boundaries = ka * ua * ua + kc * uab * uab;
         let curvature = qa[2].abs().max(qa[5].abs()) + qb[2].abs().max(qb[5].abs());
@@ -205,17 +231,16 @@ impl EdgeChecker {
     }
 
     /// An upper bound on `max_s |p_b(s) - p_a(s)|` over `0 <= s <= min(L_a, L_b)`, from the
-    /// differences of points `e` and tangents `tau` at knots: between knots `|e'| = |tau|`
-    /// grows at most by the two curvatures' sum `k` per mm, so within `u` of a knot
-    /// `|e| <= |e_knot| + u |tau_knot| + k u^2 / 2`, and every point is within half a knot
-    /// spacing of one.
+    /// differences `e` of the two shapes' points at `m` equally spaced knots (spacing `h` at
+    /// most [`KNOT_SPACING`]): `e` is continuously differentiable with `|e''| = |tau_b' -
+    /// tau_a'|` at most the sum `k` of the two curvatures (almost everywhere), so between two
+    /// knots `e` differs from its linear interpolation by at most `k h^2 / 8`, and the
+    /// interpolation is no longer than the longer knot difference.
     fn end_difference(sa: &ArmShape, sb: &ArmShape, curvature: f64) -> f64 {
         let end = sa.length().min(sb.length());
         let m = (end / KNOT_SPACING).ceil().max(1.0);
-        let half = 0.5 * end / m;
-        let slack = 0.5 * curvature * half * half;
-        // At s = 0 both arms leave the same channel along its axis: e = 0, tau = 0.
-        let mut prev = 0.0f64;
+        let h = end / m;
+        // At s = 0 both arms leave the same channel: e = 0.
         let mut best = 0.0f64;
         let m = m as u32;
         for j in 1..=m {
@@ -224,13 +249,9 @@ impl EdgeChecker {
             } else {
                 end * f64::from(j) / f64::from(m)
             };
-            let (pa, ta) = sa.point_tangent_at(s);
-            let (pb, tb) = sb.point_tangent_at(s);
-            let here = (pb - pa).norm() + half * (tb - ta).norm();
-            best = best.max(prev.max(here));
-            prev = here;
+            best = best.max((sb.point_at(s) - sa.point_at(s)).norm_squared());
         }
-        best + slack
+        best.sqrt() + 0.125 * curvature * h * h
     }
 
     #[inline]
@@ -259,12 +280,95 @@ impl EdgeChecker {
     ) -> bool {
         stats.edges += 1;
         let delta = Self::delta(qa, qb);
-        let d = self.bound(qa, sa, qb, sb, &delta);
+        self.check_piece(kin, grid, rule, qa, sa, qb, sb, &delta, 0, stats)
+    }
+
+    /// How the piece of an edge from `qa` to `qa + delta` is checked.
+    fn piece(
+        &self,
+        qa: &Config,
+        sa: &ArmShape,
+        qb: &Config,
+        sb: &ArmShape,
+        delta: &Config,
+        depth: u32,
+    ) -> Piece {
+        let first = self.displacement(qa, qb, delta);
+        if first <= self.resolution {
+            return Piece::Trivial;
+        }
+        let so = self.second_order(qa, sa, qb, sb, delta);
+        let d = so.map_or(first, |b| b.total().min(first));
         let n = (d / self.resolution).ceil();
         if n <= 1.0 {
-            return true;
+            return Piece::Trivial;
         }
-        let n = n.min(f64::from(u32::MAX / 2)) as u32;
+        // The remainder term shrinks with the square of the piece, its share of the bound
+        // linearly: halving pays when it dominates the measured motion of the ends.
+        if depth < MAX_SPLIT_DEPTH
+            && so.is_some_and(|b| 0.5 * b.remainder > SPLIT_RATIO * (b.ends + self.resolution))
+        {
+            return Piece::Split;
+        }
+        Piece::Steps {
+            d,
+            n: n.min(f64::from(u32::MAX / 2)) as u32,
+        }
+    }
+
+    /// Checks one piece of an edge (both ends free): split in two at its middle
+    /// configuration, or stepped at the resolution.
+    #[allow(clippy::too_many_arguments)]
+    fn check_piece(
+        &self,
+        kin: &ArmKinematics,
+        grid: &ClearanceGrid,
+        rule: &CollisionRule,
+        qa: &Config,
+        sa: &ArmShape,
+        qb: &Config,
+        sb: &ArmShape,
+        delta: &Config,
+        depth: u32,
+        stats: &mut EdgeStats,
+    ) -> bool {
+        let (d, n) = match self.piece(qa, sa, qb, sb, delta, depth) {
+            Piece::Trivial => return true,
+            Piece::Split => {
+                let qm = Self::at(qa, delta, 0.5);
+                let sm = kin.shape(&qm);
+                stats.configurations += 1;
+                if grid.collides(&sm, rule) {
+                    return false;
+                }
+                let half = delta.map(|x| 0.5 * x);
+                return self.check_piece(
+                    kin,
+                    grid,
+                    rule,
+                    qa,
+                    sa,
+                    &qm,
+                    &sm,
+                    &half,
+                    depth + 1,
+                    stats,
+                ) && self.check_piece(
+                    kin,
+                    grid,
+                    rule,
+                    &qm,
+                    &sm,
+                    qb,
+                    sb,
+                    &half,
+                    depth + 1,
+                    stats,
+                );
+            }
+            Piece::Steps { d, n } => (d, n),
+        };
+        let delta = *delta;
         // The body: samples that are never within tip contact of the tip anywhere on the edge
         // (the arm is never shorter than at the smaller insertions). If both ends have them
         // clear by the certification radius, they are free along the whole edge and only the
@@ -327,6 +431,51 @@ impl EdgeChecker {
                 stats,
             )
         })
+    }
+
+    /// Every configuration [`Self::check`] may collision-check on the edge, in path order
+    /// (the oracle of the tests: the edge is accepted exactly when all of them are free).
+    #[cfg(test)]
+    pub(crate) fn plan(
+        &self,
+        kin: &ArmKinematics,
+        qa: &Config,
+        sa: &ArmShape,
+        qb: &Config,
+        sb: &ArmShape,
+    ) -> Vec<Config> {
+        let mut out = Vec::new();
+        self.plan_piece(kin, qa, sa, qb, sb, &Self::delta(qa, qb), 0, &mut out);
+        out
+    }
+
+    #[cfg(test)]
+    #[allow(clippy::too_many_arguments)]
+    fn plan_piece(
+        &self,
+        kin: &ArmKinematics,
+        qa: &Config,
+        sa: &ArmShape,
+        qb: &Config,
+        sb: &ArmShape,
+        delta: &Config,
+        depth: u32,
+        out: &mut Vec<Config>,
+    ) {
+        match self.piece(qa, sa, qb, sb, delta, depth) {
+            Piece::Trivial => {}
+            Piece::Split => {
+                let qm = Self::at(qa, delta, 0.5);
+                let sm = kin.shape(&qm);
+                let half = delta.map(|x| 0.5 * x);
+                self.plan_piece(kin, qa, sa, &qm, &sm, &half, depth + 1, out);
+                out.push(qm);
+                self.plan_piece(kin, &qm, &sm, qb, sb, &half, depth + 1, out);
+            }
+            Piece::Steps { n, .. } => {
+                out.extend((1..n).map(|i| Self::at(qa, delta, f64::from(i) / f64::from(n))));
+            }
+        }
     }
 
     /// Whether every configuration strictly between steps `i0` and `i1` is certified free by
@@ -528,6 +677,7 @@ mod tests {
         let (mut accepted, mut rejected) = (0, 0);
         // Rejected and accepted edges long enough for the coarse pass over anchors.
         let mut long = [0usize; 2];
+        let mut split = 0usize;
         for n in [0u64, 2, 4] {
             let anatomy = dexopt_common::anatomy::synthetic::build(n).unwrap();
             let grid = ClearanceGrid::new(&anatomy);
@@ -561,13 +711,12 @@ mod tests {
                     continue;
                 }
                 trials += 1;
+                let plan = ec.plan(&kin, &qa, &sa, &qb, &sb);
                 let delta = EdgeChecker::delta(&qa, &qb);
-                let dist = ec.bound(&qa, &sa, &qb, &sb, &delta);
-                let steps = (dist / ec.resolution).ceil().max(1.0) as u32;
-                let brute = (1..steps).all(|i| {
-                    let q = EdgeChecker::at(&qa, &delta, f64::from(i) / f64::from(steps));
-                    !grid.collides(&kin.shape(&q), &rule)
-                });
+                if ec.piece(&qa, &sa, &qb, &sb, &delta, 0) == Piece::Split {
+                    split += 1;
+                }
+                let brute = plan.iter().all(|q| !grid.collides(&kin.shape(q), &rule));
                 let mut stats = EdgeStats::default();
                 let got = ec.check(&kin, &grid, &rule, &qa, &sa, &qb, &sb, &mut stats);
                 assert_eq!(
@@ -579,7 +728,7 @@ mod tests {
                 } else {
                     rejected += 1
                 }
-                if steps as usize >= 2 * ANCHORS {
+                if plan.len() >= 2 * ANCHORS {
                     long[usize::from(got)] += 1;
                 }
             }
@@ -589,5 +738,63 @@ mod tests {
             "{accepted} accepted, {rejected} rejected"
         );
         assert!(long[0] > 100 && long[1] > 100, "long edges {long:?}");
+        assert!(split > 100, "{split} split edges");
+    }
+
+    /// The guarantee of an accepted edge, measured: between consecutive configurations of
+    /// the plan (the ends included), no centerline point, tip or length moves by more than
+    /// the resolution (sampled at 9 configurations of each gap and 41 arc lengths), whether
+    /// the gap lies in a split piece or not.
+    #[test]
+    fn consecutive_checked_configurations_are_within_resolution() {
+        let model = RobotModel::default();
+        let mut rng = Stream::new(&[84]);
+        let grid_stub = dexopt_common::anatomy::synthetic::build(0).unwrap();
+        let grid = ClearanceGrid::new(&grid_stub);
+        let (mut split, mut gaps) = (0usize, 0usize);
+        for trial in 0..1500 {
+            let (kin, qa, qb) = random_edge(&model, &mut rng, trial);
+            let res = [0.5, 1.0, 2.0][trial % 3];
+            let ec = EdgeChecker::new(&kin, &grid, res);
+            let (sa, sb) = (kin.shape(&qa), kin.shape(&qb));
+            if ec.piece(&qa, &sa, &qb, &sb, &EdgeChecker::delta(&qa, &qb), 0) == Piece::Split {
+                split += 1;
+            }
+            let mut chain = vec![qa];
+            chain.extend(ec.plan(&kin, &qa, &sa, &qb, &sb));
+            chain.push(qb);
+            for w in chain.windows(2) {
+                gaps += 1;
+                let delta = EdgeChecker::delta(&w[0], &w[1]);
+                let shapes: Vec<ArmShape> = (0..=8)
+                    .map(|k| kin.shape(&EdgeChecker::at(&w[0], &delta, f64::from(k) / 8.0)))
+                    .collect();
+                for i in 0..shapes.len() {
+                    for j in i + 1..shapes.len() {
+                        let (s1, s2) = (&shapes[i], &shapes[j]);
+                        let lim = res * (j - i) as f64 / 8.0 * (1.0 + 1e-9) + 1e-9;
+                        let fail = |what: &str, moved: f64| {
+                            format!("seed 84 trial {trial}: {what} moved {moved} > {lim}")
+                        };
+                        let (l1, l2) = (s1.length(), s2.length());
+                        let moved = (l2 - l1).abs();
+                        assert!(moved <= lim, "{}", fail("length", moved));
+                        let moved = (s2.tip - s1.tip).norm();
+                        assert!(moved <= lim, "{}", fail("tip", moved));
+                        for k in 0..=40 {
+                            let s = l1.max(l2) * k as f64 / 40.0;
+                            let p1 = if s < l1 { s1.point_at(s) } else { s1.tip };
+                            let p2 = if s < l2 { s2.point_at(s) } else { s2.tip };
+                            let moved = (p2 - p1).norm();
+                            assert!(moved <= lim, "{}", fail("point", moved));
+                        }
+                    }
+                }
+            }
+        }
+        assert!(
+            split > 100 && gaps > 20_000,
+            "{split} split edges, {gaps} gaps"
+        );
     }
 }

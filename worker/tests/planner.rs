@@ -356,7 +356,7 @@ fn golden_scores() {
     let bits: Vec<u64> = e.arms.iter().map(|a| a.rvdsa_sr.to_bits()).collect();
     println!("golden: {got:?} {bits:?}");
     assert_eq!(got, GOLDEN_CELLS_NODES, "golden scores changed");
-    assert_eq!(bits, [4592559541879397702, 4593592704761733860]);
+    assert_eq!(bits, [4592670387289850773, 4593540419190765430]);
 }
 // Updated when the defaults moved to the sweep's choice (alpha_null 0.1 -> 1) and edge
 // checks got per-edge displacement bounds; then when walks gained the origin refresh and
@@ -364,8 +364,11 @@ fn golden_scores() {
 // when sample streams were keyed by the global sample number (paired batch comparisons) and
 // the origin refresh was iterated to the sequential planner's choice of origins; then when
 // edges took the smaller of the first-order and the second-order displacement bound (fewer
-// resolution steps on most edges, so a different set of checked configurations).
-const GOLDEN_CELLS_NODES: &[(u64, u64)] = &[(3775, 13148), (4269, 13961)];
+// resolution steps on most edges, so a different set of checked configurations); then when
+// the second-order remainder integrated region C's linearly growing terms (a tighter bound)
+// and edges whose remainder dominates were halved before stepping (fewer checked
+// configurations, a different set of them, so borderline edges can change verdict).
+const GOLDEN_CELLS_NODES: &[(u64, u64)] = &[(3828, 13165), (4244, 13971)];
 
 /// Streams are keyed by the global sample number, so a batch of two draws the same samples as
 /// the sequential planner, and the origin refresh and batch neighbours make the second sample
