@@ -106,8 +106,21 @@ impl<const K: usize> KdTree<K> {
     fn search(&self, n: usize, off: &mut [f64; K], q: &[f64; K], k: usize, nb: &mut Neighbours) {
         let node = self.nodes[n];
         if node.dim == IS_LEAF {
+            // Most leaf points are farther than the current k-th: skip `offer` for them (a
+            // point at exactly that distance may still win its tie by id).
+            let mut worst = if nb.len < k {
+                f64::INFINITY
+            } else {
+                nb.items[k - 1].0
+            };
             for (id, p) in &self.entries[node.start as usize..node.end as usize] {
-                nb.offer(k, (sq_dist(q, p), *id));
+                let d = sq_dist(q, p);
+                if d <= worst {
+                    nb.offer(k, (d, *id));
+                    if nb.len == k {
+                        worst = nb.items[k - 1].0;
+                    }
+                }
             }
             return;
         }
