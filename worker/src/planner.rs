@@ -354,23 +354,25 @@ pub fn run_arm(
                         cands.offer(k, (sq_dist(e, me), BATCH | m as u32));
                     }
                     for &(_, nb) in cands.as_slice() {
-                        let (root, qn, sn) = if nb & BATCH == 0 {
-                            let qn = roadmap.q[nb as usize];
-                            (roadmap.find_frozen(nb), qn, kin.shape(&qn))
+                        let root = if nb & BATCH == 0 {
+                            roadmap.find_frozen(nb)
+                        } else if free_in_start[(nb & !BATCH) as usize] {
+                            roadmap.find_frozen(START)
                         } else {
-                            let m = (nb & !BATCH) as usize;
-                            let (sm, km) = free_index[m];
-                            let o = &slots[sm as usize].steps[km as usize];
-                            let root = if free_in_start[m] {
-                                roadmap.find_frozen(START)
-                            } else {
-                                nb
-                            };
-                            (root, o.q, o.shape)
+                            nb
                         };
+                        // Most candidates are already joined: their shapes are never needed.
                         if joined[..nj].contains(&root) {
                             continue;
                         }
+                        let (qn, sn) = if nb & BATCH == 0 {
+                            let qn = roadmap.q[nb as usize];
+                            (qn, kin.shape(&qn))
+                        } else {
+                            let (sm, km) = free_index[(nb & !BATCH) as usize];
+                            let o = &slots[sm as usize].steps[km as usize];
+                            (o.q, o.shape)
+                        };
                         if edge.check(kin, grid, &rule, &st.q, &st.shape, &qn, &sn, &mut acc.edges)
                         {
                             acc.ids[acc.len] = nb;
