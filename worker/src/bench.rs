@@ -36,6 +36,10 @@ fn workload(n: usize, seed: u64) -> Vec<(ArmKinematics, Config)> {
     out
 }
 
+/// A batch that keeps 128 threads busy within one job (16 samples per thread), compared with
+/// the sequential planner in section D alongside the default.
+const MANY_CORE_BATCH: u32 = 2048;
+
 fn ns_per(start: Instant, n: usize) -> f64 {
     start.elapsed().as_secs_f64() * 1e9 / n as f64
 }
@@ -480,73 +484,84 @@ pub fn evaluate_table(cfg: &EvaluateBench, out: &mut dyn Write) -> std::io::Resu
     // D. Batch versus sequential, paired by seed: streams are keyed by the global sample
     // number, so both runs draw the same samples; what separates them is the batching alone,
     // plus the chaotic divergence of two roadmaps that differ anywhere.
+    let sizes = [def.batch_size, MANY_CORE_BATCH];
     writeln!(
         out,
-        "D. batching: default batch ({} samples) versus sequential (batch 1), budget {} per arm, \
-         seeds {}..={} (paired)",
+        "D. batching: default batch ({} samples) and {} (one job on 128 threads, 16 samples \
+         each) versus sequential (batch 1), budget {} per arm, seeds {}..={} (paired)",
         def.batch_size,
+        MANY_CORE_BATCH,
         cfg.batch_budget,
         cfg.seed,
         cfg.seed + cfg.batch_seeds - 1
     )?;
     writeln!(
         out,
-        "{:<12} {:>11} {:>11} {:>10} {:>10} {:>10}",
-        "anatomy", "sequential", "batched", "change", "+- s.e.", "of means"
+        "{:<12} {:>6} {:>11} {:>11} {:>10} {:>10} {:>10}",
+        "anatomy", "batch", "sequential", "batched", "change", "+- s.e.", "of means"
     )?;
-    let mut csv =
-        String::from("anatomy,seed,sequential_rvdsa_sr,batched_rvdsa_sr,relative_change\n");
-    let mut worst: f64 = f64::INFINITY;
+    let mut csv = String::from(
+        "anatomy,batch_size,seed,sequential_rvdsa_sr,batched_rvdsa_sr,relative_change\n",
+    );
+    let mut worst = [f64::INFINITY; 2];
     for env in &envs {
-        let (mut seq_sum, mut bat_sum) = (0.0, 0.0);
-        let mut changes = Vec::new();
-        for seed in cfg.seed..cfg.seed + cfg.batch_seeds {
-            let at = |batch_size| {
-                let req = EvalRequest {
-                    design: cfg.design,
-                    budget: cfg.batch_budget,
-                    seed,
-                    planner: PlannerSettings { batch_size, ..def },
-                    objective: Objective::Rvdsa,
-                };
-                evaluate(env, &model, &req, &EvalOptions::default(), &big_pool, None)
-                    .map_err(std::io::Error::other)
+        let at = |seed, batch_size| {
+            let req = EvalRequest {
+                design: cfg.design,
+                budget: cfg.batch_budget,
+                seed,
+                planner: PlannerSettings { batch_size, ..def },
+                objective: Objective::Rvdsa,
             };
-            let seq = at(1)?.rvdsa_sr;
-            let bat = at(def.batch_size)?.rvdsa_sr;
-            let change = bat / seq.max(1e-12) - 1.0;
-            seq_sum += seq;
-            bat_sum += bat;
-            changes.push(change);
-            csv += &format!("{},{seed},{seq:.6},{bat:.6},{change:.6}\n", env.name);
-        }
-        let n = changes.len() as f64;
-        let mean = changes.iter().sum::<f64>() / n;
-        let se = if changes.len() > 1 {
-            (changes.iter().map(|c| (c - mean) * (c - mean)).sum::<f64>() / (n - 1.0) / n).sqrt()
-        } else {
-            f64::NAN
+            evaluate(env, &model, &req, &EvalOptions::default(), &big_pool, None)
+                .map(|e| e.rvdsa_sr)
+                .map_err(std::io::Error::other)
         };
-        // The change of the means, the figure the target is about.
-        let ratio = bat_sum / seq_sum.max(1e-12) - 1.0;
-        worst = worst.min(ratio);
+        let seeds: Vec<u64> = (cfg.seed..cfg.seed + cfg.batch_seeds).collect();
+        let seq: Vec<f64> = seeds.iter().map(|&s| at(s, 1)).collect::<Result<_, _>>()?;
+        let seq_sum: f64 = seq.iter().sum();
+        for (w, &size) in worst.iter_mut().zip(&sizes) {
+            let mut bat_sum = 0.0;
+            let mut changes = Vec::new();
+            for (&seed, &sq) in seeds.iter().zip(&seq) {
+                let bat = at(seed, size)?;
+                let change = bat / sq.max(1e-12) - 1.0;
+                bat_sum += bat;
+                changes.push(change);
+                csv += &format!("{},{size},{seed},{sq:.6},{bat:.6},{change:.6}\n", env.name);
+            }
+            let n = changes.len() as f64;
+            let mean = changes.iter().sum::<f64>() / n;
+            let se = if changes.len() > 1 {
+                (changes.iter().map(|c| (c - mean) * (c - mean)).sum::<f64>() / (n - 1.0) / n)
+                    .sqrt()
+            } else {
+                f64::NAN
+            };
+            // The change of the means, the figure the target is about.
+            let ratio = bat_sum / seq_sum.max(1e-12) - 1.0;
+            *w = w.min(ratio);
+            writeln!(
+                out,
+                "{:<12} {:>6} {:>11.4} {:>11.4} {:>9.1}% {:>9.1}% {:>9.1}%",
+                env.name,
+                size,
+                seq_sum / n,
+                bat_sum / n,
+                100.0 * mean,
+                100.0 * se,
+                100.0 * ratio
+            )?;
+        }
+    }
+    for (w, size) in worst.iter().zip(sizes) {
         writeln!(
             out,
-            "{:<12} {:>11.4} {:>11.4} {:>9.1}% {:>9.1}% {:>9.1}%",
-            env.name,
-            seq_sum / n,
-            bat_sum / n,
-            100.0 * mean,
-            100.0 * se,
-            100.0 * ratio
+            "batch {size}: largest loss of the mean score {:.1}% (target: within 5%; \"change\" is \
+             the mean of the per-seed changes; single runs of different seeds differ by ~10%)",
+            100.0 * w
         )?;
     }
-    writeln!(
-        out,
-        "largest loss of the mean score {:.1}% (target: within 5%; \"change\" is the mean of the \
-         per-seed changes; single runs of different seeds differ by ~10%)",
-        100.0 * worst
-    )?;
     std::fs::write(cfg.out_dir.join("batch.csv"), csv)?;
     writeln!(out, "\nCSV files in {}", cfg.out_dir.display())?;
     Ok(())
