@@ -150,7 +150,8 @@ impl EdgeChecker {
     }
 
     /// The bound `D` the checker uses: the smaller of [`Self::displacement`] and, where the
-    /// path stays on one branch of the length formula, [`Self::second_order`].
+    /// path stays on one branch of the length formula, [`Self::second_order`] (returned too,
+    /// when it was computed).
     #[inline]
     pub fn bound(
         &self,
@@ -159,16 +160,14 @@ impl EdgeChecker {
         qb: &Config,
         sb: &ArmShape,
         delta: &Config,
-    ) -> f64 {
+    ) -> (f64, Option<SecondOrder>) {
         let first = self.displacement(qa, qb, delta);
         if first <= self.resolution {
             // One step: nothing between the ends is checked either way.
-            return first;
+            return (first, None);
         }
-        match self.second_order(qa, sa, qb, sb, delta) {
-            Some(b) => b.total().min(first),
-            None => first,
-        }
+        let so = self.second_order(qa, sa, qb, sb, delta);
+        (so.map_or(first, |b| b.total().min(first)), so)
     }
 
     /// A bound from the exact motion of the ends plus a second-order remainder (derivation in
@@ -293,12 +292,7 @@ impl EdgeChecker {
         delta: &Config,
         depth: u32,
     ) -> Piece {
-        let first = self.displacement(qa, qb, delta);
-        if first <= self.resolution {
-            return Piece::Trivial;
-        }
-        let so = self.second_order(qa, sa, qb, sb, delta);
-        let d = so.map_or(first, |b| b.total().min(first));
+        let (d, so) = self.bound(qa, sa, qb, sb, delta);
         let n = (d / self.resolution).ceil();
         if n <= 1.0 {
             return Piece::Trivial;
@@ -559,6 +553,24 @@ mod tests {
         (kin, qa, EdgeChecker::at(&qa, &da, f))
     }
 
+    /// Asserts that from `s1` to `s2` the arm's length, its tip and its centerline points at 41
+    /// arc lengths (beyond the shorter one's length, against its tip) move at most `lim`.
+    fn assert_moved_within(s1: &ArmShape, s2: &ArmShape, lim: f64, ctx: impl Fn() -> String) {
+        let fail = |what: &str, moved: f64| format!("{}: {what} moved {moved} > {lim}", ctx());
+        let (l1, l2) = (s1.length(), s2.length());
+        let moved = (l2 - l1).abs();
+        assert!(moved <= lim, "{}", fail("length", moved));
+        let moved = (s2.tip - s1.tip).norm();
+        assert!(moved <= lim, "{}", fail("tip", moved));
+        for k in 0..=40 {
+            let s = l1.max(l2) * k as f64 / 40.0;
+            let p1 = if s < l1 { s1.point_at(s) } else { s1.tip };
+            let p2 = if s < l2 { s2.point_at(s) } else { s2.tip };
+            let moved = (p2 - p1).norm();
+            assert!(moved <= lim, "{}", fail("point", moved));
+        }
+    }
+
     /// Both bounds really bound the motion, between any two configurations of the path, of
     /// every centerline point at a fixed arc length, of the tip, of points beyond the shorter
     /// one's length (against its tip), and of the arm's length.
@@ -576,7 +588,7 @@ mod tests {
             let delta = EdgeChecker::delta(&qa, &qb);
             let (sa, sb) = (kin.shape(&qa), kin.shape(&qb));
             let first = ec.displacement(&qa, &qb, &delta);
-            let used = ec.bound(&qa, &sa, &qb, &sb, &delta);
+            let used = ec.bound(&qa, &sa, &qb, &sb, &delta).0;
             if let Some(so) = ec.second_order(&qa, &sa, &qb, &sb, &delta) {
                 second += 1;
                 tighter += usize::from(so.total() < first);
@@ -589,23 +601,10 @@ mod tests {
             for (bound, name) in [(first, "first-order"), (used, "used")] {
                 for i in 0..ts.len() {
                     for j in i + 1..ts.len() {
-                        let (s1, s2) = (&shapes[i], &shapes[j]);
                         let lim = bound * (ts[j] - ts[i]) + 1e-9;
-                        let fail = |what: &str, moved: f64| {
-                            format!("seed 81 trial {trial} {name}: {what} moved {moved} > {lim}")
-                        };
-                        let (l1, l2) = (s1.length(), s2.length());
-                        let moved = (l2 - l1).abs();
-                        assert!(moved <= lim, "{}", fail("length", moved));
-                        let moved = (s2.tip - s1.tip).norm();
-                        assert!(moved <= lim, "{}", fail("tip", moved));
-                        for k in 0..=40 {
-                            let s = l1.max(l2) * k as f64 / 40.0;
-                            let p1 = if s < l1 { s1.point_at(s) } else { s1.tip };
-                            let p2 = if s < l2 { s2.point_at(s) } else { s2.tip };
-                            let moved = (p2 - p1).norm();
-                            assert!(moved <= lim, "{}", fail("point", moved));
-                        }
+                        assert_moved_within(&shapes[i], &shapes[j], lim, || {
+                            format!("seed 81 trial {trial} {name}")
+                        });
                     }
                 }
             }
@@ -771,23 +770,10 @@ mod tests {
                     .collect();
                 for i in 0..shapes.len() {
                     for j in i + 1..shapes.len() {
-                        let (s1, s2) = (&shapes[i], &shapes[j]);
                         let lim = res * (j - i) as f64 / 8.0 * (1.0 + 1e-9) + 1e-9;
-                        let fail = |what: &str, moved: f64| {
-                            format!("seed 84 trial {trial}: {what} moved {moved} > {lim}")
-                        };
-                        let (l1, l2) = (s1.length(), s2.length());
-                        let moved = (l2 - l1).abs();
-                        assert!(moved <= lim, "{}", fail("length", moved));
-                        let moved = (s2.tip - s1.tip).norm();
-                        assert!(moved <= lim, "{}", fail("tip", moved));
-                        for k in 0..=40 {
-                            let s = l1.max(l2) * k as f64 / 40.0;
-                            let p1 = if s < l1 { s1.point_at(s) } else { s1.tip };
-                            let p2 = if s < l2 { s2.point_at(s) } else { s2.tip };
-                            let moved = (p2 - p1).norm();
-                            assert!(moved <= lim, "{}", fail("point", moved));
-                        }
+                        assert_moved_within(&shapes[i], &shapes[j], lim, || {
+                            format!("seed 84 trial {trial}")
+                        });
                     }
                 }
             }
