@@ -176,6 +176,11 @@ impl<const K: usize, T: StaticTree<K>> Forest<K, T> {
         self.trees.len()
     }
 
+    /// Whether inserting `n` more points builds a tree (otherwise they only join the buffer).
+    pub fn builds_on_insert(&self, n: usize) -> bool {
+        self.buffer.len() + n >= self.buffer_max
+    }
+
     /// Adds points; ids must be unique.
     pub fn insert(&mut self, entries: &[(u32, [f64; K])]) {
         self.len += entries.len();
@@ -234,16 +239,23 @@ impl<const K: usize> Forest<K, KdTree<K>> {
         assert!((1..=MAX_K).contains(&k));
         assert!(out.len() >= queries.len());
         let out = &mut out[..queries.len()];
-        out.par_iter_mut().enumerate().for_each(|(i, n)| {
-            let q = &queries[i];
-            n.len = 0;
-            for t in &self.trees {
-                t.knn_into(q, k, n);
-            }
-            for (id, p) in &self.buffer {
-                n.offer(k, (sq_dist(q, p), *id));
-            }
-        });
+        out.par_iter_mut()
+            .enumerate()
+            .for_each(|(i, n)| self.nearest_n(&queries[i], k, n));
+    }
+
+    /// The `k` nearest points to `q`, written to `out` (as [`Self::nearest_n_batch`] does for
+    /// one query; the planner runs it inside its edge tasks).
+    #[inline]
+    pub fn nearest_n(&self, q: &[f64; K], k: usize, out: &mut Neighbours) {
+        debug_assert!((1..=MAX_K).contains(&k));
+        out.len = 0;
+        for t in &self.trees {
+            t.knn_into(q, k, out);
+        }
+        for (id, p) in &self.buffer {
+            out.offer(k, (sq_dist(q, p), *id));
+        }
     }
 }
 

@@ -7,10 +7,9 @@
 //!    `walk_length` damped-least-squares / self-motion steps from the roadmap node whose end
 //!    effector is nearest the goal; every step is collision-checked, and joined to the previous
 //!    one by a checked edge;
-//! 2. *neighbours*: PRM* k-nearest neighbours of every new free node in the roadmap frozen at
-//!    the batch start (kiddo batch queries);
-//! 3. *edges* (parallel): edges to those neighbours, skipping neighbours whose component is
-//!    already joined;
+//! 2. *neighbours* and 3. *edges* (parallel, one task per new free node): its PRM* k nearest
+//!    neighbours in the roadmap frozen at the batch start and among the batch's earlier nodes,
+//!    then edges to them, skipping neighbours whose component is already joined;
 //! 4. *apply* (sequential, in sample order): nodes and unions, stopping at exactly the budget;
 //! 5. *index*: the new nodes enter the kd-forests.
 //!
@@ -98,6 +97,9 @@ struct Accepted {
     len: usize,
     ids: [u32; MAX_K],
     edges: EdgeStats,
+    /// Time in the neighbour query, and in the whole task.
+    neighbour_ns: u64,
+    total_ns: u64,
 }
 
 impl Default for Accepted {
@@ -106,6 +108,8 @@ impl Default for Accepted {
             len: 0,
             ids: [NONE; MAX_K],
             edges: EdgeStats::default(),
+            neighbour_ns: 0,
+            total_ns: 0,
         }
     }
 }
@@ -202,11 +206,9 @@ pub fn run_arm(
     let mut free_index: Vec<(u32, u32)> = Vec::with_capacity(max_new);
     let mut batch_tips: Vec<(u32, u32, [f64; 3])> = Vec::with_capacity(max_new);
     let mut refresh: Vec<Option<Origin>> = vec![None; batch];
-    let mut queries: Vec<[f64; 8]> = Vec::with_capacity(max_new);
-    let mut query_of: Vec<u32> = Vec::with_capacity(max_new);
+    let mut queried: Vec<bool> = Vec::with_capacity(max_new);
     let mut free_emb: Vec<[f64; 8]> = Vec::with_capacity(max_new);
     let mut free_in_start: Vec<bool> = Vec::with_capacity(max_new);
-    let mut neighbours: Vec<Neighbours> = vec![Neighbours::default(); max_new];
     let mut accepted: Vec<Accepted> = vec![Accepted::default(); max_new];
     let mut new8: Vec<(u32, [f64; 8])> = Vec::with_capacity(max_new);
     let mut new3: Vec<(u32, [f64; 3])> = Vec::with_capacity(max_new);
@@ -232,12 +234,16 @@ pub fn run_arm(
             let cx = &cx;
             let roadmap = &roadmap;
             let forest3 = &forest3;
-            slots.par_iter_mut().enumerate().for_each(|(i, slot)| {
-                // Keyed by the global sample number `batch * batch_size + index`, so runs with
-                // different batch sizes draw the same samples (paired comparisons).
-                let rng = Stream::new(&[opts.seed, arm.index(), b * batch as u64 + i as u64]);
-                sample(cx, roadmap, forest3, rng, slot);
-            });
+            slots
+                .par_iter_mut()
+                .with_max_len(1)
+                .enumerate()
+                .for_each(|(i, slot)| {
+                    // Keyed by the global sample number `batch * batch_size + index`, so runs with
+                    // different batch sizes draw the same samples (paired comparisons).
+                    let rng = Stream::new(&[opts.seed, arm.index(), b * batch as u64 + i as u64]);
+                    sample(cx, roadmap, forest3, rng, slot);
+                });
         }
         if settings.refresh_origins && batch > 1 {
             refresh_origins(&cx, &roadmap, &mut slots, &mut batch_tips, &mut refresh);
@@ -256,11 +262,12 @@ pub fn run_arm(
         times.edges_s += phase1 * e_ns as f64 / all;
         times.sampling_s += phase1 * (all_ns - c_ns - e_ns) as f64 / all;
 
-        // Phase 2: neighbours of every new free node.
-        let t2 = Instant::now();
+        // Phases 2 and 3: neighbours and edges of every new free node. One parallel region
+        // for both: on this scale (a batch takes a few milliseconds) every region costs tens of
+        // microseconds of hand-over between threads, measured in docs/MODEL.md.
+        let t3 = Instant::now();
         free_index.clear();
-        queries.clear();
-        query_of.clear();
+        queried.clear();
         let start_root = roadmap.find_frozen(START);
         for si in 0..slots.len() {
             let in_start = match slots[si].origin {
@@ -283,12 +290,7 @@ pub fn run_arm(
                 chain &= st.linked;
                 if st.free {
                     free_index.push((si as u32, j as u32));
-                    if in_start && chain {
-                        query_of.push(NONE);
-                    } else {
-                        query_of.push(queries.len() as u32);
-                        queries.push(embed(&st.q, settings.w_rot, settings.w_k));
-                    }
+                    queried.push(!(in_start && chain));
                 }
             }
         }
@@ -303,31 +305,32 @@ pub fn run_arm(
                 .push(slot.origin_in_start && slot.steps[..=j as usize].iter().all(|s| s.linked));
         }
         let k = prm_star_k(roadmap.len(), settings.max_neighbours as usize);
-        forest8.nearest_n_batch(&queries, k, &mut neighbours);
-        neighbour_queries += queries.len() as u64;
-        times.neighbours_s += t2.elapsed().as_secs_f64();
-
-        // Phase 3: edges to neighbours in components not yet joined.
-        let t3 = Instant::now();
+        neighbour_queries += queried.iter().filter(|&&q| q).count() as u64;
         {
             let roadmap = &roadmap;
             let slots = &slots;
             let free_index = &free_index;
-            let query_of = &query_of;
-            let neighbours = &neighbours;
+            let queried = &queried;
+            let forest8 = &forest8;
             let free_emb = &free_emb;
             let free_in_start = &free_in_start;
             accepted[..free_index.len()]
                 .par_iter_mut()
+                .with_max_len(4)
                 .enumerate()
                 .for_each(|(n, acc)| {
                     let (si, j) = free_index[n];
                     let slot = &slots[si as usize];
                     let st = &slot.steps[j as usize];
                     *acc = Accepted::default();
-                    let Some(nbs) = neighbours.get(query_of[n] as usize) else {
+                    if !queried[n] {
                         return;
-                    };
+                    }
+                    let t = Instant::now();
+                    let me = &free_emb[n];
+                    let mut cands = Neighbours::default();
+                    forest8.nearest_n(me, k, &mut cands);
+                    acc.neighbour_ns = t.elapsed().as_nanos() as u64;
                     let mut joined = [NONE; MAX_K + 1];
                     let mut nj = 0usize;
                     // A walk step linked all the way back to its origin is in its component.
@@ -345,8 +348,6 @@ pub fn run_arm(
                         }
                     }
                     // The k nearest among the frozen roadmap and the earlier samples' nodes.
-                    let mut cands = *nbs;
-                    let me = &free_emb[n];
                     for (m, e) in free_emb[..n].iter().enumerate() {
                         if free_index[m].0 == si {
                             break;
@@ -381,13 +382,20 @@ pub fn run_arm(
                             nj += 1;
                         }
                     }
+                    acc.total_ns = t.elapsed().as_nanos() as u64;
                 });
         }
+        let (mut nb_ns, mut all_ns) = (0u64, 0u64);
         for acc in &accepted[..free_index.len()] {
             edge_stats.edges += acc.edges.edges;
             edge_stats.configurations += acc.edges.configurations;
+            nb_ns += acc.neighbour_ns;
+            all_ns += acc.total_ns;
         }
-        times.edges_s += t3.elapsed().as_secs_f64();
+        let phase3 = t3.elapsed().as_secs_f64();
+        let nb_share = nb_ns as f64 / all_ns.max(1) as f64;
+        times.neighbours_s += phase3 * nb_share;
+        times.edges_s += phase3 * (1.0 - nb_share);
 
         // Phase 4: apply in sample order, stopping at exactly the budget.
         let t4 = Instant::now();
@@ -443,8 +451,14 @@ pub fn run_arm(
                 }
             }
         }
-        // Phase 5: index the new nodes.
-        rayon::join(|| forest8.insert(&new8), || forest3.insert(&new3));
+        // Phase 5: index the new nodes (on two tasks only when a tree is built: most batches
+        // only append to the buffers, and a parallel region costs more than that).
+        if forest8.builds_on_insert(new8.len()) || forest3.builds_on_insert(new3.len()) {
+            rayon::join(|| forest8.insert(&new8), || forest3.insert(&new3));
+        } else {
+            forest8.insert(&new8);
+            forest3.insert(&new3);
+        }
         times.bookkeeping_s += t4.elapsed().as_secs_f64();
         b += 1;
         if let Some(p) = opts.progress {
@@ -635,10 +649,10 @@ fn refresh_origins(
                 restart_from(roadmap, kin, slots, i, o);
             }
         }
-        rerun(cx, slots);
         if changed == 0 {
             return;
         }
+        rerun(cx, slots);
     }
     // Out of passes: walks whose origin walk changed since restart from their frozen origin
     // (in sample order, so a reset propagates to the walks that started from it).
@@ -677,7 +691,7 @@ fn restart_from(roadmap: &Roadmap, kin: &ArmKinematics, slots: &mut [Slot], i: u
 
 /// Re-runs, in parallel, the walks given a new origin.
 fn rerun(cx: &WalkContext<'_>, slots: &mut [Slot]) {
-    slots.par_iter_mut().for_each(|slot| {
+    slots.par_iter_mut().with_max_len(1).for_each(|slot| {
         if let Some((q, shape)) = slot.restart.take() {
             let t0 = Instant::now();
             slot.steps.clear();
