@@ -137,6 +137,8 @@ pub struct EvaluateBench {
     pub max_budget: u64,
     /// Budget of the step-size / walk-length sweep.
     pub sweep_budget: u64,
+    /// Seeds of the sweep (`seed ..= seed + sweep_seeds - 1`), paired against the defaults.
+    pub sweep_seeds: u64,
     /// Budget of the batch-versus-sequential comparison.
     pub batch_budget: u64,
     /// Seeds of the batch-versus-sequential comparison (`seed ..= seed + batch_seeds - 1`).
@@ -165,6 +167,7 @@ impl EvaluateBench {
             throughput_repeats: 3,
             max_budget: 1_000_000,
             sweep_budget: 100_000,
+            sweep_seeds: 4,
             batch_budget: 100_000,
             batch_seeds: 8,
             anatomies: (0..5).collect(),
@@ -178,6 +181,7 @@ impl EvaluateBench {
             throughput_budget: 20_000,
             max_budget: 100_000,
             sweep_budget: 20_000,
+            sweep_seeds: 1,
             batch_budget: 30_000,
             batch_seeds: 2,
             ..Self::full(out_dir)
@@ -402,11 +406,16 @@ pub fn evaluate_table(cfg: &EvaluateBench, out: &mut dyn Write) -> std::io::Resu
     )?;
     std::fs::write(cfg.out_dir.join("score_vs_budget.csv"), csv)?;
 
-    // C. Step sizes and walk length, one at a time around the defaults.
+    // C. Step sizes and walk length, one at a time around the defaults, paired by seed and
+    // anatomy (single runs differ by ~10% between seeds, the effects sought are a few %).
+    let sweep_seeds: Vec<u64> = (cfg.seed..cfg.seed + cfg.sweep_seeds.max(1)).collect();
     writeln!(
         out,
-        "C. sweep at budget {} per arm: mean RVDSA over the anatomies (score per evaluated node)",
-        cfg.sweep_budget
+        "C. sweep at budget {} per arm, seeds {}..={}: mean RVDSA over the anatomies and seeds \
+         (score per evaluated node), and the mean of the paired changes against the defaults",
+        cfg.sweep_budget,
+        sweep_seeds[0],
+        sweep_seeds[sweep_seeds.len() - 1]
     )?;
     let def = PlannerSettings::default();
     let mut variants: Vec<(String, PlannerSettings)> = vec![
@@ -419,7 +428,10 @@ pub fn evaluate_table(cfg: &EvaluateBench, out: &mut dyn Write) -> std::io::Resu
             },
         ),
     ];
-    for a in [0.01, 0.1, 0.5, 2.0] {
+    for a in [0.01, 0.1, 0.5, 0.7, 1.0, 2.0] {
+        if a == def.alpha_ik {
+            continue;
+        }
         variants.push((
             format!("alpha_ik {a}"),
             PlannerSettings { alpha_ik: a, ..def },
@@ -445,38 +457,72 @@ pub fn evaluate_table(cfg: &EvaluateBench, out: &mut dyn Write) -> std::io::Resu
     }
     writeln!(
         out,
-        "{:<28} {:>9} {:>9} {:>10} {:>8}",
-        "variant", "RVDSA sr", "voxels", "vs default", "seconds"
+        "{:<28} {:>9} {:>9} {:>10} {:>8} {:>8} {:>8}",
+        "variant", "RVDSA sr", "voxels", "vs default", "paired", "+- s.e.", "seconds"
     )?;
-    let mut csv =
-        String::from("variant,alpha_ik,alpha_null,walk_length,rvdsa_sr,voxel_coverage,seconds\n");
-    let mut default_score = 0.0;
+    let mut csv = String::from(
+        "variant,alpha_ik,alpha_null,walk_length,anatomy,seed,rvdsa_sr,voxel_coverage,seconds\n",
+    );
+    let (mut default_score, mut default_runs) = (0.0, Vec::new());
     for (name, p) in &variants {
         let (mut s, mut v, mut secs) = (0.0, 0.0, 0.0);
+        let mut runs = Vec::new();
         for env in &envs {
-            let e = run(env, *p, cfg.sweep_budget, vec![], &big_pool)?;
-            s += e.rvdsa_sr;
-            v += e.voxel_coverage;
-            secs += e.elapsed_s;
+            for &seed in &sweep_seeds {
+                let req = EvalRequest {
+                    design: cfg.design,
+                    budget: cfg.sweep_budget,
+                    seed,
+                    planner: *p,
+                    objective: Objective::Rvdsa,
+                };
+                let e = evaluate(env, &model, &req, &EvalOptions::default(), &big_pool, None)
+                    .map_err(std::io::Error::other)?;
+                s += e.rvdsa_sr;
+                v += e.voxel_coverage;
+                secs += e.elapsed_s;
+                runs.push(e.rvdsa_sr);
+                csv += &format!(
+                    "{name},{},{},{},{},{seed},{:.6},{:.6},{:.2}\n",
+                    p.alpha_ik,
+                    p.alpha_null,
+                    p.walk_length,
+                    env.name,
+                    e.rvdsa_sr,
+                    e.voxel_coverage,
+                    e.elapsed_s
+                );
+            }
         }
-        s /= envs.len() as f64;
-        v /= envs.len() as f64;
+        let n = runs.len() as f64;
+        s /= n;
+        v /= n;
         if name == "defaults" {
             default_score = s;
+            default_runs = runs.clone();
         }
+        let changes: Vec<f64> = runs
+            .iter()
+            .zip(&default_runs)
+            .map(|(r, d)| r / d.max(1e-12) - 1.0)
+            .collect();
+        let mean = changes.iter().sum::<f64>() / n;
+        let se = if changes.len() > 1 {
+            (changes.iter().map(|c| (c - mean) * (c - mean)).sum::<f64>() / (n - 1.0) / n).sqrt()
+        } else {
+            f64::NAN
+        };
         writeln!(
             out,
-            "{:<28} {:>9.4} {:>9.3} {:>9.2}x {:>8.1}",
+            "{:<28} {:>9.4} {:>9.3} {:>9.2}x {:>7.1}% {:>7.1}% {:>8.1}",
             name,
             s,
             v,
             s / default_score.max(1e-12),
+            100.0 * mean,
+            100.0 * se,
             secs
         )?;
-        csv += &format!(
-            "{name},{},{},{},{s:.6},{v:.6},{secs:.2}\n",
-            p.alpha_ik, p.alpha_null, p.walk_length
-        );
     }
     writeln!(out)?;
     std::fs::write(cfg.out_dir.join("sweep.csv"), csv)?;

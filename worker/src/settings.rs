@@ -135,7 +135,7 @@ impl Default for PlannerSettings {
             random_fraction: 0.5,
             batch_size: 256,
             walk_length: 16,
-            alpha_ik: 1.0,
+            alpha_ik: 0.7,
             alpha_null: 1.0,
             damping: 1.0,
             w_rot: 10.0,

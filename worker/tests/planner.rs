@@ -356,7 +356,7 @@ fn golden_scores() {
     let bits: Vec<u64> = e.arms.iter().map(|a| a.rvdsa_sr.to_bits()).collect();
     println!("golden: {got:?} {bits:?}");
     assert_eq!(got, GOLDEN_CELLS_NODES, "golden scores changed");
-    assert_eq!(bits, [4592670387289850773, 4593540419190765430]);
+    assert_eq!(bits, [4593471402237087104, 4594892244600159028]);
 }
 // Updated when the defaults moved to the sweep's choice (alpha_null 0.1 -> 1) and edge
 // checks got per-edge displacement bounds; then when walks gained the origin refresh and
@@ -367,8 +367,10 @@ fn golden_scores() {
 // resolution steps on most edges, so a different set of checked configurations); then when
 // the second-order remainder integrated region C's linearly growing terms (a tighter bound)
 // and edges whose remainder dominates were halved before stepping (fewer checked
-// configurations, a different set of them, so borderline edges can change verdict).
-const GOLDEN_CELLS_NODES: &[(u64, u64)] = &[(3828, 13165), (4244, 13971)];
+// configurations, a different set of them, so borderline edges can change verdict); then when
+// the default alpha_ik moved from 1 to 0.7 (the paired multi-seed sweep: +3.5% at 1e5 nodes,
+// +3.2% at 1e6, docs/MODEL.md "Defaults").
+const GOLDEN_CELLS_NODES: &[(u64, u64)] = &[(4211, 14257), (5474, 15638)];
 
 /// Streams are keyed by the global sample number, so a batch of two draws the same samples as
 /// the sequential planner, and the origin refresh and batch neighbours make the second sample
