@@ -207,6 +207,7 @@ pub fn run_arm(
     let mut batch_tips: Vec<(u32, u32, [f64; 3])> = Vec::with_capacity(max_new);
     let mut refresh: Vec<Option<Origin>> = vec![None; batch];
     let mut queried: Vec<bool> = Vec::with_capacity(max_new);
+    let mut free_base: Vec<u32> = Vec::with_capacity(max_new);
     let mut free_emb: Vec<[f64; 8]> = Vec::with_capacity(max_new);
     let mut free_in_start: Vec<bool> = Vec::with_capacity(max_new);
     let mut accepted: Vec<Accepted> = vec![Accepted::default(); max_new];
@@ -268,6 +269,7 @@ pub fn run_arm(
         let t3 = Instant::now();
         free_index.clear();
         queried.clear();
+        free_base.clear();
         let start_root = roadmap.find_frozen(START);
         for si in 0..slots.len() {
             let in_start = match slots[si].origin {
@@ -286,11 +288,13 @@ pub fn run_arm(
             // which the other samples' connections do. They skip the query (docs/MODEL.md).
             let in_start = slot.origin_in_start && !settings.connect_linked_walks;
             let mut chain = true;
+            let base = free_index.len() as u32;
             for (j, st) in slot.steps.iter().enumerate() {
                 chain &= st.linked;
                 if st.free {
                     free_index.push((si as u32, j as u32));
                     queried.push(!(in_start && chain));
+                    free_base.push(base);
                 }
             }
         }
@@ -304,13 +308,13 @@ pub fn run_arm(
             free_in_start
                 .push(slot.origin_in_start && slot.steps[..=j as usize].iter().all(|s| s.linked));
         }
-        let k = prm_star_k(roadmap.len(), settings.max_neighbours as usize);
         neighbour_queries += queried.iter().filter(|&&q| q).count() as u64;
         {
             let roadmap = &roadmap;
             let slots = &slots;
             let free_index = &free_index;
             let queried = &queried;
+            let free_base = &free_base;
             let forest8 = &forest8;
             let free_emb = &free_emb;
             let free_in_start = &free_in_start;
@@ -327,6 +331,12 @@ pub fn run_arm(
                         return;
                     }
                     let t = Instant::now();
+                    // PRM* `k` of the roadmap as the sequential planner has it at this sample:
+                    // the frozen nodes and the earlier samples' free nodes.
+                    let k = prm_star_k(
+                        roadmap.len() + free_base[n] as usize,
+                        settings.max_neighbours as usize,
+                    );
                     let me = &free_emb[n];
                     let mut cands = Neighbours::default();
                     forest8.nearest_n(me, k, &mut cands);
@@ -589,9 +599,15 @@ fn sample(
 /// samples of the batch*. The first walks ran from frozen nodes; each pass (in parallel)
 /// re-decides every walk's origin against the current steps of the earlier walks and re-runs
 /// the walks whose origin changed or whose origin walk was itself re-run. Walks before the
-/// first change are final, so the passes converge to the sequential choice of origins; after
-/// the last pass, a walk whose origin walk changed under it restarts from its frozen origin
-/// (resolved in sample order), so every reference is valid.
+/// first change are final, and each pass makes at least the first non-final walk final (its
+/// inputs, the earlier walks, no longer change), so at most one pass per walk reaches the
+/// fixed point: the sequential planner's choice of origins. The passes are run to that point
+/// (in practice a handful: they stop at the first pass that changes nothing). Until session 7
+/// they stopped after 8, which cut short a few early batches of every run (the roadmap is then
+/// small and walks chain through each other) and a third of the batches of 2048 samples, at
+/// a cost of up to 5% of the score (docs/MODEL.md, "Batches"). The fallback after the loop (a
+/// walk whose origin walk changed under it restarts from its frozen origin, in sample order)
+/// is kept as a guard that every reference is valid.
 fn refresh_origins(
     cx: &WalkContext<'_>,
     roadmap: &Roadmap,
@@ -604,7 +620,7 @@ fn refresh_origins(
         Origin::Batch { slot: j, .. } => slots[j as usize].version != slots[i].origin_version,
         _ => false,
     };
-    for _ in 0..REFRESH_PASSES {
+    for _ in 0..=slots.len() {
         collect_batch_tips(slots, batch_tips);
         {
             let slots = &*slots;
@@ -712,9 +728,6 @@ fn collect_batch_tips(slots: &[Slot], out: &mut Vec<(u32, u32, [f64; 3])>) {
         }
     }
 }
-
-/// Refresh passes per batch.
-const REFRESH_PASSES: usize = 8;
 
 /// A goal-directed walk from `(q, shape)` towards the slot's goal, drawing from a copy of the
 /// slot's stream.

@@ -356,7 +356,7 @@ fn golden_scores() {
     let bits: Vec<u64> = e.arms.iter().map(|a| a.rvdsa_sr.to_bits()).collect();
     println!("golden: {got:?} {bits:?}");
     assert_eq!(got, GOLDEN_CELLS_NODES, "golden scores changed");
-    assert_eq!(bits, [4593471402237087104, 4594892244600159028]);
+    assert_eq!(bits, [4593343825443924137, 4595113935421065167]);
 }
 // Updated when the defaults moved to the sweep's choice (alpha_null 0.1 -> 1) and edge
 // checks got per-edge displacement bounds; then when walks gained the origin refresh and
@@ -369,30 +369,50 @@ fn golden_scores() {
 // and edges whose remainder dominates were halved before stepping (fewer checked
 // configurations, a different set of them, so borderline edges can change verdict); then when
 // the default alpha_ik moved from 1 to 0.7 (the paired multi-seed sweep: +3.5% at 1e5 nodes,
-// +3.2% at 1e6, docs/MODEL.md "Defaults").
-const GOLDEN_CELLS_NODES: &[(u64, u64)] = &[(4211, 14257), (5474, 15638)];
+// +3.2% at 1e6, docs/MODEL.md "Defaults"); then when the origin refresh ran to its fixed point
+// and each sample's PRM* k counted the earlier samples' nodes (batches now reproduce the
+// sequential planner exactly).
+const GOLDEN_CELLS_NODES: &[(u64, u64)] = &[(4150, 14242), (5686, 15649)];
 
-/// Streams are keyed by the global sample number, so a batch of two draws the same samples as
-/// the sequential planner, and the origin refresh and batch neighbours make the second sample
-/// of each batch see the first one's nodes, as the sequential planner does: the two agree bit
-/// for bit here (a PRM* `k` step falling inside a batch could separate them elsewhere).
+/// Streams are keyed by the global sample number, so a batch draws the same samples as the
+/// sequential planner; the origin refresh, run to its fixed point, starts every walk where the
+/// sequential planner would; batch neighbours let a sample see the earlier samples' nodes, and
+/// its PRM* `k` counts them: batches of 2 and of the default 256 reproduce batch 1 bit for bit
+/// here. What can still separate them: a walk whose origin joined the start component earlier
+/// in the same batch is not yet known to be in it, so its steps query neighbours that the
+/// sequential planner skips (extra edges, more connections). Without that skip
+/// (`connect_linked_walks`) even one batch of 2048 samples holding the whole budget reproduces
+/// it. Before session 7 (the refresh cut at 8 passes, `k` fixed per batch) only batches of 2
+/// did.
 #[test]
-fn batch_of_two_reproduces_the_sequential_planner() {
+fn batches_reproduce_the_sequential_planner() {
     for strategy in [Strategy::JacobianOnly, Strategy::Combined] {
-        let settings = |batch_size| PlannerSettings {
-            strategy,
-            batch_size,
-            ..PlannerSettings::default()
-        };
-        let one = run(synthetic(2), [20.0, 20.0, 30.0], 20_000, 5, settings(1), 2);
-        let two = run(synthetic(2), [20.0, 20.0, 30.0], 20_000, 5, settings(2), 2);
-        for (a, b) in one.arms.iter().zip(&two.arms) {
-            assert_eq!(
-                (a.rvdsa_sr.to_bits(), a.reached_cells, a.roadmap_nodes),
-                (b.rvdsa_sr.to_bits(), b.reached_cells, b.roadmap_nodes),
-                "seed 5 {strategy:?} arm {:?}",
-                a.arm
-            );
+        for (connect, sizes) in [(false, &[2u32, 256][..]), (true, &[2048][..])] {
+            let settings = |batch_size| PlannerSettings {
+                strategy,
+                batch_size,
+                connect_linked_walks: connect,
+                ..PlannerSettings::default()
+            };
+            let one = run(synthetic(2), [20.0, 20.0, 30.0], 20_000, 5, settings(1), 2);
+            for &size in sizes {
+                let batched = run(
+                    synthetic(2),
+                    [20.0, 20.0, 30.0],
+                    20_000,
+                    5,
+                    settings(size),
+                    2,
+                );
+                for (a, b) in one.arms.iter().zip(&batched.arms) {
+                    assert_eq!(
+                        (a.rvdsa_sr.to_bits(), a.reached_cells, a.roadmap_nodes),
+                        (b.rvdsa_sr.to_bits(), b.reached_cells, b.roadmap_nodes),
+                        "seed 5 {strategy:?} batch {size} connect {connect} arm {:?}",
+                        a.arm
+                    );
+                }
+            }
         }
     }
 }
