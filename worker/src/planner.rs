@@ -423,12 +423,23 @@ pub fn run_arm(
                 Origin::Frozen(id) => id,
                 Origin::Batch { slot, step } => before[slot as usize].ids[step as usize],
             };
+            // The sequential planner skips the neighbour queries of a walk's linked steps when
+            // its origin is in the start component *at this sample*; the batch decided on the
+            // frozen roadmap, so an origin that joined the start earlier in the batch had its
+            // steps queried. Their neighbour edges are dropped here, as the sequential planner
+            // never made them (an origin in the start when frozen stays in it).
+            let drop_linked = !settings.connect_linked_walks
+                && !slot.origin_in_start
+                && prev != NONE
+                && roadmap.in_start(prev);
+            let mut chain = true;
             for st in &slot.steps {
                 if evaluated == opts.budget {
                     break 'apply;
                 }
                 evaluated += 1;
                 slot.ids.push(NONE);
+                chain &= st.linked;
                 if st.free {
                     let id = roadmap.add(st.q, st.shape.tip.into(), st.cell);
                     *slot.ids.last_mut().unwrap() = id;
@@ -436,7 +447,12 @@ pub fn run_arm(
                         roadmap.union(id, prev);
                     }
                     let acc = &accepted[n];
-                    for &nb in &acc.ids[..acc.len] {
+                    let nbs = if drop_linked && chain {
+                        &[][..]
+                    } else {
+                        &acc.ids[..acc.len]
+                    };
+                    for &nb in nbs {
                         let other = if nb & BATCH == 0 {
                             nb
                         } else {

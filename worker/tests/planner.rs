@@ -376,18 +376,16 @@ const GOLDEN_CELLS_NODES: &[(u64, u64)] = &[(4150, 14242), (5686, 15649)];
 
 /// Streams are keyed by the global sample number, so a batch draws the same samples as the
 /// sequential planner; the origin refresh, run to its fixed point, starts every walk where the
-/// sequential planner would; batch neighbours let a sample see the earlier samples' nodes, and
-/// its PRM* `k` counts them: batches of 2 and of the default 256 reproduce batch 1 bit for bit
-/// here. What can still separate them: a walk whose origin joined the start component earlier
-/// in the same batch is not yet known to be in it, so its steps query neighbours that the
-/// sequential planner skips (extra edges, more connections). Without that skip
-/// (`connect_linked_walks`) even one batch of 2048 samples holding the whole budget reproduces
-/// it. Before session 7 (the refresh cut at 8 passes, `k` fixed per batch) only batches of 2
-/// did.
+/// sequential planner would; batch neighbours let a sample see the earlier samples' nodes, its
+/// PRM* `k` counts them, and the apply drops the neighbour edges of linked walk steps whose
+/// origin joined the start component earlier in the batch (the sequential planner never
+/// queries those): batches of 2, 256 and 2048 (one batch holding the whole budget) reproduce
+/// batch 1 bit for bit, with and without the linked-walk query skip. Before session 7 (the
+/// refresh cut at 8 passes, `k` fixed per batch) only batches of 2 did here.
 #[test]
 fn batches_reproduce_the_sequential_planner() {
     for strategy in [Strategy::JacobianOnly, Strategy::Combined] {
-        for (connect, sizes) in [(false, &[2u32, 256][..]), (true, &[2048][..])] {
+        for (connect, sizes) in [(false, &[2u32, 256, 2048][..]), (true, &[2048][..])] {
             let settings = |batch_size| PlannerSettings {
                 strategy,
                 batch_size,
