@@ -235,6 +235,9 @@ pub fn run_arm(
             let cx = &cx;
             let roadmap = &roadmap;
             let forest3 = &forest3;
+            // Single-sample leaves: a walk costs up to hundreds of times a random sample, and
+            // rayon's default leaves (up to a quarter of the batch on two threads) left one
+            // thread idle while the other finished a leaf of long walks (docs/MODEL.md).
             slots
                 .par_iter_mut()
                 .with_max_len(1)
@@ -318,6 +321,8 @@ pub fn run_arm(
             let forest8 = &forest8;
             let free_emb = &free_emb;
             let free_in_start = &free_in_start;
+            // Small leaves for the same reason: a few nodes query and check edges, most return
+            // at once.
             accepted[..free_index.len()]
                 .par_iter_mut()
                 .with_max_len(4)
