@@ -9,13 +9,12 @@
 //! O(log n) times. Queries visit every tree and the buffer and keep the best results ordered
 //! by `(distance, id)`; distances equal a linear scan's.
 //!
-//! Two kinds of tree: end-effector positions ([`TipForest`], 3D, nearest-one queries for goal
-//! voxels) use kiddo's `ImmutableKdTree`, where among exactly tied points the choice is fixed
-//! by the trees' structure, a function of the insertion history alone; the configuration
-//! embedding ([`ConfigForest`], 8D, k-NN queries for roadmap neighbours) uses our
-//! [`KdTree`], whose bounded depth-first search is exact, allocation-free and carries one
-//! neighbour list through all trees (kiddo's allocation-free radius visits were 2-3x slower
-//! in 8D: `docs/MODEL.md`, "Neighbour search").
+//! Both forests use our [`KdTree`], whose bounded depth-first search is exact (ties by lowest
+//! id), allocation-free and carries one neighbour list through all trees: end-effector
+//! positions ([`TipForest`], 3D, nearest-one queries for goal voxels) and the configuration
+//! embedding ([`ConfigForest`], 8D, k-NN queries for roadmap neighbours; kiddo's
+//! allocation-free radius visits were 2-3x slower in 8D: `docs/MODEL.md`, "Neighbour
+//! search"). The kiddo `ImmutableKdTree` forest is kept for the tests that compare the two.
 
 use kiddo::{ImmutableKdTree, SquaredEuclidean};
 use rayon::prelude::*;
@@ -139,7 +138,10 @@ impl<const K: usize> StaticTree<K> for KdTree<K> {
 }
 
 /// End-effector positions: nearest-one queries on kiddo trees.
-pub type TipForest = Forest<3, ImmutableKdTree<f64, 3>>;
+/// Our exact tree, not kiddo's: among exactly tied points (duplicate configurations from
+/// clamped joint limits give duplicate tips) it returns the lowest id, which is the choice the
+/// origin refresh makes among a batch's nodes, so batched walks start where sequential ones do.
+pub type TipForest = Forest<3, KdTree<3>>;
 
 /// The configuration embedding: k-NN queries on [`KdTree`]s.
 pub type ConfigForest = Forest<8, KdTree<8>>;
@@ -231,6 +233,14 @@ impl<const K: usize> Forest<K, ImmutableKdTree<f64, K>> {
 }
 
 impl<const K: usize> Forest<K, KdTree<K>> {
+    /// The nearest point to `p`: `(squared distance, id)`, the lowest id among exact ties.
+    #[inline]
+    pub fn nearest_one(&self, p: &[f64; K]) -> Option<(f64, u32)> {
+        let mut n = Neighbours::default();
+        self.nearest_n(p, 1, &mut n);
+        n.as_slice().first().copied()
+    }
+
     /// The `k` nearest points to each query, written to `out[i]` (ascending by distance, then
     /// id, exactly as a linear scan orders them). Runs on the current rayon pool and allocates
     /// nothing per query: one list is carried from the largest tree to the smallest and then

@@ -36,8 +36,13 @@ unsafe impl GlobalAlloc for Counting {
 #[global_allocator]
 static GLOBAL: Counting = Counting;
 
+/// The counter is global and the test harness runs tests on parallel threads: each test holds
+/// this lock, so no other test's allocations fall inside its measurements.
+static SERIAL: std::sync::Mutex<()> = std::sync::Mutex::new(());
+
 #[test]
 fn allocations_per_node_are_negligible() {
+    let _serial = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
     let env = Environment::new(&anatomy::load("synthetic-0").unwrap());
     let pool = thread_pool(2).unwrap();
     let count = |budget: u64| {
@@ -63,7 +68,9 @@ fn allocations_per_node_are_negligible() {
     let (a1, _) = count(20_000);
     let (a2, e2) = count(60_000);
     let nodes = 2 * 40_000;
-    let per_node = (a2 - a1) as f64 / nodes as f64;
+    // Allocations are per run and per batch, not per node: the larger run may even allocate
+    // a little less (its index merges fall differently), so the difference saturates at 0.
+    let per_node = a2.saturating_sub(a1) as f64 / nodes as f64;
     let batches: f64 = e2
         .arms
         .iter()
@@ -78,6 +85,7 @@ fn allocations_per_node_are_negligible() {
 
 #[test]
 fn kd_forest_queries() {
+    let _serial = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
     use dexopt_worker::forest::{ConfigForest, Neighbours, TipForest};
     let mut f3 = TipForest::new(128);
     let mut f8 = ConfigForest::new(128);

@@ -414,3 +414,44 @@ fn batches_reproduce_the_sequential_planner() {
         }
     }
 }
+
+/// The same across anatomies, designs, seeds and batch sizes that divide nothing evenly: the
+/// batched planner is the sequential planner, only faster on many threads.
+#[test]
+fn batches_reproduce_the_sequential_planner_across_seeds() {
+    let cases = [
+        (0usize, [20.0, 20.0, 30.0]),
+        (1, [45.0, 5.0, 12.5]),
+        (3, [8.0, 33.0, 41.0]),
+        (4, [30.0, 30.0, 30.0]),
+    ];
+    for (i, (anatomy, design)) in cases.into_iter().enumerate() {
+        let seed = 100 + i as u64;
+        let settings = |batch_size| PlannerSettings {
+            batch_size,
+            ..PlannerSettings::default()
+        };
+        let one = run(synthetic(anatomy), design, 8_000, seed, settings(1), 2);
+        for size in [7, 256, 2048] {
+            let batched = run(synthetic(anatomy), design, 8_000, seed, settings(size), 2);
+            for (a, b) in one.arms.iter().zip(&batched.arms) {
+                assert_eq!(
+                    (
+                        a.rvdsa_sr.to_bits(),
+                        a.reached_cells,
+                        a.roadmap_nodes,
+                        a.components
+                    ),
+                    (
+                        b.rvdsa_sr.to_bits(),
+                        b.reached_cells,
+                        b.roadmap_nodes,
+                        b.components
+                    ),
+                    "seed {seed} synthetic-{anatomy} design {design:?} batch {size} arm {:?}",
+                    a.arm
+                );
+            }
+        }
+    }
+}
