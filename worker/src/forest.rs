@@ -14,7 +14,7 @@
 //! positions ([`TipForest`], 3D, nearest-one queries for goal voxels) and the configuration
 //! embedding ([`ConfigForest`], 8D, k-NN queries for roadmap neighbours; kiddo's
 //! allocation-free radius visits were 2-3x slower in 8D: `docs/MODEL.md`, "Neighbour
-//! search"). The kiddo `ImmutableKdTree` forest is kept for the tests that compare the two.
+//! search"). The kiddo `ImmutableKdTree` forest remains available (and tested).
 
 use kiddo::{ImmutableKdTree, SquaredEuclidean};
 use rayon::prelude::*;
@@ -342,14 +342,18 @@ mod tests {
     }
 
     #[test]
-    fn nearest_one_among_duplicates_is_a_tied_point() {
+    fn nearest_one_among_duplicates_is_the_lowest_id() {
+        // The origin refresh relies on it: among equally near nodes the earliest one.
         let mut f = TipForest::new(4);
-        let pts: Vec<(u32, [f64; 3])> = (0..100).map(|i| (i, [1.0, 2.0, 3.0])).collect();
+        let pts: Vec<(u32, [f64; 3])> = (0..100)
+            .map(|i| ((i * 37 + 11) % 100, [1.0, 2.0, 3.0]))
+            .collect();
         f.insert(&pts[..50]);
-        f.insert(&pts[50..]);
+        f.insert(&pts[50..97]);
+        f.insert(&pts[97..]);
         let (d, id) = f.nearest_one(&[1.0, 2.0, 3.5]).unwrap();
         assert_eq!(d, 0.25);
-        assert!(id < 100);
+        assert_eq!(id, 0);
     }
 
     /// Ties are resolved by the tree's structure, so the structure must not depend on how many
