@@ -14,12 +14,11 @@
 //! positions ([`TipForest`], 3D, nearest-one queries for goal voxels) and the configuration
 //! embedding ([`ConfigForest`], 8D, k-NN queries for roadmap neighbours; kiddo's
 //! allocation-free radius visits were 2-3x slower in 8D: `docs/MODEL.md`, "Neighbour
-//! search"). The kiddo `ImmutableKdTree` forest remains available (and tested).
+//! search"; kiddo's `ImmutableKdTree`, used for the tips until session 7, breaks exact ties
+//! by its structure, which the origin refresh cannot reproduce).
 
-use kiddo::{ImmutableKdTree, SquaredEuclidean};
 use rayon::prelude::*;
 
-use crate::kdtree::PARALLEL_BUILD;
 pub use crate::kdtree::{KdTree, sq_dist};
 
 /// Largest neighbour count a query returns.
@@ -64,35 +63,6 @@ impl Neighbours {
         }
     }
 
-    /// Merges a list sorted by distance (ties in any order) into this one, keeping `k`.
-    #[inline]
-    pub fn merge(&mut self, k: usize, other: &mut [(f64, u32)]) {
-        // Order ties by id (kiddo sorts by distance only).
-        for i in 1..other.len() {
-            let mut j = i;
-            while j > 0 && Self::better(other[j], other[j - 1]) {
-                other.swap(j, j - 1);
-                j -= 1;
-            }
-        }
-        let mut merged = [(f64::INFINITY, u32::MAX); MAX_K];
-        let (mut a, mut b, mut n) = (0usize, 0usize, 0usize);
-        while n < k && (a < self.len || b < other.len()) {
-            let take_a =
-                b >= other.len() || (a < self.len && Self::better(self.items[a], other[b]));
-            merged[n] = if take_a {
-                a += 1;
-                self.items[a - 1]
-            } else {
-                b += 1;
-                other[b - 1]
-            };
-            n += 1;
-        }
-        self.items = merged;
-        self.len = n;
-    }
-
     pub fn as_slice(&self) -> &[(f64, u32)] {
         &self.items[..self.len]
     }
@@ -104,23 +74,6 @@ pub trait StaticTree<const K: usize>: Sized + Send + Sync {
     fn size(&self) -> usize;
     /// Appends the tree's entries (in any order) to `out`.
     fn extend_entries(&self, out: &mut Vec<(u32, [f64; K])>);
-}
-
-impl<const K: usize> StaticTree<K> for ImmutableKdTree<f64, K> {
-    fn build(entries: Vec<(u32, [f64; K])>) -> Self {
-        ImmutableKdTree::<f64, K>::builder()
-            .with_parallel_construction_threshold(PARALLEL_BUILD)
-            .build_from_entries(&entries)
-            .expect("finite coordinates build a tree")
-    }
-
-    fn size(&self) -> usize {
-        ImmutableKdTree::size(self)
-    }
-
-    fn extend_entries(&self, out: &mut Vec<(u32, [f64; K])>) {
-        out.extend(self.iter());
-    }
 }
 
 impl<const K: usize> StaticTree<K> for KdTree<K> {
@@ -137,7 +90,7 @@ impl<const K: usize> StaticTree<K> for KdTree<K> {
     }
 }
 
-/// End-effector positions: nearest-one queries on kiddo trees.
+/// End-effector positions: nearest-one queries for goal voxels.
 /// Our exact tree, not kiddo's: among exactly tied points (duplicate configurations from
 /// clamped joint limits give duplicate tips) it returns the lowest id, which is the choice the
 /// origin refresh makes among a batch's nodes, so batched walks start where sequential ones do.
@@ -208,27 +161,6 @@ impl<const K: usize, T: StaticTree<K>> Forest<K, T> {
             pending.sort_unstable_by_key(|e| e.0);
         }
         self.trees.push(T::build(pending));
-    }
-}
-
-impl<const K: usize> Forest<K, ImmutableKdTree<f64, K>> {
-    /// The nearest point to `p`: `(squared distance, id)`. Among exactly tied points the
-    /// answer is fixed by the trees' structure, which depends only on the insertion history.
-    pub fn nearest_one(&self, p: &[f64; K]) -> Option<(f64, u32)> {
-        let mut best: Option<(f64, u32)> = None;
-        let mut offer = |c: (f64, u32)| {
-            if best.is_none_or(|b| Neighbours::better(c, b)) {
-                best = Some(c);
-            }
-        };
-        for t in &self.trees {
-            let r = t.query(p).nearest_one::<SquaredEuclidean<f64>>().execute();
-            offer((r.distance, r.item));
-        }
-        for (id, q) in &self.buffer {
-            offer((sq_dist(p, q), *id));
-        }
-        best
     }
 }
 
@@ -303,13 +235,11 @@ mod tests {
     fn knn_equals_linear_scan_with_duplicates_and_clamping() {
         let mut rng = Stream::new(&[61]);
         let mut f = ConfigForest::new(64);
-        let mut tips = Forest::<8, ImmutableKdTree<f64, 8>>::new(64);
         let mut all = Vec::new();
         for batch in 0..40 {
             let count = 1 + rng.below(300) as usize;
             let pts = clamped_points::<8>(&mut rng, count, all.len() as u32);
             f.insert(&pts);
-            tips.insert(&pts);
             all.extend_from_slice(&pts);
             let queries: Vec<[f64; 8]> = (0..50)
                 .map(|j| {
@@ -334,8 +264,12 @@ mod tests {
                 }
             }
             let q = queries[0];
-            let one = tips.nearest_one(&q).unwrap();
-            assert_eq!(one.0, linear(&all, &q, 1)[0].0);
+            let one = f.nearest_one(&q).unwrap();
+            assert_eq!(
+                one,
+                linear(&all, &q, 1)[0],
+                "seed 61 batch {batch} nearest one"
+            );
         }
         assert!(f.tree_count() <= 12, "{} trees", f.tree_count());
         assert_eq!(f.len(), all.len());
@@ -354,62 +288,6 @@ mod tests {
         let (d, id) = f.nearest_one(&[1.0, 2.0, 3.5]).unwrap();
         assert_eq!(d, 0.25);
         assert_eq!(id, 0);
-    }
-
-    /// Ties are resolved by the tree's structure, so the structure must not depend on how many
-    /// threads built it: kiddo's parallel construction runs the same recursion.
-    #[test]
-    fn parallel_and_serial_construction_answer_identically() {
-        let mut rng = Stream::new(&[62]);
-        let pts = clamped_points::<8>(&mut rng, 40_000, 0);
-        let serial = ImmutableKdTree::<f64, 8>::builder()
-            .with_parallel_construction_threshold(usize::MAX)
-            .build_from_entries(&pts)
-            .unwrap();
-        for threads in [2, 4, 7] {
-            let pool = rayon::ThreadPoolBuilder::new()
-                .num_threads(threads)
-                .build()
-                .unwrap();
-            let par = pool.install(|| {
-                ImmutableKdTree::<f64, 8>::builder()
-                    .with_parallel_construction_threshold(1)
-                    .build_from_entries(&pts)
-                    .unwrap()
-            });
-            for i in 0..2000 {
-                let q = pts[(i * 7919) % pts.len()].1;
-                let a = serial
-                    .query(&q)
-                    .nearest_one::<SquaredEuclidean<f64>>()
-                    .execute();
-                let b = par
-                    .query(&q)
-                    .nearest_one::<SquaredEuclidean<f64>>()
-                    .execute();
-                assert_eq!(
-                    (a.item, a.distance),
-                    (b.item, b.distance),
-                    "threads {threads}"
-                );
-                let k = std::num::NonZeroUsize::new(20).unwrap();
-                let an: Vec<u32> = serial
-                    .query(&q)
-                    .nearest_n::<SquaredEuclidean<f64>>(k)
-                    .execute()
-                    .iter()
-                    .map(|r| r.item)
-                    .collect();
-                let bn: Vec<u32> = par
-                    .query(&q)
-                    .nearest_n::<SquaredEuclidean<f64>>(k)
-                    .execute()
-                    .iter()
-                    .map(|r| r.item)
-                    .collect();
-                assert_eq!(an, bn, "threads {threads}");
-            }
-        }
     }
 
     #[test]

@@ -2,7 +2,7 @@
 //! (SPEC sections 4-5), and the benchmark tables behind `dexopt bench`.
 //!
 //! * [`settings`]: strategies, objectives and planner settings (an evaluation's identity).
-//! * [`forest`]: growing kd-tree indexes (kiddo immutable trees, Bentley-Saxe).
+//! * [`forest`]: growing kd-tree indexes (static trees of our own, Bentley-Saxe).
 //! * [`roadmap`]: node store, union-find with member lists, live coverage.
 //! * [`edge`]: local-path checks with a displacement bound and clearance certification.
 //! * [`planner`]: the batch-parallel PRM for one arm.
