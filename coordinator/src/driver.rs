@@ -249,6 +249,8 @@ pub async fn drive<S: Storage>(
         }
     }
     hub.finished.store(true, Ordering::SeqCst);
+    // What is still queued or running is speculation on iterations that will never come.
+    hub.scheduler.lock().unwrap().cancel_all();
     store.set_run_status(hub.run_id, "finished", None).await?;
     state.ok_or_else(|| CoordinatorError::Corrupt("no iteration was decided".into()))
 }

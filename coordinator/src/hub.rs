@@ -77,6 +77,23 @@ impl Hub {
         self.finished.load(Ordering::SeqCst)
     }
 
+    /// After the run is over: waits until every live worker has been told so by a lease
+    /// reply (busy workers learn of their cancelled jobs at their next heartbeat, stop within
+    /// one planner batch and then poll), or until `max` has passed. A worker that never hears
+    /// it would wait for a coordinator that is gone.
+    pub async fn wait_until_workers_told(&self, max: std::time::Duration) {
+        let start = tokio::time::Instant::now();
+        while !self
+            .scheduler
+            .lock()
+            .unwrap()
+            .all_told_finished(std::time::Instant::now())
+            && start.elapsed() < max
+        {
+            tokio::time::sleep(std::time::Duration::from_millis(20)).await;
+        }
+    }
+
     /// The job that evaluates `design` on anatomy `pos` for `iteration`.
     pub fn job(
         &self,

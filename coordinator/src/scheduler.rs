@@ -32,6 +32,8 @@ pub struct WorkerInfo {
     pub slots: u32,
     pub cores: u32,
     pub last_seen: Instant,
+    /// A lease reply has told this worker that the run is over.
+    pub told_finished: bool,
 }
 
 /// What a reported failure led to.
@@ -91,6 +93,7 @@ impl Scheduler {
                 slots,
                 cores,
                 last_seen: Instant::now(),
+                told_finished: false,
             },
         );
         id
@@ -124,6 +127,22 @@ impl Scheduler {
             .count()
     }
 
+    /// Records that `worker` has been told the run is over.
+    pub fn told_finished(&mut self, worker: &str) {
+        if let Some(w) = self.workers.get_mut(worker) {
+            w.told_finished = true;
+        }
+    }
+
+    /// Whether every worker seen within the lease timeout before `now` has been told the run
+    /// is over.
+    pub fn all_told_finished(&self, now: Instant) -> bool {
+        self.workers
+            .values()
+            .filter(|w| now.duration_since(w.last_seen) <= self.lease_timeout)
+            .all(|w| w.told_finished)
+    }
+
     /// Adds a job (no-op if it exists and is not done or failed).
     pub fn enqueue(&mut self, spec: JobSpec, priority: (u64, u32)) {
         if let Some(j) = self.jobs.get_mut(&spec.job_id) {
@@ -145,7 +164,7 @@ impl Scheduler {
     }
 
     /// Drops a queued job that is no longer needed; a leased one is marked so the worker is
-    /// told at its next heartbeat (its result would still be stored).
+    /// told at its next heartbeat and drops it (a result that arrives first is still stored).
     pub fn cancel(&mut self, job_id: &str) {
         if let Some(j) = self.jobs.get_mut(job_id) {
             match j.state {
@@ -156,6 +175,19 @@ impl Scheduler {
                 JobState::Leased { .. } => j.cancelled = true,
                 _ => {}
             }
+        }
+    }
+
+    /// Cancels every job that is queued or leased (the run is over).
+    pub fn cancel_all(&mut self) {
+        let open: Vec<String> = self
+            .jobs
+            .iter()
+            .filter(|(_, j)| matches!(j.state, JobState::Queued | JobState::Leased { .. }))
+            .map(|(id, _)| id.clone())
+            .collect();
+        for id in open {
+            self.cancel(&id);
         }
     }
 
@@ -361,5 +393,40 @@ mod tests {
         s.enqueue(job("z"), (3, 0));
         s.cancel("z");
         assert_eq!(s.counts().queued, 0);
+    }
+
+    #[test]
+    fn cancel_all_ends_every_open_job_and_workers_are_told_the_run_is_over() {
+        let mut s = Scheduler::new(Duration::from_secs(60), 2);
+        let a = s.register("a", 1, 1);
+        let b = s.register("b", 1, 1);
+        s.enqueue(job("leased"), (1, 0));
+        s.enqueue(job("done"), (1, 1));
+        s.enqueue(job("queued"), (2, 0));
+        assert_eq!(s.lease(&a, 1)[0].job_id, "leased");
+        assert_eq!(s.lease(&b, 1)[0].job_id, "done");
+        assert!(s.complete("done"));
+        s.cancel_all();
+        assert_eq!(s.counts().queued, 0);
+        assert!(s.lease(&b, 1).is_empty());
+        assert_eq!(
+            s.heartbeat(&a, &["leased".to_string()]),
+            vec!["leased".to_string()]
+        );
+        assert!(!s.complete("done"), "a done job stays done");
+        assert!(!s.all_told_finished(Instant::now()));
+        s.told_finished(&a);
+        assert!(!s.all_told_finished(Instant::now()), "b was not told");
+        s.told_finished(&b);
+        s.told_finished("unknown");
+        assert!(s.all_told_finished(Instant::now()));
+    }
+
+    #[test]
+    fn workers_not_seen_within_the_lease_timeout_need_not_be_told() {
+        let mut s = Scheduler::new(Duration::from_secs(1), 2);
+        s.register("gone", 1, 1);
+        assert!(!s.all_told_finished(Instant::now()));
+        assert!(s.all_told_finished(Instant::now() + Duration::from_secs(2)));
     }
 }

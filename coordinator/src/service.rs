@@ -113,16 +113,18 @@ impl<S: Storage> Coordinator for CoordinatorService<S> {
         if r.max_jobs == 0 || r.max_jobs > 1024 {
             return Err(Status::invalid_argument("max_jobs: must be in 1 ..= 1024"));
         }
-        let jobs = self
-            .hub
-            .scheduler
-            .lock()
-            .unwrap()
-            .lease(&r.worker_id, r.max_jobs as usize);
+        let finished = self.hub.is_finished();
+        let jobs = {
+            let mut s = self.hub.scheduler.lock().unwrap();
+            if finished {
+                s.told_finished(&r.worker_id);
+            }
+            s.lease(&r.worker_id, r.max_jobs as usize)
+        };
         Ok(Response::new(pb::LeaseResponse {
             retry_after_ms: if jobs.is_empty() { 200 } else { 0 },
             jobs: jobs.iter().map(pb::Job::from).collect(),
-            finished: self.hub.is_finished(),
+            finished,
         }))
     }
 

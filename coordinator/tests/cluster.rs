@@ -14,7 +14,7 @@ use dexopt_coordinator::asa::{Asa, evaluation_seed};
 use dexopt_coordinator::driver::drive;
 use dexopt_coordinator::export::export;
 use dexopt_coordinator::run::{Timing, open_run, resolve_anatomies};
-use dexopt_coordinator::server::{ServerOptions, serve};
+use dexopt_coordinator::server::{ServerHandle, ServerOptions, serve};
 use dexopt_coordinator::settings::{AsaSettings, BudgetSchedule, RunSettings};
 use dexopt_coordinator::storage::{SqliteStore, Storage};
 use dexopt_worker::evaluate::EvalOptions;
@@ -26,6 +26,10 @@ const ANATOMIES: [&str; 2] = ["synthetic-3", "synthetic-1"];
 const TOKEN: &str = "test-token";
 
 fn settings(iterations: u64) -> (RunSettings, Vec<Vec<u8>>) {
+    settings_with_budget(iterations, 1500)
+}
+
+fn settings_with_budget(iterations: u64, initial_budget: u64) -> (RunSettings, Vec<Vec<u8>>) {
     let names: Vec<String> = ANATOMIES.iter().map(|s| s.to_string()).collect();
     let (anatomies, blobs): (Vec<_>, Vec<_>) =
         resolve_anatomies(&names).unwrap().into_iter().unzip();
@@ -35,7 +39,7 @@ fn settings(iterations: u64) -> (RunSettings, Vec<Vec<u8>>) {
             iterations,
             seed: 17,
             budget: BudgetSchedule {
-                initial: 1500,
+                initial: initial_budget,
                 step: 100,
             },
             planner: PlannerSettings {
@@ -110,12 +114,21 @@ struct Cluster {
         Vec<tokio::task::JoinHandle<dexopt_worker::Result<dexopt_worker::job_loop::WorkerSummary>>>,
     driver: tokio::task::JoinHandle<dexopt_coordinator::Result<dexopt_coordinator::asa::AsaState>>,
     hub: Arc<dexopt_coordinator::hub::Hub>,
+    /// Serving until this is stopped or dropped.
+    server: Option<ServerHandle>,
 }
 
 async fn cluster(workers: usize, iterations: u64, heartbeat_ms: u64) -> Cluster {
+    cluster_with(workers, settings(iterations), heartbeat_ms).await
+}
+
+async fn cluster_with(
+    workers: usize,
+    (s, blobs): (RunSettings, Vec<Vec<u8>>),
+    heartbeat_ms: u64,
+) -> Cluster {
     let (store, _) = common::sqlite().await;
     let store = Arc::new(store);
-    let (s, blobs) = settings(iterations);
     let timing = Timing {
         heartbeat_ms,
         ..Timing::default()
@@ -138,7 +151,6 @@ async fn cluster(workers: usize, iterations: u64, heartbeat_ms: u64) -> Cluster 
         .map(|i| spawn_worker(addr, i, rx.clone()))
         .collect();
     let driver = tokio::spawn(drive(hub.clone(), store.clone(), events, None));
-    std::mem::forget(server);
     Cluster {
         store,
         addr,
@@ -146,6 +158,7 @@ async fn cluster(workers: usize, iterations: u64, heartbeat_ms: u64) -> Cluster 
         workers: ws,
         driver,
         hub,
+        server: Some(server),
     }
 }
 
@@ -259,4 +272,61 @@ async fn a_killed_worker_loses_nothing() {
     assert_eq!(&trajectory(&*c.store).await, want);
     no_evaluation_missing_or_duplicated(&*c.store).await;
     let _ = c.stop.send(true);
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn a_cancelled_job_is_dropped_not_finished() {
+    // One job of 2e6 nodes per arm on one thread takes minutes (tens of seconds in release);
+    // cancelled, it must stop within a heartbeat and one planner batch.
+    let mut c = cluster_with(1, settings_with_budget(1, 2_000_000), 100).await;
+    let t0 = std::time::Instant::now();
+    while c.hub.scheduler.lock().unwrap().counts().leased == 0 {
+        assert!(t0.elapsed() < Duration::from_secs(60), "nothing was leased");
+        tokio::time::sleep(Duration::from_millis(10)).await;
+    }
+    c.hub.scheduler.lock().unwrap().cancel_all();
+    // The worker stops heartbeating the job it dropped, so its lease expires and, being
+    // cancelled, is removed rather than re-queued.
+    while c.hub.scheduler.lock().unwrap().counts().leased > 0 {
+        assert!(
+            t0.elapsed() < Duration::from_secs(120),
+            "the cancelled job was never dropped"
+        );
+        tokio::time::sleep(Duration::from_millis(10)).await;
+    }
+    let _ = c.stop.send(true);
+    let summary = c.workers.remove(0).await.unwrap().unwrap();
+    assert_eq!(summary.jobs_cancelled, 1, "{summary:?}");
+    assert_eq!(summary.jobs_done, 0, "{summary:?}");
+    c.driver.abort();
+    let e = export(&*c.store, "t").await.unwrap();
+    assert!(e.evaluations.is_empty(), "a cancelled job was stored");
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn workers_exit_when_the_coordinator_stops_after_the_run() {
+    // Three one-slot workers keep speculative jobs running up to the end of the run; the
+    // server then goes as `dexopt coordinator` does. Every worker must have heard that the run
+    // is over (or it would wait for the gone coordinator forever) and exit.
+    let mut c = cluster_with(3, settings(4), 100).await;
+    let state = (&mut c.driver).await.unwrap().unwrap();
+    assert_eq!(state.iteration, 4);
+    c.hub.wait_until_workers_told(Duration::from_secs(60)).await;
+    assert!(
+        c.hub
+            .scheduler
+            .lock()
+            .unwrap()
+            .all_told_finished(std::time::Instant::now()),
+        "the coordinator stopped waiting before every worker was told"
+    );
+    c.server.take().unwrap().stop().await;
+    for w in c.workers.drain(..) {
+        tokio::time::timeout(Duration::from_secs(60), w)
+            .await
+            .expect("a worker did not exit after the coordinator stopped")
+            .unwrap()
+            .unwrap();
+    }
+    no_evaluation_missing_or_duplicated(&*c.store).await;
 }

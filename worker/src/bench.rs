@@ -233,6 +233,7 @@ pub fn evaluate_table(cfg: &EvaluateBench, out: &mut dyn Write) -> std::io::Resu
         let opts = EvalOptions {
             checkpoints,
             witnesses: false,
+            cancel: None,
         };
         evaluate(env, &model, &req, &opts, pool, None).map_err(std::io::Error::other)
     };
@@ -277,6 +278,7 @@ pub fn evaluate_table(cfg: &EvaluateBench, out: &mut dyn Write) -> std::io::Resu
             checkpoints: vec![],
             witnesses: false,
             progress: None,
+            cancel: None,
         };
         let a = pool.install(|| run_arm(env, &kin, &settings, &opts));
         Ok((a.nodes_evaluated, a.timings.total_s))

@@ -12,6 +12,8 @@ pub enum WorkerError {
     ThreadPool(String),
     #[error("cannot write {path}: {reason}")]
     Write { path: String, reason: String },
+    #[error("the evaluation was cancelled")]
+    Cancelled,
 }
 
 pub type Result<T, E = WorkerError> = std::result::Result<T, E>;

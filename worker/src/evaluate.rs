@@ -1,6 +1,7 @@
 //! Scoring one design on one anatomy: both arms, and their mean.
 
-use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 
 use dexopt_common::coverage::cone_angle_deg;
 use dexopt_common::environment::Environment;
@@ -49,6 +50,9 @@ pub struct EvalOptions {
     /// Budgets at which to record the score; empty: 20 evenly spaced points.
     pub checkpoints: Vec<u64>,
     pub witnesses: bool,
+    /// Set by another thread to stop the evaluation early: `evaluate` then returns
+    /// [`WorkerError::Cancelled`] within one batch of planning.
+    pub cancel: Option<Arc<AtomicBool>>,
 }
 
 impl EvalOptions {
@@ -141,11 +145,19 @@ pub fn evaluate(
             },
             witnesses: opts.witnesses,
             progress: Some(&report),
+            cancel: opts.cancel.as_deref(),
         };
         run_arm(env, &kin, &req.planner, &run)
     };
     let [first, second] = Arm::BOTH;
     let (a, b) = pool.install(|| rayon::join(|| run_one(0, first), || run_one(1, second)));
+    if opts
+        .cancel
+        .as_ref()
+        .is_some_and(|c| c.load(Ordering::Relaxed))
+    {
+        return Err(WorkerError::Cancelled);
+    }
     let arms = vec![a, b];
     let mean = |f: fn(&ArmResult) -> f64| arms.iter().map(f).sum::<f64>() / arms.len() as f64;
     let rvdsa = mean(|a| a.rvdsa_sr);

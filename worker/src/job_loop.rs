@@ -2,9 +2,12 @@
 //! cache anatomies by content hash, evaluate on rayon pools off the async runtime (so
 //! heartbeats stay on time), heartbeat the jobs held, submit results. A coordinator that
 //! restarts or is briefly unreachable is waited for and re-registered with; no result is
-//! dropped while the coordinator can still accept it.
+//! dropped while the coordinator can still accept it. A job the coordinator cancels (in a
+//! heartbeat reply: a discarded speculative candidate, or a run that is over) stops within one
+//! planner batch and is not submitted.
 
-use std::collections::{HashMap, HashSet};
+use std::collections::HashMap;
+use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
@@ -100,12 +103,23 @@ pub fn client(coordinator: &str, token: &str, tls_ca: Option<&[u8]>) -> Result<C
 pub struct WorkerSummary {
     pub jobs_done: u64,
     pub jobs_failed: u64,
+    /// Jobs dropped because the coordinator no longer needed them (or the worker stopped).
+    pub jobs_cancelled: u64,
+}
+
+/// How one job ended.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+enum JobOutcome {
+    Submitted,
+    Failed,
+    Cancelled,
 }
 
 struct Shared {
     client: Client,
     worker_id: Mutex<String>,
-    held: Mutex<HashSet<String>>,
+    /// The jobs held, each with the flag that cancels its evaluation.
+    held: Mutex<HashMap<String, Arc<AtomicBool>>>,
     anatomies: tokio::sync::Mutex<HashMap<String, Arc<Environment>>>,
     pools: Vec<Arc<rayon::ThreadPool>>,
     free_pools: Mutex<Vec<usize>>,
@@ -131,7 +145,7 @@ pub async fn run_worker(
     let shared = Arc::new(Shared {
         client: client(&cfg.coordinator, &cfg.token, cfg.tls_ca.as_deref())?,
         worker_id: Mutex::new(String::new()),
-        held: Mutex::new(HashSet::new()),
+        held: Mutex::new(HashMap::new()),
         anatomies: tokio::sync::Mutex::new(HashMap::new()),
         pools,
         free_pools: Mutex::new((0..slots).collect()),
@@ -144,16 +158,18 @@ pub async fn run_worker(
         cfg.alive_file.clone(),
         shutdown.clone(),
     )));
-    let mut running: JoinSet<bool> = JoinSet::new();
+    let mut running: JoinSet<JobOutcome> = JoinSet::new();
     let mut summary = WorkerSummary::default();
     let mut backoff = Duration::from_millis(100);
+    // Whether the last lease reply said the run is over. Kept across polls: a coordinator that
+    // has told every worker may stop serving before a worker polls again.
+    let mut run_over = false;
     loop {
         if *shutdown.borrow() {
             break;
         }
         let free = slots - running.len();
         let mut wait = Duration::from_millis(500);
-        let mut finished = false;
         if free > 0 {
             let worker_id = shared.worker_id.lock().unwrap().clone();
             let req = pb::LeaseRequest {
@@ -164,14 +180,25 @@ pub async fn run_worker(
                 Ok(resp) => {
                     backoff = Duration::from_millis(100);
                     let resp = resp.into_inner();
-                    finished = resp.finished;
+                    run_over = resp.finished;
+                    if run_over {
+                        // The run is decided: no result of a job still held is needed.
+                        for cancel in shared.held.lock().unwrap().values() {
+                            cancel.store(true, Ordering::Relaxed);
+                        }
+                    }
                     wait = Duration::from_millis(resp.retry_after_ms.clamp(10, 5000));
                     for job in resp.jobs {
                         let id = job.job_id.clone();
                         match JobSpec::try_from(job) {
                             Ok(spec) => {
-                                shared.held.lock().unwrap().insert(spec.job_id.clone());
-                                running.spawn(run_job(shared.clone(), spec));
+                                let cancel = Arc::new(AtomicBool::new(false));
+                                shared
+                                    .held
+                                    .lock()
+                                    .unwrap()
+                                    .insert(spec.job_id.clone(), cancel.clone());
+                                running.spawn(run_job(shared.clone(), spec, cancel));
                             }
                             Err(e) => {
                                 warn!(job = %id, error = %e, "refusing a malformed job");
@@ -198,7 +225,7 @@ pub async fn run_worker(
                 }
             }
         }
-        if finished && running.is_empty() {
+        if run_over && running.is_empty() {
             if cfg.exit_when_finished {
                 info!("run finished; worker exits");
                 break;
@@ -209,8 +236,9 @@ pub async fn run_worker(
         tokio::select! {
             done = running.join_next(), if !running.is_empty() => {
                 match done {
-                    Some(Ok(true)) => summary.jobs_done += 1,
-                    Some(Ok(false)) => summary.jobs_failed += 1,
+                    Some(Ok(JobOutcome::Submitted)) => summary.jobs_done += 1,
+                    Some(Ok(JobOutcome::Failed)) => summary.jobs_failed += 1,
+                    Some(Ok(JobOutcome::Cancelled)) => summary.jobs_cancelled += 1,
                     Some(Err(e)) => warn!(error = %e, "a job task panicked"),
                     None => {}
                 }
@@ -218,6 +246,10 @@ pub async fn run_worker(
             _ = tokio::time::sleep(wait), if free > 0 || running.is_empty() => {}
             _ = shutdown.changed() => {}
         }
+    }
+    // The evaluations run on blocking threads, which aborting their tasks does not stop.
+    for cancel in shared.held.lock().unwrap().values() {
+        cancel.store(true, Ordering::Relaxed);
     }
     running.abort_all();
     Ok(summary)
@@ -290,7 +322,7 @@ async fn heartbeat_loop(
         if let Some(f) = &alive_file {
             let _ = std::fs::write(f, format!("{:?}\n", std::time::SystemTime::now()));
         }
-        let jobs: Vec<String> = shared.held.lock().unwrap().iter().cloned().collect();
+        let jobs: Vec<String> = shared.held.lock().unwrap().keys().cloned().collect();
         if jobs.is_empty() {
             continue;
         }
@@ -299,8 +331,17 @@ async fn heartbeat_loop(
             worker_id,
             job_ids: jobs,
         };
-        if let Err(e) = shared.client.clone().heartbeat(req).await {
-            debug!(error = %e, "heartbeat failed");
+        match shared.client.clone().heartbeat(req).await {
+            Ok(r) => {
+                let held = shared.held.lock().unwrap();
+                for id in r.into_inner().cancelled {
+                    if let Some(cancel) = held.get(&id) {
+                        debug!(job = %id, "the coordinator no longer needs this job");
+                        cancel.store(true, Ordering::Relaxed);
+                    }
+                }
+            }
+            Err(e) => debug!(error = %e, "heartbeat failed"),
         }
     }
 }
@@ -364,8 +405,8 @@ async fn environment(shared: &Shared, hash: &str) -> std::result::Result<Arc<Env
     Ok(env)
 }
 
-/// Evaluates one job and submits its result; `true` if it was submitted.
-async fn run_job(shared: Arc<Shared>, job: JobSpec) -> bool {
+/// Evaluates one job and submits its result, unless `cancel` is set first.
+async fn run_job(shared: Arc<Shared>, job: JobSpec, cancel: Arc<AtomicBool>) -> JobOutcome {
     let outcome = async {
         let env = environment(&shared, &job.anatomy_hash).await?;
         let pool_index = shared
@@ -376,52 +417,60 @@ async fn run_job(shared: Arc<Shared>, job: JobSpec) -> bool {
             .ok_or("no free evaluation pool")?;
         let pool = shared.pools[pool_index].clone();
         let req = job.request.clone();
+        let opts = EvalOptions {
+            cancel: Some(cancel.clone()),
+            ..EvalOptions::default()
+        };
         let result = tokio::task::spawn_blocking(move || {
-            evaluate(
-                &env,
-                &RobotModel::default(),
-                &req,
-                &EvalOptions::default(),
-                &pool,
-                None,
-            )
+            evaluate(&env, &RobotModel::default(), &req, &opts, &pool, None)
         })
         .await;
         shared.free_pools.lock().unwrap().push(pool_index);
-        result
-            .map_err(|e| e.to_string())?
-            .map_err(|e| e.to_string())
+        result.map_err(|e| e.to_string())
     }
     .await;
-    let ok = match outcome {
-        Ok(ev) => {
+    let outcome = match outcome {
+        Ok(Err(WorkerError::Cancelled)) => {
+            debug!(job = %job.job_id, "cancelled");
+            JobOutcome::Cancelled
+        }
+        Ok(Ok(ev)) => {
             let mut backoff = Duration::from_millis(100);
             loop {
+                // A coordinator that has gone for good never takes the result; one that
+                // cancelled the job does not need it.
+                if cancel.load(Ordering::Relaxed) {
+                    break JobOutcome::Cancelled;
+                }
                 let worker_id = shared.worker_id.lock().unwrap().clone();
                 let req = submit_request(&worker_id, &job, &ev);
                 match shared.client.clone().submit_result(req).await {
                     Ok(r) => {
                         let r = r.into_inner();
                         debug!(job = %job.job_id, duplicate = r.duplicate, "submitted");
-                        break true;
+                        break JobOutcome::Submitted;
                     }
-                    Err(s) if transient(&s) || s.code() == Code::NotFound => {
+                    // NotFound and the rest are permanent: the job is not one of the run's.
+                    Err(s) if transient(&s) => {
                         tokio::time::sleep(backoff).await;
                         backoff = (backoff * 2).min(Duration::from_secs(5));
                     }
                     Err(s) => {
                         warn!(job = %job.job_id, error = %s, "result refused");
-                        break false;
+                        break JobOutcome::Failed;
                     }
                 }
             }
         }
-        Err(e) => {
-            warn!(job = %job.job_id, error = %e, "evaluation failed");
-            report_failure(&shared, &job.job_id, &e).await;
-            false
-        }
+        Ok(Err(e)) => failed(&shared, &job.job_id, &e.to_string()).await,
+        Err(e) => failed(&shared, &job.job_id, &e).await,
     };
     shared.held.lock().unwrap().remove(&job.job_id);
-    ok
+    outcome
+}
+
+async fn failed(shared: &Shared, job_id: &str, error: &str) -> JobOutcome {
+    warn!(job = %job_id, error = %error, "evaluation failed");
+    report_failure(shared, job_id, error).await;
+    JobOutcome::Failed
 }

@@ -146,6 +146,9 @@ pub struct RunOptions<'a> {
     pub witnesses: bool,
     /// Called after every batch with `(evaluated, budget)`.
     pub progress: Option<&'a (dyn Fn(u64, u64) + Sync)>,
+    /// Checked before every batch: once set, the run stops early and its result is partial
+    /// (the caller discards it).
+    pub cancel: Option<&'a std::sync::atomic::AtomicBool>,
 }
 
 /// Runs the planner for one arm on the current rayon pool.
@@ -229,6 +232,12 @@ pub fn run_arm(
     let mut b: u64 = 0;
 
     while evaluated < opts.budget {
+        if opts
+            .cancel
+            .is_some_and(|c| c.load(std::sync::atomic::Ordering::Relaxed))
+        {
+            break;
+        }
         // Phase 1: samples and walks against the frozen roadmap.
         let t1 = Instant::now();
         {

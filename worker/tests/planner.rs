@@ -42,6 +42,7 @@ fn run(
     let opts = EvalOptions {
         checkpoints: EvalOptions::even_checkpoints(budget, 20),
         witnesses: true,
+        cancel: None,
     };
     evaluate(
         env,
@@ -454,4 +455,58 @@ fn batches_reproduce_the_sequential_planner_across_seeds() {
             }
         }
     }
+}
+
+#[test]
+fn a_cancelled_evaluation_stops_within_a_batch() {
+    use std::sync::Arc;
+    use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+    let env = synthetic(0);
+    let budget = 1_000_000;
+    let req = EvalRequest {
+        design: Design::new([20.0, 20.0, 30.0]).unwrap(),
+        budget,
+        seed: 1,
+        planner: PlannerSettings::default(),
+        objective: Objective::Rvdsa,
+    };
+    let cancel = Arc::new(AtomicBool::new(false));
+    let opts = EvalOptions {
+        cancel: Some(cancel.clone()),
+        ..EvalOptions::default()
+    };
+    let most = AtomicU64::new(0);
+    let progress = |done: u64, _total: u64| {
+        most.fetch_max(done, Ordering::Relaxed);
+        // Cancel once both arms have planned a little.
+        if done >= 2_000 {
+            cancel.store(true, Ordering::Relaxed);
+        }
+    };
+    let pool = thread_pool(2).unwrap();
+    let got = evaluate(
+        env,
+        &RobotModel::default(),
+        &req,
+        &opts,
+        &pool,
+        Some(&progress),
+    );
+    assert!(
+        matches!(got, Err(dexopt_worker::WorkerError::Cancelled)),
+        "{got:?}"
+    );
+    let batch = PlannerSettings::default().batch_size as u64;
+    assert!(
+        most.load(Ordering::Relaxed) < 2_000 + 4 * batch,
+        "planned {} samples after the cancel",
+        most.load(Ordering::Relaxed)
+    );
+    // Cancelled before it starts: nothing is planned.
+    let opts = EvalOptions {
+        cancel: Some(Arc::new(AtomicBool::new(true))),
+        ..EvalOptions::default()
+    };
+    let got = evaluate(env, &RobotModel::default(), &req, &opts, &pool, None);
+    assert!(matches!(got, Err(dexopt_worker::WorkerError::Cancelled)));
 }

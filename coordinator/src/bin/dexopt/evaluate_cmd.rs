@@ -130,6 +130,7 @@ pub fn run(a: EvaluateArgs) -> Result<()> {
     let opts = EvalOptions {
         checkpoints: Vec::new(),
         witnesses: a.witnesses.is_some(),
+        cancel: None,
     };
     let ev = evaluate(
         &env,

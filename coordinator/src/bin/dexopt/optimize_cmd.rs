@@ -271,19 +271,28 @@ pub fn run_coordinator(a: CoordinatorArgs) -> Result<()> {
             let _ = store
                 .set_run_status(hub.run_id, "failed", Some(&e.to_string()))
                 .await;
+            // A failed run is over too: workers should stop, not wait for a retry.
+            hub.finished
+                .store(true, std::sync::atomic::Ordering::SeqCst);
+            hub.scheduler.lock().unwrap().cancel_all();
         }
-        let state = result?;
-        println!(
-            "run '{}' finished: best {:.4} at ({:.3}, {:.3}, {:.3})",
-            a.run.run, state.best_value, state.best[0], state.best[1], state.best[2]
-        );
-        if a.stay {
-            tracing::info!("run over; still serving status and metrics (--stay)");
-            std::future::pending::<()>().await;
+        if let Ok(state) = &result {
+            println!(
+                "run '{}' finished: best {:.4} at ({:.3}, {:.3}, {:.3})",
+                a.run.run, state.best_value, state.best[0], state.best[1], state.best[2]
+            );
+            if a.stay {
+                tracing::info!("run over; still serving status and metrics (--stay)");
+                std::future::pending::<()>().await;
+            }
         }
-        // Let workers learn that the run is over before the server goes.
-        tokio::time::sleep(std::time::Duration::from_millis(2 * timing.heartbeat_ms)).await;
+        // Let workers learn that the run is over before the server goes: a worker that missed
+        // it would wait for this coordinator forever.
+        let lease_ms = timing.heartbeat_ms * u64::from(timing.missed_heartbeats.max(1));
+        hub.wait_until_workers_told(std::time::Duration::from_millis(2 * lease_ms + 5_000))
+            .await;
         server.stop().await;
+        result?;
         anyhow::Ok(())
     })
 }
