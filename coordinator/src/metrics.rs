@@ -58,6 +58,12 @@ pub fn render(hub: &Hub) -> String {
         &[(String::new(), c.requeued as f64)],
     );
     gauge(
+        "dexopt_jobs_adopted_total",
+        "Queued jobs a heartbeat showed already running (after a coordinator restart).",
+        "counter",
+        &[(String::new(), c.adopted as f64)],
+    );
+    gauge(
         "dexopt_evaluations_per_second",
         "Evaluations stored per second since start.",
         "gauge",

@@ -44,6 +44,17 @@ pub enum FailureOutcome {
     Unknown,
 }
 
+/// What a heartbeat found.
+#[derive(Clone, Debug, Default, PartialEq, Eq)]
+pub struct Heartbeat {
+    /// Jobs the worker should drop.
+    pub cancelled: Vec<String>,
+    /// Jobs this table does not hold.
+    pub unknown: Vec<String>,
+    /// Queued jobs the worker turned out to be running, now leased to it.
+    pub adopted: u64,
+}
+
 /// Counters for status and metrics.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
 pub struct JobCounts {
@@ -52,6 +63,7 @@ pub struct JobCounts {
     pub done: u64,
     pub failed: u64,
     pub requeued: u64,
+    pub adopted: u64,
 }
 
 #[derive(Debug)]
@@ -65,6 +77,7 @@ pub struct Scheduler {
     done: u64,
     failed: u64,
     requeued: u64,
+    adopted: u64,
 }
 
 impl Scheduler {
@@ -80,6 +93,7 @@ impl Scheduler {
             done: 0,
             failed: 0,
             requeued: 0,
+            adopted: 0,
         }
     }
 
@@ -214,30 +228,41 @@ impl Scheduler {
         out
     }
 
-    /// Extends the leases a worker holds; returns the jobs it should drop.
-    pub fn heartbeat(&mut self, worker: &str, jobs: &[String]) -> Vec<String> {
+    /// Extends the leases a worker holds and adopts the queued jobs it says it runs (after a
+    /// coordinator restart, or a lease that expired under a slow heartbeat: the work in flight
+    /// is kept instead of being leased out again). Returns the jobs it should drop, and the
+    /// ids this table does not hold (the caller decides whether those are obsolete).
+    pub fn heartbeat(&mut self, worker: &str, jobs: &[String]) -> Heartbeat {
         self.touch(worker);
         let deadline = Instant::now() + self.lease_timeout;
-        let mut cancelled = Vec::new();
+        let mut out = Heartbeat::default();
         for id in jobs {
             match self.jobs.get_mut(id) {
                 Some(j) => {
-                    if let JobState::Leased {
-                        worker: w,
-                        deadline: d,
-                    } = &mut j.state
-                        && w == worker
-                    {
-                        *d = deadline;
+                    match &mut j.state {
+                        JobState::Leased {
+                            worker: w,
+                            deadline: d,
+                        } if w == worker => *d = deadline,
+                        JobState::Queued => {
+                            self.queue.remove(&(j.priority, id.clone()));
+                            j.state = JobState::Leased {
+                                worker: worker.to_string(),
+                                deadline,
+                            };
+                            out.adopted += 1;
+                        }
+                        _ => {}
                     }
                     if j.cancelled || matches!(j.state, JobState::Done | JobState::Failed) {
-                        cancelled.push(id.clone());
+                        out.cancelled.push(id.clone());
                     }
                 }
-                None => cancelled.push(id.clone()),
+                None => out.unknown.push(id.clone()),
             }
         }
-        cancelled
+        self.adopted += out.adopted;
+        out
     }
 
     /// Marks a job done; `true` if this is its first result.
@@ -317,6 +342,7 @@ impl Scheduler {
             done: self.done,
             failed: self.failed,
             requeued: self.requeued,
+            adopted: self.adopted,
         }
     }
 
@@ -389,7 +415,10 @@ mod tests {
         s.enqueue(job("y"), (2, 0));
         s.lease(&w, 1);
         s.cancel("y");
-        assert_eq!(s.heartbeat(&w, &["y".to_string()]), vec!["y".to_string()]);
+        assert_eq!(
+            s.heartbeat(&w, &["y".to_string()]).cancelled,
+            vec!["y".to_string()]
+        );
         s.enqueue(job("z"), (3, 0));
         s.cancel("z");
         assert_eq!(s.counts().queued, 0);
@@ -410,7 +439,7 @@ mod tests {
         assert_eq!(s.counts().queued, 0);
         assert!(s.lease(&b, 1).is_empty());
         assert_eq!(
-            s.heartbeat(&a, &["leased".to_string()]),
+            s.heartbeat(&a, &["leased".to_string()]).cancelled,
             vec!["leased".to_string()]
         );
         assert!(!s.complete("done"), "a done job stays done");
@@ -428,5 +457,26 @@ mod tests {
         s.register("gone", 1, 1);
         assert!(!s.all_told_finished(Instant::now()));
         assert!(s.all_told_finished(Instant::now() + Duration::from_secs(2)));
+    }
+
+    #[test]
+    fn a_heartbeat_adopts_the_queued_jobs_its_worker_runs() {
+        let mut s = Scheduler::new(Duration::from_secs(60), 2);
+        let a = s.register("a", 1, 1);
+        let b = s.register("b", 1, 1);
+        s.enqueue(job("x"), (1, 0));
+        s.enqueue(job("y"), (1, 1));
+        // A restarted coordinator re-created `x` while `a` was still evaluating it.
+        let h = s.heartbeat(&a, &["x".to_string(), "gone".to_string()]);
+        assert_eq!(h.adopted, 1);
+        assert!(h.cancelled.is_empty());
+        assert_eq!(h.unknown, vec!["gone".to_string()]);
+        let c = s.counts();
+        assert_eq!((c.queued, c.leased, c.adopted), (1, 1, 1));
+        // `b` gets the other job, not the one in flight on `a`.
+        assert_eq!(s.lease(&b, 2)[0].job_id, "y");
+        assert!(s.lease(&b, 2).is_empty());
+        // An adopted lease is a lease: it expires if the worker goes quiet.
+        assert_eq!(s.expire(Instant::now() + Duration::from_secs(61)).len(), 2);
     }
 }

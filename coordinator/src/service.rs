@@ -60,6 +60,21 @@ impl tonic::service::Interceptor for TokenCheck {
 }
 
 impl<S: Storage> CoordinatorService<S> {
+    /// Whether a job id this coordinator does not hold can no longer be needed: not one of the
+    /// run's, of an iteration already decided, or the run is over.
+    fn is_obsolete(&self, job_id: &str) -> bool {
+        let hub = &self.hub;
+        match parse_job_id(job_id) {
+            None => true,
+            Some((iteration, pos, _)) => {
+                hub.is_finished()
+                    || iteration > hub.settings.iterations
+                    || pos >= hub.anatomies.len()
+                    || hub.decided.lock().unwrap().contains_key(&iteration)
+            }
+        }
+    }
+
     fn known_worker(&self, id: &str) -> Result<(), Status> {
         if self.hub.scheduler.lock().unwrap().knows_worker(id) {
             Ok(())
@@ -137,12 +152,19 @@ impl<S: Storage> Coordinator for CoordinatorService<S> {
         if r.job_ids.len() > 4096 {
             return Err(Status::invalid_argument("job_ids: too many"));
         }
-        let cancelled = self
+        let hb = self
             .hub
             .scheduler
             .lock()
             .unwrap()
             .heartbeat(&r.worker_id, &r.job_ids);
+        if hb.adopted > 0 {
+            info!(worker = %r.worker_id, jobs = hb.adopted, "adopted jobs already in flight");
+        }
+        let mut cancelled = hb.cancelled;
+        // A job this coordinator does not hold may be one it has yet to re-create after a
+        // restart: only one that can no longer matter is dropped.
+        cancelled.extend(hb.unknown.into_iter().filter(|id| self.is_obsolete(id)));
         Ok(Response::new(pb::HeartbeatResponse { cancelled }))
     }
 

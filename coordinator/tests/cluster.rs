@@ -30,6 +30,10 @@ fn settings(iterations: u64) -> (RunSettings, Vec<Vec<u8>>) {
 }
 
 fn settings_with_budget(iterations: u64, initial_budget: u64) -> (RunSettings, Vec<Vec<u8>>) {
+    settings_with(iterations, initial_budget, 17)
+}
+
+fn settings_with(iterations: u64, initial_budget: u64, seed: u64) -> (RunSettings, Vec<Vec<u8>>) {
     let names: Vec<String> = ANATOMIES.iter().map(|s| s.to_string()).collect();
     let (anatomies, blobs): (Vec<_>, Vec<_>) =
         resolve_anatomies(&names).unwrap().into_iter().unzip();
@@ -37,7 +41,7 @@ fn settings_with_budget(iterations: u64, initial_budget: u64) -> (RunSettings, V
         RunSettings {
             anatomies,
             iterations,
-            seed: 17,
+            seed,
             budget: BudgetSchedule {
                 initial: initial_budget,
                 step: 100,
@@ -54,6 +58,44 @@ fn settings_with_budget(iterations: u64, initial_budget: u64) -> (RunSettings, V
         },
         blobs,
     )
+}
+
+/// Settings whose first job is long: a seed whose initial design does not collide at its start
+/// configuration on either anatomy (that of seed 17 does, and scores 0 at once), and a budget
+/// of 2e6 nodes per arm, which takes one thread tens of seconds.
+fn long_first_job() -> (RunSettings, Vec<Vec<u8>>) {
+    let envs: Vec<Environment> = ANATOMIES
+        .iter()
+        .map(|n| Environment::new(&anatomy::load(n).unwrap()))
+        .collect();
+    let pool = thread_pool(1).unwrap();
+    for seed in 1..1000 {
+        let (s, blobs) = settings_with(1, 2_000_000, seed);
+        let design = Asa::new(s.asa, s.seed).initial();
+        let free = envs.iter().all(|env| {
+            let req = EvalRequest {
+                design,
+                budget: 1,
+                seed: 1,
+                planner: s.planner,
+                objective: s.objective,
+            };
+            let e = evaluate(
+                env,
+                &RobotModel::default(),
+                &req,
+                &EvalOptions::default(),
+                &pool,
+                None,
+            )
+            .unwrap();
+            e.arms.iter().all(|a| !a.start_collides)
+        });
+        if free {
+            return (s, blobs);
+        }
+    }
+    panic!("no seed below 1000 has an initial design with a free start");
 }
 
 /// The sequential trajectory, evaluated directly: `(candidate, value, accepted)` per
@@ -124,6 +166,15 @@ async fn cluster(workers: usize, iterations: u64, heartbeat_ms: u64) -> Cluster 
 
 async fn cluster_with(
     workers: usize,
+    settings: (RunSettings, Vec<Vec<u8>>),
+    heartbeat_ms: u64,
+) -> Cluster {
+    cluster_at("127.0.0.1:0", workers, settings, heartbeat_ms).await
+}
+
+async fn cluster_at(
+    listen: &str,
+    workers: usize,
     (s, blobs): (RunSettings, Vec<Vec<u8>>),
     heartbeat_ms: u64,
 ) -> Cluster {
@@ -138,7 +189,7 @@ async fn cluster_with(
         hub.clone(),
         store.clone(),
         ServerOptions {
-            listen: "127.0.0.1:0".parse().unwrap(),
+            listen: listen.parse().unwrap(),
             token: TOKEN.into(),
             tls: None,
         },
@@ -276,9 +327,9 @@ async fn a_killed_worker_loses_nothing() {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 4)]
 async fn a_cancelled_job_is_dropped_not_finished() {
-    // One job of 2e6 nodes per arm on one thread takes minutes (tens of seconds in release);
-    // cancelled, it must stop within a heartbeat and one planner batch.
-    let mut c = cluster_with(1, settings_with_budget(1, 2_000_000), 100).await;
+    // One job of 2e6 nodes per arm on one thread takes tens of seconds; cancelled, it must
+    // stop within a heartbeat and one planner batch. It is cancelled once it is running.
+    let mut c = cluster_with(1, long_first_job(), 100).await;
     let t0 = std::time::Instant::now();
     while c.hub.scheduler.lock().unwrap().counts().leased == 0 {
         assert!(t0.elapsed() < Duration::from_secs(60), "nothing was leased");
@@ -329,4 +380,68 @@ async fn workers_exit_when_the_coordinator_stops_after_the_run() {
             .unwrap();
     }
     no_evaluation_missing_or_duplicated(&*c.store).await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn a_restarted_coordinator_adopts_the_jobs_in_flight() {
+    // One one-slot worker busy with a 2e6-node job (tens of seconds) when the coordinator goes
+    // and comes back on the same address. A busy worker does not poll for leases, so only its
+    // heartbeats can tell the new coordinator that the job is already running.
+    let (s, blobs) = long_first_job();
+    // On an address of its own: another test's coordinator could otherwise take the port while
+    // this one is down, and the worker would talk to it.
+    let mut c = cluster_at("127.0.0.2:0", 1, (s.clone(), blobs.clone()), 100).await;
+    let t0 = std::time::Instant::now();
+    while c.hub.scheduler.lock().unwrap().counts().leased == 0 {
+        assert!(t0.elapsed() < Duration::from_secs(60), "nothing was leased");
+        tokio::time::sleep(Duration::from_millis(10)).await;
+    }
+    // The coordinator goes: its driver at once, its server closing every connection (an
+    // in-process abort would leave the connection tasks serving the old state); the store
+    // keeps what was written.
+    c.driver.abort();
+    c.server.take().unwrap().stop().await;
+    let timing = Timing {
+        heartbeat_ms: 100,
+        ..Timing::default()
+    };
+    let (hub, events) = open_run(&*c.store, "t", s, blobs, timing).await.unwrap();
+    let server = loop {
+        let opts = ServerOptions {
+            listen: c.addr,
+            token: TOKEN.into(),
+            tls: None,
+        };
+        match serve(hub.clone(), c.store.clone(), opts).await {
+            Ok(server) => break server,
+            // The old listener may take a moment to close.
+            Err(e) => {
+                assert!(t0.elapsed() < Duration::from_secs(60), "cannot listen: {e}");
+                tokio::time::sleep(Duration::from_millis(20)).await;
+            }
+        }
+    };
+    let driver = tokio::spawn(drive(hub.clone(), c.store.clone(), events, None));
+    loop {
+        let counts = hub.scheduler.lock().unwrap().counts();
+        if counts.adopted > 0 {
+            break;
+        }
+        assert!(
+            t0.elapsed() < Duration::from_secs(120),
+            "the job in flight was never adopted: {counts:?}"
+        );
+        tokio::time::sleep(Duration::from_millis(10)).await;
+    }
+    let counts = hub.scheduler.lock().unwrap().counts();
+    assert_eq!(
+        (counts.leased, counts.queued),
+        (1, 1),
+        "the running job is leased to its worker, the other one waits: {counts:?}"
+    );
+    let _ = c.stop.send(true);
+    let summary = c.workers.remove(0).await.unwrap().unwrap();
+    assert_eq!(summary.jobs_done, 0, "{summary:?}");
+    driver.abort();
+    server.stop().await;
 }

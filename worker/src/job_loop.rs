@@ -123,12 +123,21 @@ struct Shared {
     anatomies: tokio::sync::Mutex<HashMap<String, Arc<Environment>>>,
     pools: Vec<Arc<rayon::ThreadPool>>,
     free_pools: Mutex<Vec<usize>>,
+    /// Held while registering, so the job loop and the heartbeats register once between them.
+    registering: tokio::sync::Mutex<()>,
 }
 
+/// Errors worth retrying: the coordinator is unreachable, restarting, or cut a call short
+/// (a server shutting down resets its streams, which arrives as `Cancelled`).
 fn transient(s: &Status) -> bool {
     matches!(
         s.code(),
-        Code::Unavailable | Code::DeadlineExceeded | Code::Unknown | Code::Aborted | Code::Internal
+        Code::Unavailable
+            | Code::DeadlineExceeded
+            | Code::Unknown
+            | Code::Aborted
+            | Code::Internal
+            | Code::Cancelled
     )
 }
 
@@ -149,13 +158,14 @@ pub async fn run_worker(
         anatomies: tokio::sync::Mutex::new(HashMap::new()),
         pools,
         free_pools: Mutex::new((0..slots).collect()),
+        registering: tokio::sync::Mutex::new(()),
     });
     let heartbeat_ms = register(&shared, &cfg, &mut shutdown).await?;
     // Aborted when this future is dropped: a killed worker stops heartbeating at once.
     let _heartbeats = AbortOnDrop(tokio::spawn(heartbeat_loop(
         shared.clone(),
+        cfg.clone(),
         heartbeat_ms,
-        cfg.alive_file.clone(),
         shutdown.clone(),
     )));
     let mut running: JoinSet<JobOutcome> = JoinSet::new();
@@ -173,7 +183,7 @@ pub async fn run_worker(
         if free > 0 {
             let worker_id = shared.worker_id.lock().unwrap().clone();
             let req = pb::LeaseRequest {
-                worker_id,
+                worker_id: worker_id.clone(),
                 max_jobs: free as u32,
             };
             match shared.client.clone().lease_jobs(req).await {
@@ -208,8 +218,7 @@ pub async fn run_worker(
                     }
                 }
                 Err(s) if s.code() == Code::NotFound || s.code() == Code::FailedPrecondition => {
-                    info!("coordinator does not know this worker (restarted?); registering again");
-                    register(&shared, &cfg, &mut shutdown).await?;
+                    reregister(&shared, &cfg, &mut shutdown, &worker_id).await?;
                     continue;
                 }
                 Err(s) if transient(&s) => {
@@ -307,10 +316,26 @@ async fn register(
     }
 }
 
+/// Registers again after the coordinator forgot the id `stale` (it restarted), unless the
+/// other task (job loop or heartbeats) already has.
+async fn reregister(
+    shared: &Shared,
+    cfg: &WorkerConfig,
+    shutdown: &mut watch::Receiver<bool>,
+    stale: &str,
+) -> Result<()> {
+    let _one = shared.registering.lock().await;
+    if *shared.worker_id.lock().unwrap() != stale {
+        return Ok(());
+    }
+    info!("coordinator does not know this worker (restarted?); registering again");
+    register(shared, cfg, shutdown).await.map(|_| ())
+}
+
 async fn heartbeat_loop(
     shared: Arc<Shared>,
+    cfg: WorkerConfig,
     every_ms: u64,
-    alive_file: Option<std::path::PathBuf>,
     mut shutdown: watch::Receiver<bool>,
 ) {
     let mut tick = tokio::time::interval(Duration::from_millis(every_ms));
@@ -319,7 +344,7 @@ async fn heartbeat_loop(
             _ = tick.tick() => {}
             _ = shutdown.changed() => return,
         }
-        if let Some(f) = &alive_file {
+        if let Some(f) = &cfg.alive_file {
             let _ = std::fs::write(f, format!("{:?}\n", std::time::SystemTime::now()));
         }
         let jobs: Vec<String> = shared.held.lock().unwrap().keys().cloned().collect();
@@ -328,7 +353,7 @@ async fn heartbeat_loop(
         }
         let worker_id = shared.worker_id.lock().unwrap().clone();
         let req = pb::HeartbeatRequest {
-            worker_id,
+            worker_id: worker_id.clone(),
             job_ids: jobs,
         };
         match shared.client.clone().heartbeat(req).await {
@@ -339,6 +364,14 @@ async fn heartbeat_loop(
                         debug!(job = %id, "the coordinator no longer needs this job");
                         cancel.store(true, Ordering::Relaxed);
                     }
+                }
+            }
+            // A busy worker does not poll for leases, so the heartbeats register it again:
+            // the restarted coordinator then adopts the jobs in flight instead of leasing them
+            // out a second time.
+            Err(e) if e.code() == Code::NotFound => {
+                if let Err(e) = reregister(&shared, &cfg, &mut shutdown, &worker_id).await {
+                    warn!(error = %e, "could not register again");
                 }
             }
             Err(e) => debug!(error = %e, "heartbeat failed"),
@@ -358,36 +391,29 @@ async fn report_failure(shared: &Shared, job_id: &str, error: &str) {
     }
 }
 
-/// Fetches (once) and prepares the anatomy with `hash`.
-async fn environment(shared: &Shared, hash: &str) -> std::result::Result<Arc<Environment>, String> {
+/// Fetches (once) and prepares the anatomy with `hash`. A coordinator that is unreachable
+/// (restarting) is waited for, unless the job is cancelled meanwhile.
+async fn environment(
+    shared: &Shared,
+    hash: &str,
+    cancel: &AtomicBool,
+) -> std::result::Result<Arc<Environment>, String> {
     let mut cache = shared.anatomies.lock().await;
     if let Some(e) = cache.get(hash) {
         return Ok(e.clone());
     }
-    let mut stream = shared
-        .client
-        .clone()
-        .fetch_anatomy(pb::FetchAnatomyRequest {
-            hash: hash.to_string(),
-        })
-        .await
-        .map_err(|e| format!("fetching anatomy {hash}: {e}"))?
-        .into_inner();
-    let mut bytes = Vec::new();
-    while let Some(chunk) = stream
-        .message()
-        .await
-        .map_err(|e| format!("fetching anatomy {hash}: {e}"))?
-    {
-        if chunk.offset as usize != bytes.len() {
-            return Err(format!(
-                "anatomy {hash}: chunk at offset {} after {} bytes",
-                chunk.offset,
-                bytes.len()
-            ));
+    let mut backoff = Duration::from_millis(100);
+    let bytes = loop {
+        match fetch_anatomy(shared, hash).await {
+            Ok(bytes) => break bytes,
+            Err(s) if transient(&s) && !cancel.load(Ordering::Relaxed) => {
+                debug!(anatomy = %hash, error = %s, "fetching the anatomy; retrying");
+                tokio::time::sleep(backoff).await;
+                backoff = (backoff * 2).min(Duration::from_secs(5));
+            }
+            Err(s) => return Err(format!("fetching anatomy {hash}: {s}")),
         }
-        bytes.extend_from_slice(&chunk.data);
-    }
+    };
     let want = hash.to_string();
     let env = tokio::task::spawn_blocking(move || {
         let a = Anatomy::from_bytes(&bytes).map_err(|e| e.to_string())?;
@@ -405,10 +431,34 @@ async fn environment(shared: &Shared, hash: &str) -> std::result::Result<Arc<Env
     Ok(env)
 }
 
+/// One attempt at streaming the anatomy blob with `hash`.
+async fn fetch_anatomy(shared: &Shared, hash: &str) -> std::result::Result<Vec<u8>, Status> {
+    let mut stream = shared
+        .client
+        .clone()
+        .fetch_anatomy(pb::FetchAnatomyRequest {
+            hash: hash.to_string(),
+        })
+        .await?
+        .into_inner();
+    let mut bytes = Vec::new();
+    while let Some(chunk) = stream.message().await? {
+        if chunk.offset as usize != bytes.len() {
+            return Err(Status::data_loss(format!(
+                "anatomy {hash}: chunk at offset {} after {} bytes",
+                chunk.offset,
+                bytes.len()
+            )));
+        }
+        bytes.extend_from_slice(&chunk.data);
+    }
+    Ok(bytes)
+}
+
 /// Evaluates one job and submits its result, unless `cancel` is set first.
 async fn run_job(shared: Arc<Shared>, job: JobSpec, cancel: Arc<AtomicBool>) -> JobOutcome {
     let outcome = async {
-        let env = environment(&shared, &job.anatomy_hash).await?;
+        let env = environment(&shared, &job.anatomy_hash, &cancel).await?;
         let pool_index = shared
             .free_pools
             .lock()
@@ -462,6 +512,7 @@ async fn run_job(shared: Arc<Shared>, job: JobSpec, cancel: Arc<AtomicBool>) -> 
                 }
             }
         }
+        _ if cancel.load(Ordering::Relaxed) => JobOutcome::Cancelled,
         Ok(Err(e)) => failed(&shared, &job.job_id, &e.to_string()).await,
         Err(e) => failed(&shared, &job.job_id, &e).await,
     };
