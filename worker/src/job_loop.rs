@@ -127,6 +127,15 @@ struct Shared {
     registering: tokio::sync::Mutex<()>,
 }
 
+impl Shared {
+    /// Stops every evaluation held (their results are not needed).
+    fn cancel_held(&self) {
+        for cancel in self.held.lock().unwrap().values() {
+            cancel.store(true, Ordering::Relaxed);
+        }
+    }
+}
+
 /// Errors worth retrying: the coordinator is unreachable, restarting, or cut a call short
 /// (a server shutting down resets its streams, which arrives as `Cancelled`).
 fn transient(s: &Status) -> bool {
@@ -193,9 +202,7 @@ pub async fn run_worker(
                     run_over = resp.finished;
                     if run_over {
                         // The run is decided: no result of a job still held is needed.
-                        for cancel in shared.held.lock().unwrap().values() {
-                            cancel.store(true, Ordering::Relaxed);
-                        }
+                        shared.cancel_held();
                     }
                     wait = Duration::from_millis(resp.retry_after_ms.clamp(10, 5000));
                     for job in resp.jobs {
@@ -257,9 +264,7 @@ pub async fn run_worker(
         }
     }
     // The evaluations run on blocking threads, which aborting their tasks does not stop.
-    for cancel in shared.held.lock().unwrap().values() {
-        cancel.store(true, Ordering::Relaxed);
-    }
+    shared.cancel_held();
     running.abort_all();
     Ok(summary)
 }
@@ -339,6 +344,9 @@ async fn heartbeat_loop(
     mut shutdown: watch::Receiver<bool>,
 ) {
     let mut tick = tokio::time::interval(Duration::from_millis(every_ms));
+    // Registration retries while the coordinator is unreachable; on its own task, so that the
+    // ticks (and the liveness file) go on meanwhile.
+    let mut registering: Option<AbortOnDrop> = None;
     loop {
         tokio::select! {
             _ = tick.tick() => {}
@@ -370,8 +378,14 @@ async fn heartbeat_loop(
             // the restarted coordinator then adopts the jobs in flight instead of leasing them
             // out a second time.
             Err(e) if e.code() == Code::NotFound => {
-                if let Err(e) = reregister(&shared, &cfg, &mut shutdown, &worker_id).await {
-                    warn!(error = %e, "could not register again");
+                if registering.as_ref().is_none_or(|r| r.0.is_finished()) {
+                    let (shared, cfg, mut shutdown) =
+                        (shared.clone(), cfg.clone(), shutdown.clone());
+                    registering = Some(AbortOnDrop(tokio::spawn(async move {
+                        if let Err(e) = reregister(&shared, &cfg, &mut shutdown, &worker_id).await {
+                            warn!(error = %e, "could not register again");
+                        }
+                    })));
                 }
             }
             Err(e) => debug!(error = %e, "heartbeat failed"),
