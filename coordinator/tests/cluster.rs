@@ -60,35 +60,52 @@ fn settings_with(iterations: u64, initial_budget: u64, seed: u64) -> (RunSetting
     )
 }
 
+/// The run's anatomies, prepared.
+fn environments() -> Vec<Environment> {
+    ANATOMIES
+        .iter()
+        .map(|n| Environment::new(&anatomy::load(n).unwrap()))
+        .collect()
+}
+
+/// One evaluation with the run's planner settings.
+fn evaluate_in(
+    env: &Environment,
+    s: &RunSettings,
+    design: dexopt_common::robot::Design,
+    budget: u64,
+    seed: u64,
+    pool: &rayon::ThreadPool,
+) -> dexopt_worker::Evaluation {
+    let req = EvalRequest {
+        design,
+        budget,
+        seed,
+        planner: s.planner,
+        objective: s.objective,
+    };
+    evaluate(
+        env,
+        &RobotModel::default(),
+        &req,
+        &EvalOptions::default(),
+        pool,
+        None,
+    )
+    .unwrap()
+}
+
 /// Settings whose first job is long: a seed whose initial design does not collide at its start
 /// configuration on either anatomy (that of seed 17 does, and scores 0 at once), and a budget
 /// of 2e6 nodes per arm, which takes one thread tens of seconds.
 fn long_first_job() -> (RunSettings, Vec<Vec<u8>>) {
-    let envs: Vec<Environment> = ANATOMIES
-        .iter()
-        .map(|n| Environment::new(&anatomy::load(n).unwrap()))
-        .collect();
+    let envs = environments();
     let pool = thread_pool(1).unwrap();
     for seed in 1..1000 {
         let (s, blobs) = settings_with(1, 2_000_000, seed);
         let design = Asa::new(s.asa, s.seed).initial();
         let free = envs.iter().all(|env| {
-            let req = EvalRequest {
-                design,
-                budget: 1,
-                seed: 1,
-                planner: s.planner,
-                objective: s.objective,
-            };
-            let e = evaluate(
-                env,
-                &RobotModel::default(),
-                &req,
-                &EvalOptions::default(),
-                &pool,
-                None,
-            )
-            .unwrap();
+            let e = evaluate_in(env, &s, design, 1, 1, &pool);
             e.arms.iter().all(|a| !a.start_collides)
         });
         if free {
@@ -103,30 +120,19 @@ fn long_first_job() -> (RunSettings, Vec<Vec<u8>>) {
 fn reference(s: &RunSettings) -> &'static Vec<([f64; 3], f64, bool)> {
     static REF: OnceLock<Vec<([f64; 3], f64, bool)>> = OnceLock::new();
     REF.get_or_init(|| {
-        let envs: Vec<Environment> = ANATOMIES
-            .iter()
-            .map(|n| Environment::new(&anatomy::load(n).unwrap()))
-            .collect();
+        let envs = environments();
         let pool = thread_pool(2).unwrap();
         let f = |design, i: u64| {
             envs.iter()
                 .map(|env| {
-                    let req = EvalRequest {
-                        design,
-                        budget: s.budget.at(i),
-                        seed: evaluation_seed(s.seed, i),
-                        planner: s.planner,
-                        objective: s.objective,
-                    };
-                    evaluate(
+                    evaluate_in(
                         env,
-                        &RobotModel::default(),
-                        &req,
-                        &EvalOptions::default(),
+                        s,
+                        design,
+                        s.budget.at(i),
+                        evaluation_seed(s.seed, i),
                         &pool,
-                        None,
                     )
-                    .unwrap()
                     .rvdsa_sr
                 })
                 .sum::<f64>()
