@@ -145,9 +145,8 @@ impl<const K: usize, T: StaticTree<K>> Forest<K, T> {
         }
         let mut pending = std::mem::replace(&mut self.buffer, Vec::with_capacity(self.buffer_max));
         // Trees of similar size are merged before anything is built (one build, and each
-        // merged tree is freed before the next one, which keeps the peak memory down); a
-        // merged set is built in id order, a fresh buffer in insertion order.
-        let mut merged = false;
+        // merged tree is freed before the next one, which keeps the peak memory down). The
+        // order of `pending` does not matter: a tree is a function of its point set.
         while let Some(last) = self.trees.last() {
             if last.size() > 2 * pending.len() {
                 break;
@@ -155,10 +154,6 @@ impl<const K: usize, T: StaticTree<K>> Forest<K, T> {
             let last = self.trees.pop().unwrap();
             pending.reserve(last.size());
             last.extend_entries(&mut pending);
-            merged = true;
-        }
-        if merged {
-            pending.sort_unstable_by_key(|e| e.0);
         }
         self.trees.push(T::build(pending));
     }

@@ -10,10 +10,14 @@
 //!
 //! Splits are at the median of the dimension of largest spread, ordered by `(coordinate, id)`,
 //! so the tree is a function of its point set alone (not of the input order or of how many
-//! threads built it). Pruning is exact: the bound of a cell is summed like a point's distance
+//! threads built it). Each node keeps the bounding box of its points, and a subtree is visited
+//! only if the distance from the query to its box is within the current k-th distance: in
+//! 8D, and for queries far from the roadmap (most random samples), the box prunes far more
+//! than the split planes on the path from the root (measured in `docs/MODEL.md`, "Neighbour
+//! search"). Pruning is exact: the box distance is summed like a point's distance
 //! ([`sq_dist`]), from per-dimension offsets that are never larger than the point's own, so
 //! by the monotonicity of rounded arithmetic it never exceeds the computed distance of any
-//! point in the cell, and a pruned cell holds no point that could enter the list.
+//! point in the box, and a pruned box holds no point that could enter the list.
 
 use crate::forest::Neighbours;
 
@@ -58,6 +62,19 @@ pub struct KdTree<const K: usize> {
     /// The entries, permuted into leaf order (built in place, so a build needs no copy).
     entries: Vec<(u32, [f64; K])>,
     nodes: Vec<Node>,
+    /// `boxes[n]`: the smallest and largest coordinates of node `n`'s points.
+    boxes: Vec<[[f64; K]; 2]>,
+}
+
+/// The squared distance from `q` to the box `b`, summed in dimension order like [`sq_dist`].
+#[inline]
+fn box_dist<const K: usize>(q: &[f64; K], b: &[[f64; K]; 2]) -> f64 {
+    let mut s = 0.0;
+    for i in 0..K {
+        let d = (b[0][i] - q[i]).max(q[i] - b[1][i]).max(0.0);
+        s += d * d;
+    }
+    s
 }
 
 /// Nodes of a subtree over `m` points (a function of `m` alone, so subtrees can be laid out in
@@ -73,9 +90,15 @@ fn node_count(m: usize) -> usize {
 impl<const K: usize> KdTree<K> {
     /// Builds the tree over `entries`, reordering them in place; coordinates must be finite.
     pub fn build(mut entries: Vec<(u32, [f64; K])>) -> Self {
-        let mut nodes = vec![Node::default(); node_count(entries.len().max(1))];
-        build_rec(&mut entries, 0, 0, &mut nodes);
-        Self { entries, nodes }
+        let count = node_count(entries.len().max(1));
+        let mut nodes = vec![Node::default(); count];
+        let mut boxes = vec![[[0.0; K]; 2]; count];
+        build_rec(&mut entries, 0, 0, &mut nodes, &mut boxes);
+        Self {
+            entries,
+            nodes,
+            boxes,
+        }
     }
 
     pub fn size(&self) -> usize {
@@ -91,6 +114,7 @@ impl<const K: usize> KdTree<K> {
     pub fn heap_bytes(&self) -> usize {
         self.entries.capacity() * std::mem::size_of::<(u32, [f64; K])>()
             + self.nodes.capacity() * std::mem::size_of::<Node>()
+            + self.boxes.capacity() * std::mem::size_of::<[[f64; K]; 2]>()
     }
 
     /// Offers every point that can enter `nb` (the `k` best by `(distance, id)`) to it.
@@ -99,11 +123,12 @@ impl<const K: usize> KdTree<K> {
         if self.entries.is_empty() {
             return;
         }
-        let mut off = [0.0; K];
-        self.search(0, &mut off, q, k, nb);
+        if nb.len < k || box_dist(q, &self.boxes[0]) <= nb.items[k - 1].0 {
+            self.search(0, q, k, nb);
+        }
     }
 
-    fn search(&self, n: usize, off: &mut [f64; K], q: &[f64; K], k: usize, nb: &mut Neighbours) {
+    fn search(&self, n: usize, q: &[f64; K], k: usize, nb: &mut Neighbours) {
         let node = self.nodes[n];
         if node.dim == IS_LEAF {
             // Most leaf points are farther than the current k-th: skip `offer` for them (a
@@ -131,18 +156,11 @@ impl<const K: usize> KdTree<K> {
         } else {
             (node.right as usize, n + 1)
         };
-        self.search(near, off, q, k, nb);
-        let old = off[dim];
-        off[dim] = diff;
-        // The far cell's bound, summed like a distance (see the module docs).
-        let mut bound = 0.0;
-        for d in off.iter() {
-            bound += d * d;
+        for child in [near, far] {
+            if nb.len < k || box_dist(q, &self.boxes[child]) <= nb.items[k - 1].0 {
+                self.search(child, q, k, nb);
+            }
         }
-        if nb.len < k || bound <= nb.items[k - 1].0 {
-            self.search(far, off, q, k, nb);
-        }
-        off[dim] = old;
     }
 }
 
@@ -153,8 +171,18 @@ fn build_rec<const K: usize>(
     offset: usize,
     me: usize,
     nodes: &mut [Node],
+    boxes: &mut [[[f64; K]; 2]],
 ) {
     let m = e.len();
+    let mut lo = [f64::INFINITY; K];
+    let mut hi = [f64::NEG_INFINITY; K];
+    for (_, p) in e.iter() {
+        for d in 0..K {
+            lo[d] = lo[d].min(p[d]);
+            hi[d] = hi[d].max(p[d]);
+        }
+    }
+    boxes[0] = [lo, hi];
     if m <= LEAF {
         nodes[0] = Node {
             dim: IS_LEAF,
@@ -164,14 +192,6 @@ fn build_rec<const K: usize>(
             split: 0.0,
         };
         return;
-    }
-    let mut lo = [f64::INFINITY; K];
-    let mut hi = [f64::NEG_INFINITY; K];
-    for (_, p) in e.iter() {
-        for d in 0..K {
-            lo[d] = lo[d].min(p[d]);
-            hi[d] = hi[d].max(p[d]);
-        }
     }
     let mut dim = 0;
     for d in 1..K {
@@ -188,6 +208,7 @@ fn build_rec<const K: usize>(
     let left_nodes = node_count(mid);
     let (head, rest) = nodes.split_at_mut(1);
     let (left_n, right_n) = rest.split_at_mut(left_nodes);
+    let (left_b, right_b) = boxes[1..].split_at_mut(left_nodes);
     head[0] = Node {
         dim: dim as u32,
         right: (me + 1 + left_nodes) as u32,
@@ -198,12 +219,12 @@ fn build_rec<const K: usize>(
     let (l, r) = e.split_at_mut(mid);
     if m >= PARALLEL_BUILD {
         rayon::join(
-            || build_rec(l, offset, me + 1, left_n),
-            || build_rec(r, offset + mid, me + 1 + left_nodes, right_n),
+            || build_rec(l, offset, me + 1, left_n, left_b),
+            || build_rec(r, offset + mid, me + 1 + left_nodes, right_n, right_b),
         );
     } else {
-        build_rec(l, offset, me + 1, left_n);
-        build_rec(r, offset + mid, me + 1 + left_nodes, right_n);
+        build_rec(l, offset, me + 1, left_n, left_b);
+        build_rec(r, offset + mid, me + 1 + left_nodes, right_n, right_b);
     }
 }
 

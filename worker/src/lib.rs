@@ -15,6 +15,7 @@ pub mod edge;
 pub mod error;
 pub mod evaluate;
 pub mod forest;
+pub mod goals;
 pub mod job_loop;
 pub mod kdtree;
 pub mod planner;

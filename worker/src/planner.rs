@@ -28,7 +28,8 @@ use dexopt_common::robot::Config;
 use rayon::prelude::*;
 
 use crate::edge::{EdgeChecker, EdgeStats};
-use crate::forest::{ConfigForest, MAX_K, Neighbours, TipForest, sq_dist};
+use crate::forest::{ConfigForest, MAX_K, Neighbours, sq_dist};
+use crate::goals::NearestToGoals;
 use crate::result::{ArmResult, ConvergencePoint, PhaseTimes, Witness};
 use crate::roadmap::{Roadmap, START};
 use crate::settings::{PlannerSettings, Strategy};
@@ -183,9 +184,10 @@ pub fn run_arm(
     let mut roadmap = Roadmap::new(goals, 0, opts.witnesses);
     roadmap.add(q0, s0.tip.into(), env.cell_of(&s0));
     let mut forest8 = ConfigForest::new(FOREST_BUFFER);
-    let mut forest3 = TipForest::new(FOREST_BUFFER);
+    let goal_points: Vec<[f64; 3]> = env.goals.iter().map(|g| [g.x, g.y, g.z]).collect();
+    let mut nearest = NearestToGoals::new(&goal_points);
     forest8.insert(&[(START, embed(&q0, settings.w_rot, settings.w_k))]);
-    forest3.insert(&[(START, s0.tip.into())]);
+    nearest.insert(START, &s0.tip.into());
 
     let mut slots: Vec<Slot> = (0..batch)
         .map(|_| Slot {
@@ -243,7 +245,7 @@ pub fn run_arm(
         {
             let cx = &cx;
             let roadmap = &roadmap;
-            let forest3 = &forest3;
+            let nearest = &nearest;
             // Single-sample leaves: a walk costs up to hundreds of times a random sample, and
             // rayon's default leaves (up to a quarter of the batch on two threads) left one
             // thread idle while the other finished a leaf of long walks (docs/MODEL.md).
@@ -255,7 +257,7 @@ pub fn run_arm(
                     // Keyed by the global sample number `batch * batch_size + index`, so runs with
                     // different batch sizes draw the same samples (paired comparisons).
                     let rng = Stream::new(&[opts.seed, arm.index(), b * batch as u64 + i as u64]);
-                    sample(cx, roadmap, forest3, rng, slot);
+                    sample(cx, roadmap, nearest, rng, slot);
                 });
         }
         if settings.refresh_origins && batch > 1 {
@@ -492,12 +494,17 @@ pub fn run_arm(
             }
         }
         // Phase 5: index the new nodes (on two tasks only when a tree is built: most batches
-        // only append to the buffers, and a parallel region costs more than that).
-        if forest8.builds_on_insert(new8.len()) || forest3.builds_on_insert(new3.len()) {
-            rayon::join(|| forest8.insert(&new8), || forest3.insert(&new3));
+        // only append to the buffer, and a parallel region costs more than that).
+        let update_nearest = |nearest: &mut NearestToGoals| {
+            for (id, tip) in &new3 {
+                nearest.insert(*id, tip);
+            }
+        };
+        if forest8.builds_on_insert(new8.len()) {
+            rayon::join(|| forest8.insert(&new8), || update_nearest(&mut nearest));
         } else {
             forest8.insert(&new8);
-            forest3.insert(&new3);
+            update_nearest(&mut nearest);
         }
         times.bookkeeping_s += t4.elapsed().as_secs_f64();
         b += 1;
@@ -526,7 +533,7 @@ pub fn run_arm(
                 .collect()
         })
         .unwrap_or_default();
-    let memory = roadmap.heap_bytes() + forest_bytes(roadmap.len());
+    let memory = roadmap.heap_bytes() + forest_bytes(roadmap.len()) + nearest.heap_bytes();
     // Upper bound: the cells of every collision-free node, connected or not.
     let mut sampled = dexopt_common::coverage::Coverage::new(goals);
     for &c in &roadmap.cell {
@@ -548,9 +555,10 @@ pub fn run_arm(
     )
 }
 
-/// Rough heap use of the two kd-forests (points, items and tree overhead).
+/// Rough heap use of the configuration kd-forest (points, ids, nodes with their boxes, and
+/// the copy a merge makes).
 fn forest_bytes(n: usize) -> usize {
-    n * (8 * 8 + 3 * 8 + 2 * 4 + 32)
+    n * (8 * 8 + 4 + 8 + 16 + 32)
 }
 
 /// What every sample and walk of one arm's run reads.
@@ -568,7 +576,7 @@ struct WalkContext<'a> {
 fn sample(
     cx: &WalkContext<'_>,
     roadmap: &Roadmap,
-    forest3: &TipForest,
+    nearest: &NearestToGoals,
     mut rng: Stream,
     slot: &mut Slot,
 ) {
@@ -612,9 +620,8 @@ fn sample(
         return;
     }
     slot.goal = rng.below(env.goal_count() as u64) as u32;
-    let goal = env.goals[slot.goal as usize];
-    slot.frozen = forest3
-        .nearest_one(&[goal.x, goal.y, goal.z])
+    slot.frozen = nearest
+        .nearest(slot.goal as usize)
         .expect("the roadmap holds the start node");
     slot.origin = Origin::Frozen(slot.frozen.1);
     slot.rng = rng;
