@@ -9,13 +9,13 @@
 //! O(log n) times. Queries visit every tree and the buffer and keep the best results ordered
 //! by `(distance, id)`; distances equal a linear scan's.
 //!
-//! Both forests use our [`KdTree`], whose bounded depth-first search is exact (ties by lowest
-//! id), allocation-free and carries one neighbour list through all trees: end-effector
-//! positions ([`TipForest`], 3D, nearest-one queries for goal voxels) and the configuration
-//! embedding ([`ConfigForest`], 8D, k-NN queries for roadmap neighbours; kiddo's
-//! allocation-free radius visits were 2-3x slower in 8D: `docs/MODEL.md`, "Neighbour
-//! search"; kiddo's `ImmutableKdTree`, used for the tips until session 7, breaks exact ties
-//! by its structure, which the origin refresh cannot reproduce).
+//! Forests use our [`KdTree`], whose bounded depth-first search is exact (ties by lowest id),
+//! allocation-free and carries one neighbour list through all trees. The planner keeps one:
+//! the configuration embedding ([`ConfigForest`], 8D, k-NN queries for roadmap neighbours;
+//! kiddo's allocation-free radius visits were 2-3x slower in 8D: `docs/MODEL.md`, "Neighbour
+//! search"). [`TipForest`] (3D, nearest-one queries) held the end-effector positions until
+//! session 9; walks now read their origin from [`crate::goals::NearestToGoals`] (the same
+//! answers for about a quarter of the work); the type stays for tests and benchmarks.
 
 use rayon::prelude::*;
 

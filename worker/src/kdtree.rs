@@ -139,7 +139,21 @@ impl<const K: usize> KdTree<K> {
                 nb.items[k - 1].0
             };
             for (id, p) in &self.entries[node.start as usize..node.end as usize] {
-                let d = sq_dist(q, p);
+                // The first half of the sum already exceeds the k-th distance for most points;
+                // the rest is added in the same order, so `d` has the bits of `sq_dist`.
+                let mut d = 0.0;
+                for i in 0..K / 2 {
+                    let t = q[i] - p[i];
+                    d += t * t;
+                }
+                if d > worst {
+                    continue;
+                }
+                for i in K / 2..K {
+                    let t = q[i] - p[i];
+                    d += t * t;
+                }
+                debug_assert_eq!(d.to_bits(), sq_dist(q, p).to_bits());
                 if d <= worst {
                     nb.offer(k, (d, *id));
                     if nb.len == k {
