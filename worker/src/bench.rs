@@ -146,6 +146,8 @@ pub struct EvaluateBench {
     pub anatomies: Vec<u64>,
     pub seed: u64,
     pub out_dir: std::path::PathBuf,
+    /// Run section A (throughput and scaling) only.
+    pub throughput_only: bool,
 }
 
 impl EvaluateBench {
@@ -173,6 +175,7 @@ impl EvaluateBench {
             anatomies: (0..5).collect(),
             seed: 1,
             out_dir,
+            throughput_only: false,
         }
     }
 
@@ -328,6 +331,10 @@ pub fn evaluate_table(cfg: &EvaluateBench, out: &mut dyn Write) -> std::io::Resu
         "(target: 200000 nodes/s/thread, 90% at 2 threads; \"design\" runs both arms at once on the pool, wall clock)\n"
     )?;
     std::fs::write(cfg.out_dir.join("throughput.csv"), csv)?;
+    if cfg.throughput_only {
+        writeln!(out, "CSV files in {}", cfg.out_dir.display())?;
+        return Ok(());
+    }
 
     // B. Score versus budget for the three strategies.
     let mut budgets = Vec::new();

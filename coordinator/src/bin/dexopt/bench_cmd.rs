@@ -29,6 +29,9 @@ pub enum BenchCmd {
         /// Largest budget of the score-versus-budget runs.
         #[arg(long)]
         max_budget: Option<u64>,
+        /// Only the throughput and scaling table (section A), e.g. on a new machine.
+        #[arg(long)]
+        throughput_only: bool,
     },
     /// Forward kinematics, centerline sampling and collision checks, ns per call.
     Model {
@@ -44,6 +47,7 @@ pub fn run(cmd: BenchCmd) -> Result<()> {
             quick,
             out,
             max_budget,
+            throughput_only,
         } => {
             let mut cfg = if quick {
                 dexopt_worker::bench::EvaluateBench::quick(out)
@@ -53,6 +57,7 @@ pub fn run(cmd: BenchCmd) -> Result<()> {
             if let Some(m) = max_budget {
                 cfg.max_budget = m;
             }
+            cfg.throughput_only = throughput_only;
             dexopt_worker::bench::evaluate_table(&cfg, &mut std::io::stdout())?
         }
         BenchCmd::Coordinator {
