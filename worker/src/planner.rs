@@ -217,7 +217,7 @@ pub fn run_arm(
     let mut free_in_start: Vec<bool> = Vec::with_capacity(max_new);
     let mut accepted: Vec<Accepted> = vec![Accepted::default(); max_new];
     let mut new8: Vec<(u32, [f64; 8])> = Vec::with_capacity(max_new);
-    let mut new3: Vec<(u32, [f64; 3])> = Vec::with_capacity(max_new);
+    let mut new_tips: Vec<(u32, [f64; 3])> = Vec::with_capacity(max_new);
 
     let checkpoints: Vec<u64> = opts
         .checkpoints
@@ -426,7 +426,7 @@ pub fn run_arm(
         // Phase 4: apply in sample order, stopping at exactly the budget.
         let t4 = Instant::now();
         new8.clear();
-        new3.clear();
+        new_tips.clear();
         let mut n = 0usize;
         for slot in slots.iter_mut() {
             slot.ids.clear();
@@ -480,7 +480,7 @@ pub fn run_arm(
                     new8.push((id, free_emb[n]));
                     n += 1;
                     prev = id;
-                    new3.push((id, st.shape.tip.into()));
+                    new_tips.push((id, st.shape.tip.into()));
                 }
                 while next_cp < checkpoints.len() && evaluated >= checkpoints[next_cp] {
                     convergence.push(ConvergencePoint {
@@ -496,7 +496,7 @@ pub fn run_arm(
         // Phase 5: index the new nodes (on two tasks only when a tree is built: most batches
         // only append to the buffer, and a parallel region costs more than that).
         let update_nearest = |nearest: &mut NearestToGoals| {
-            for (id, tip) in &new3 {
+            for (id, tip) in &new_tips {
                 nearest.insert(*id, tip);
             }
         };
