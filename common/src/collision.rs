@@ -10,12 +10,19 @@
 //! `delta` in space, its voxel centre within `delta + 2 * half_diagonal` of `v_i`, and the EDT
 //! is 1-Lipschitz, so all samples with `s_j - s_i <= e - 2 half_diagonal - spacing/2 - r_max`
 //! pass. The margin `SKIP_EPS` absorbs the f32 storage of the field.
+//!
+//! A tighter skip comes from per-radius *skip fields* ([`SkipField`]): for each voxel, the
+//! distance from its cell to the nearest cell that fails the radius (or lies outside), which
+//! has no `2 * half_diagonal` slack. The walk skips by the larger of the two bounds. The same
+//! fields certify edges in the worker ([`ClearanceGrid::clear_by_reach`]).
 
 use nalgebra::{Matrix3, Vector3, Vector4};
+use rayon::prelude::*;
 
 use crate::anatomy::Anatomy;
-use crate::edt::squared_edt;
+use crate::edt::{squared_cell_distance, squared_edt};
 use crate::kinematics::ArmShape;
+use crate::robot::RobotModel;
 use crate::volume::{LUMEN, nearest_index};
 
 /// Safety margin of the skip bound, mm (f32 rounding of EDTs up to ~1 m is below 1e-4 mm).
@@ -39,6 +46,25 @@ pub struct ClearanceGrid {
     pub half_diagonal: f64,
     /// Sampling step `h` along the centerline.
     pub step: f64,
+    /// Skip fields for a few tube radii, ascending by radius (see [`SkipField`]).
+    skip: Vec<SkipField>,
+}
+
+/// For one tube radius `r`: per crop voxel `v`, a lower bound (mm, less [`SKIP_EPS`], so
+/// negative next to a failing voxel) on the distance from any point whose nearest voxel is
+/// `v` to any point whose nearest voxel fails `clearance >= r` or lies outside the grid. A
+/// sample at `s_i` in voxel `v` therefore lets the walk skip every sample with
+/// `s_j - s_i <= reach[v]` whose required radius is at most `r`: the centerline has unit
+/// speed, so such a point is within `s_j - s_i` of the sample.
+///
+/// The bound is the distance between voxel cells (the cubes of points rounding to each
+/// voxel, in index space), so unlike the EDT bound it carries no `2 * half_diagonal` term:
+/// [`squared_cell_distance`] computes it exactly on the index lattice, and the affine's
+/// smallest singular value scales it to mm.
+#[derive(Clone, Debug)]
+struct SkipField {
+    radius: f64,
+    reach: Vec<f32>,
 }
 
 impl ClearanceGrid {
@@ -57,7 +83,7 @@ impl ClearanceGrid {
         let r = anatomy.scope.matrix();
         let p = Vector3::from(anatomy.scope.position);
         let o = inv * Vector4::new(p.x, p.y, p.z, 1.0);
-        Self {
+        let mut grid = Self {
             dims: g.dims,
             edt,
             m: lin * r,
@@ -65,7 +91,57 @@ impl ClearanceGrid {
             half_spacing: g.min_spacing() / 2.0,
             half_diagonal: g.half_diagonal(),
             step: g.min_spacing() / 2.0,
-        }
+            skip: Vec::new(),
+        };
+        let robot = RobotModel::default();
+        let (l, r) = (robot.left, robot.right);
+        grid.set_skip_radii(&[
+            l.outer_radius.max(r.outer_radius),
+            l.inner_radius.max(r.inner_radius),
+        ]);
+        grid
+    }
+
+    /// Replaces the skip fields by fields for these tube radii (the defaults are the default
+    /// robot's four). A check whose radius exceeds every field's falls back to the EDT bound.
+    pub fn set_skip_radii(&mut self, radii: &[f64]) {
+        let mut radii: Vec<f64> = radii.iter().copied().filter(|r| r.is_finite()).collect();
+        radii.sort_by(f64::total_cmp);
+        radii.dedup();
+        // Index units to mm: |L d| >= sigma_min(L) |d|, L = m^-1 (m is orthogonal times the
+        // inverse affine, so its largest singular value is 1 / sigma_min(L)).
+        let m_norm = self.m.singular_values().max();
+        let to_mm = 1.0 / m_norm;
+        // Independent fields, built in parallel where a pool has threads to spare.
+        let this = &*self;
+        self.skip = radii
+            .into_par_iter()
+            .map(|radius| SkipField {
+                radius,
+                reach: this.reach_field(radius, to_mm),
+            })
+            .collect();
+    }
+
+    fn reach_field(&self, radius: f64, to_mm: f64) -> Vec<f32> {
+        let failing: Vec<bool> = self
+            .edt
+            .iter()
+            .map(|&e| !passes(f64::from(e), self.half_spacing, radius))
+            .collect();
+        squared_cell_distance(self.dims, &failing)
+            .into_iter()
+            .map(|d2| (d2.sqrt() * to_mm - SKIP_EPS) as f32)
+            .collect()
+    }
+
+    /// The skip field for the smallest radius `>= r`.
+    #[inline]
+    fn skip_field(&self, r: f64) -> Option<&[f32]> {
+        self.skip
+            .iter()
+            .find(|f| f.radius >= r)
+            .map(|f| f.reach.as_slice())
     }
 
     /// The crop voxel nearest to a scope-frame point, if inside the grid.
@@ -159,7 +235,13 @@ impl ClearanceGrid {
     #[inline]
     pub fn collides_from(&self, shape: &ArmShape, rule: &CollisionRule, from: f64) -> bool {
         let r_max = shape.outer_radius.max(shape.inner_radius);
-        !self.clear_range(shape, from, f64::INFINITY, Some(0.0), r_max, |s| {
+        // Past the outer pair only the inner radius (or 0, at the tip) is required.
+        let lab = shape.len.a + shape.len.b;
+        let tail = Tail {
+            from: if lab > 0.0 { lab } else { -1.0 },
+            radius: shape.inner_radius,
+        };
+        !self.clear_range(shape, from, f64::INFINITY, Some(0.0), r_max, tail, |s| {
             self.required(shape, rule, s)
         })
     }
@@ -168,19 +250,69 @@ impl ClearanceGrid {
     /// certifies a local path (see the worker's edge checker).
     #[inline]
     pub fn clear_with_radius(&self, shape: &ArmShape, radius: f64) -> bool {
-        self.clear_range(shape, 0.0, f64::INFINITY, Some(radius), radius, |_| radius)
+        self.clear_range(
+            shape,
+            0.0,
+            f64::INFINITY,
+            Some(radius),
+            radius,
+            Tail::NONE,
+            |_| radius,
+        )
     }
 
     /// Whether the sample points at arc lengths `s < to` (not the tip) have
     /// `clearance >= radius`.
     #[inline]
     pub fn clear_below(&self, shape: &ArmShape, to: f64, radius: f64) -> bool {
-        self.clear_range(shape, 0.0, to, None, radius, |_| radius)
+        self.clear_range(shape, 0.0, to, None, radius, Tail::NONE, |_| radius)
+    }
+
+    /// Whether every sample point at arc lengths `s < to` (and the tip, if `tip`) is farther
+    /// than `margin` from every point whose voxel fails `clearance >= radius` or lies outside
+    /// the grid. Then any configuration whose sample points (and tip) each lie within `margin`
+    /// of one of these points passes `clearance >= radius` there: the edge checker's
+    /// certificate. `None` when no skip field covers `radius` (use [`Self::clear_with_radius`]
+    /// with the EDT margin instead).
+    ///
+    /// A point in voxel `v` is at least `reach[v] + SKIP_EPS` from those points, so a sample
+    /// certifies itself when `reach[v] >= margin`, and every later sample within
+    /// `reach[v] - margin` of arc length, which is at least `margin + SKIP_EPS` from them too.
+    #[inline]
+    pub fn clear_by_reach(
+        &self,
+        shape: &ArmShape,
+        to: f64,
+        tip: bool,
+        radius: f64,
+        margin: f64,
+    ) -> Option<bool> {
+        let reach = self.skip_field(radius)?;
+        let at = |p: &Vector3<f64>| self.voxel(p).map_or(-1.0, |v| f64::from(reach[v]));
+        if tip && at(&shape.tip) < margin {
+            return Some(false);
+        }
+        let end = shape.length().min(to);
+        let inv_step = 1.0 / self.step;
+        let mut i = 0u32;
+        loop {
+            let s = f64::from(i) * self.step;
+            if s >= end {
+                return Some(true);
+            }
+            let slack = at(&shape.point_at(s)) - margin;
+            if slack < 0.0 {
+                return Some(false);
+            }
+            i += (slack * inv_step) as u32 + 1;
+        }
     }
 
     /// Skip-ahead walk over the samples with `from <= s < to` (and `s < L`): each must satisfy
     /// `clearance >= required(s)`; the tip, if `tip_required` is given, must satisfy
-    /// `clearance >= tip_required`; `r_max` bounds `required` from above.
+    /// `clearance >= tip_required`; `r_max` bounds `required` from above, and `tail.radius`
+    /// bounds it for `s > tail.from`.
+    #[allow(clippy::too_many_arguments)]
     #[inline]
     fn clear_range(
         &self,
@@ -189,6 +321,7 @@ impl ClearanceGrid {
         to: f64,
         tip_required: Option<f64>,
         r_max: f64,
+        tail: Tail,
         required: impl Fn(f64) -> f64,
     ) -> bool {
         if let Some(t) = tip_required
@@ -198,6 +331,8 @@ impl ClearanceGrid {
         }
         let end = shape.length().min(to);
         let bound = 2.0 * self.half_diagonal + self.half_spacing + r_max + SKIP_EPS;
+        let reach_head = self.skip_field(r_max);
+        let reach_tail = self.skip_field(tail.radius.min(r_max));
         let inv_step = 1.0 / self.step;
         // The first sample index with i * step >= from (same arithmetic as the plain rule).
         let mut i = if from > 0.0 {
@@ -213,7 +348,7 @@ impl ClearanceGrid {
         // independent chains lets them overlap. The verdict is unchanged: samples are still
         // tested in order and skipped only by the bound; a look-ahead value that a skip
         // jumps over is simply unused.
-        let mut ahead = [0.0f64; LOOK_AHEAD];
+        let mut ahead = [OUTSIDE; LOOK_AHEAD];
         let (mut first, mut filled) = (0u32, 0u32);
         let mut dense = false;
         loop {
@@ -225,20 +360,33 @@ impl ClearanceGrid {
                 first = i;
                 filled = 0;
                 let want = if dense { LOOK_AHEAD } else { 1 };
-                for e in ahead[..want].iter_mut() {
+                for v in ahead[..want].iter_mut() {
                     let sj = f64::from(i + filled) * self.step;
                     if sj >= end {
                         break;
                     }
-                    *e = self.edt_at(&shape.point_at(sj));
+                    *v = self.voxel(&shape.point_at(sj)).unwrap_or(OUTSIDE);
                     filled += 1;
                 }
             }
-            let e = ahead[(i - first) as usize];
+            let v = ahead[(i - first) as usize];
+            let e = if v == OUTSIDE {
+                0.0
+            } else {
+                f64::from(self.edt[v])
+            };
             if !passes(e, self.half_spacing, required(s)) {
                 return false;
             }
-            let slack = e - bound;
+            let field = if s > tail.from {
+                reach_tail
+            } else {
+                reach_head
+            };
+            let slack = match field {
+                Some(reach) => (e - bound).max(f64::from(reach[v])),
+                None => e - bound,
+            };
             dense = slack < self.step;
             i += if dense {
                 1
@@ -246,5 +394,205 @@ impl ClearanceGrid {
                 (slack * inv_step) as u32 + 1
             };
         }
+    }
+}
+
+/// Look-ahead slot of a sample outside the grid.
+const OUTSIDE: usize = usize::MAX;
+
+/// Where a walk's required radius drops: past arc length `from`, at most `radius`.
+#[derive(Clone, Copy)]
+struct Tail {
+    from: f64,
+    radius: f64,
+}
+
+impl Tail {
+    const NONE: Tail = Tail {
+        from: f64::INFINITY,
+        radius: f64::INFINITY,
+    };
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::kinematics::ArmKinematics;
+    use crate::rng::Stream;
+    use crate::robot::{Arm, Design};
+
+    /// A small grid with a random clearance field and a random (anisotropic, rotated) affine.
+    fn random_grid(rng: &mut Stream) -> ClearanceGrid {
+        let dims = [
+            2 + rng.below(8) as usize,
+            2 + rng.below(8) as usize,
+            2 + rng.below(8) as usize,
+        ];
+        let n = dims[0] * dims[1] * dims[2];
+        let edt = (0..n).map(|_| rng.range(0.0, 6.0) as f32).collect();
+        let axis = Vector3::new(rng.range(-1.0, 1.0), rng.range(-1.0, 1.0), 1.0);
+        let rot = nalgebra::Rotation3::from_axis_angle(
+            &nalgebra::Unit::new_normalize(axis),
+            rng.range(0.0, 3.0),
+        );
+        let scale = Matrix3::from_diagonal(&Vector3::new(
+            rng.range(0.6, 2.5),
+            rng.range(0.6, 2.5),
+            rng.range(0.6, 2.5),
+        ));
+        ClearanceGrid {
+            dims,
+            edt,
+            m: scale * rot.matrix(),
+            t: Vector3::new(
+                rng.range(0.0, 3.0),
+                rng.range(0.0, 3.0),
+                rng.range(0.0, 3.0),
+            ),
+            half_spacing: 0.25,
+            half_diagonal: 0.5,
+            step: 0.25,
+            skip: Vec::new(),
+        }
+    }
+
+    fn fails(g: &ClearanceGrid, idx: [i64; 3], radius: f64) -> bool {
+        let inside = (0..3).all(|a| idx[a] >= 0 && (idx[a] as usize) < g.dims[a]);
+        if !inside {
+            return true;
+        }
+        let v = idx[0] as usize + g.dims[0] * (idx[1] as usize + g.dims[1] * idx[2] as usize);
+        !passes(f64::from(g.edt[v]), g.half_spacing, radius)
+    }
+
+    /// The reach field equals, to the bit, the brute-force distance between voxel cells (over
+    /// every failing voxel and the outside shell), scaled by the affine's smallest singular value.
+    #[test]
+    fn reach_equals_brute_force_cell_distance() {
+        let mut rng = Stream::new(&[601]);
+        for case in 0..60 {
+            let mut g = random_grid(&mut rng);
+            let radius = rng.range(0.5, 4.0);
+            g.set_skip_radii(&[radius]);
+            let to_mm = 1.0 / g.m.singular_values().max();
+            let reach = g.skip_field(radius).unwrap();
+            let [nx, ny, nz] = g.dims.map(|d| d as i64);
+            for z in 0..nz {
+                for y in 0..ny {
+                    for x in 0..nx {
+                        let mut best = i64::MAX;
+                        for c in -1..=nz {
+                            for b in -1..=ny {
+                                for a in -1..=nx {
+                                    if fails(&g, [a, b, c], radius) {
+                                        let gap = |d: i64| (d.abs() - 1).max(0).pow(2);
+                                        best = best.min(gap(a - x) + gap(b - y) + gap(c - z));
+                                    }
+                                }
+                            }
+                        }
+                        let want = ((best as f64).sqrt() * to_mm - SKIP_EPS) as f32;
+                        let v = (x + nx * (y + ny * z)) as usize;
+                        assert_eq!(reach[v], want, "seed 601 case {case} voxel {v}");
+                    }
+                }
+            }
+        }
+    }
+
+    /// Geometrically: a point whose voxel is `v` is at least `reach[v]` from every point whose
+    /// voxel fails the radius or lies outside, however the affine shears the cells.
+    #[test]
+    fn reach_bounds_the_distance_to_failing_points() {
+        let mut rng = Stream::new(&[602]);
+        let mut tight = 0;
+        for case in 0..40 {
+            let mut g = random_grid(&mut rng);
+            let radius = rng.range(0.5, 4.0);
+            g.set_skip_radii(&[radius]);
+            let inv = g.m.try_inverse().unwrap();
+            let reach = g.skip_field(radius).unwrap().to_vec();
+            let point = |rng: &mut Stream| {
+                let f = Vector3::new(
+                    rng.range(-1.0, g.dims[0] as f64),
+                    rng.range(-1.0, g.dims[1] as f64),
+                    rng.range(-1.0, g.dims[2] as f64),
+                );
+                inv * (f - g.t)
+            };
+            for trial in 0..2000 {
+                let p = point(&mut rng);
+                let Some(v) = g.voxel(&p) else { continue };
+                let q = point(&mut rng);
+                let failing = match g.voxel(&q) {
+                    None => true,
+                    Some(w) => !passes(f64::from(g.edt[w]), g.half_spacing, radius),
+                };
+                if failing {
+                    let d = (p - q).norm();
+                    assert!(
+                        d >= f64::from(reach[v]),
+                        "seed 602 case {case} trial {trial}: |p - q| = {d} < reach {}",
+                        reach[v]
+                    );
+                    tight += usize::from(d < f64::from(reach[v]) + 1.0);
+                }
+            }
+        }
+        assert!(tight > 100, "the bound was never nearly attained: {tight}");
+    }
+
+    /// `clear_by_reach` certifies only configurations whose every sample point (and tip) can
+    /// move by `margin` and still pass, and with margin 0 agrees with the plain test.
+    #[test]
+    fn reach_certificate_is_sound() {
+        let a = crate::anatomy::synthetic::build(1).unwrap();
+        let grid = ClearanceGrid::new(&a);
+        let model = RobotModel::default();
+        let radius = model.left.outer_radius.max(model.left.inner_radius);
+        let mut rng = Stream::new(&[603]);
+        let kin = ArmKinematics::new(&model, Arm::Left, Design::new([20.0, 20.0, 30.0]).unwrap());
+        let (mut certified, mut plain_clear) = (0, 0);
+        for trial in 0..4000 {
+            let q = kin.limits.sample(&mut rng);
+            let shape = kin.shape(&q);
+            let clear = grid.clear_with_radius(&shape, radius);
+            plain_clear += usize::from(clear);
+            // Margin 0 is the plain test made stricter by one voxel.
+            let at_zero = grid.clear_by_reach(&shape, f64::INFINITY, true, radius, 0.0);
+            assert!(
+                at_zero.is_some() && (clear || at_zero == Some(false)),
+                "seed 603 trial {trial}"
+            );
+            let margin = rng.range(0.0, 3.0);
+            if grid.clear_by_reach(&shape, f64::INFINITY, true, radius, margin) != Some(true) {
+                continue;
+            }
+            certified += 1;
+            let mut points = vec![shape.tip];
+            let mut i = 0u32;
+            while f64::from(i) * grid.step < shape.length() {
+                points.push(shape.point_at(f64::from(i) * grid.step));
+                i += 1;
+            }
+            for p in points {
+                for _ in 0..4 {
+                    let dir = Vector3::new(
+                        rng.range(-1.0, 1.0),
+                        rng.range(-1.0, 1.0),
+                        rng.range(-1.0, 1.0),
+                    );
+                    let moved = p + dir.normalize() * margin * rng.uniform().sqrt();
+                    assert!(
+                        passes(grid.edt_at(&moved), grid.half_spacing, radius),
+                        "seed 603 trial {trial}: a certified point fails within {margin}"
+                    );
+                }
+            }
+        }
+        assert!(
+            certified > 50 && plain_clear > certified,
+            "{certified} {plain_clear}"
+        );
     }
 }

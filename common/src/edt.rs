@@ -47,11 +47,76 @@ pub fn squared_edt(
     d
 }
 
+/// Squared distance, in index units, from the cell of each voxel (the unit cube around its
+/// centre) to the nearest cell of a site voxel, everything outside the grid counting as a
+/// site. Between the cells of voxels `v` and `w` that is `sum_a max(|v_a - w_a| - 1, 0)^2`,
+/// an integer, so the result is exact.
+///
+/// Separable like [`squared_edt`]: `max(|d| - 1, 0)^2 = min over delta in {-1, 0, 1} of
+/// (d - delta)^2` for integer `d`, so each axis pass is the plain lower envelope followed by
+/// a three-wide minimum filter; the first pass, on 0/infinity input, is a linear scan.
+pub fn squared_cell_distance(dims: [usize; 3], is_site: &[bool]) -> Vec<f64> {
+    let n = dims[0] * dims[1] * dims[2];
+    assert_eq!(is_site.len(), n);
+    let mut d = vec![0.0f64; n];
+    let nx = dims[0];
+    if nx == 0 {
+        return d;
+    }
+    for (row_site, row) in is_site.chunks_exact(nx).zip(d.chunks_exact_mut(nx)) {
+        // Distance (in voxels) to the nearest site on the left, then the right; the outside
+        // sits at -1 and nx.
+        let mut last = -1i64;
+        for (x, (out, &site)) in row.iter_mut().zip(row_site).enumerate() {
+            if site {
+                last = x as i64;
+            }
+            *out = (x as i64 - last) as f64;
+        }
+        let mut next = nx as i64;
+        for (x, (out, &site)) in row.iter_mut().zip(row_site).enumerate().rev() {
+            if site {
+                next = x as i64;
+            }
+            let gap = (out.min((next - x as i64) as f64) - 1.0).max(0.0);
+            *out = gap * gap;
+        }
+    }
+    let maxn = *dims.iter().max().unwrap_or(&0);
+    let mut buf = Row::new(maxn);
+    let strides = [1, dims[0], dims[0] * dims[1]];
+    for axis in 1..3 {
+        let len = dims[axis];
+        let stride = strides[axis];
+        let (o1, o2) = if axis == 1 { (0, 2) } else { (0, 1) };
+        for b in 0..dims[o2] {
+            for a in 0..dims[o1] {
+                let start = a * strides[o1] + b * strides[o2];
+                for t in 0..len {
+                    buf.f[t] = d[start + t * stride];
+                }
+                buf.transform(len, 1.0, true);
+                // The outside, one step beyond either end, is a site.
+                for t in 0..len {
+                    d[start + t * stride] = if t == 0 || t + 1 == len {
+                        0.0
+                    } else {
+                        buf.out[t - 1].min(buf.out[t]).min(buf.out[t + 1])
+                    };
+                }
+            }
+        }
+    }
+    d
+}
+
 struct Row {
     f: Vec<f64>,
     out: Vec<f64>,
+    /// The lower envelope: positions, values, `value + position^2`, left boundaries.
     v: Vec<f64>,
     fv: Vec<f64>,
+    h: Vec<f64>,
     z: Vec<f64>,
 }
 
@@ -62,54 +127,56 @@ impl Row {
             out: vec![0.0; n],
             v: vec![0.0; n + 2],
             fv: vec![0.0; n + 2],
+            h: vec![0.0; n + 2],
             z: vec![0.0; n + 3],
         }
     }
 
+    /// Adds the parabola at `xq` with value `fq` to an envelope of `k` parabolas.
+    #[inline(always)]
+    fn push(&mut self, k: &mut usize, xq: f64, fq: f64) {
+        let hq = fq + xq * xq;
+        while *k > 0 {
+            let top = *k - 1;
+            let s = (hq - self.h[top]) / (2.0 * (xq - self.v[top]));
+            if s <= self.z[top] {
+                *k = top;
+            } else {
+                self.v[*k] = xq;
+                self.fv[*k] = fq;
+                self.h[*k] = hq;
+                self.z[*k] = s;
+                *k += 1;
+                return;
+            }
+        }
+        self.v[0] = xq;
+        self.fv[0] = fq;
+        self.h[0] = hq;
+        self.z[0] = f64::NEG_INFINITY;
+        *k = 1;
+    }
+
     /// 1D lower envelope of parabolas `(x - x_q)^2 + f(q)` at positions `x_q = w q`.
     fn transform(&mut self, n: usize, w: f64, boundary: bool) {
-        let mut k: isize = -1;
-        let mut push = |this: &mut Self, xq: f64, fq: f64| {
-            while k >= 0 {
-                let ku = k as usize;
-                let s = ((fq + xq * xq) - (this.fv[ku] + this.v[ku] * this.v[ku]))
-                    / (2.0 * (xq - this.v[ku]));
-                if s <= this.z[ku] {
-                    k -= 1;
-                } else {
-                    k += 1;
-                    let ku = k as usize;
-                    this.v[ku] = xq;
-                    this.fv[ku] = fq;
-                    this.z[ku] = s;
-                    return;
-                }
-            }
-            k = 0;
-            this.v[0] = xq;
-            this.fv[0] = fq;
-            this.z[0] = f64::NEG_INFINITY;
-        };
+        let mut k = 0usize;
         if boundary {
-            push(self, -w, 0.0);
+            self.push(&mut k, -w, 0.0);
         }
         for q in 0..n {
             let fq = self.f[q];
             if fq.is_finite() {
-                push(self, w * q as f64, fq);
+                self.push(&mut k, w * q as f64, fq);
             }
         }
         if boundary {
-            push(self, w * n as f64, 0.0);
+            self.push(&mut k, w * n as f64, 0.0);
         }
-        if k < 0 {
-            for p in 0..n {
-                self.out[p] = f64::INFINITY;
-            }
+        if k == 0 {
+            self.out[..n].fill(f64::INFINITY);
             return;
         }
-        let top = k as usize;
-        self.z[top + 1] = f64::INFINITY;
+        self.z[k] = f64::INFINITY;
         let mut j = 0usize;
         for p in 0..n {
             let x = w * p as f64;

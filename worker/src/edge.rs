@@ -31,8 +31,10 @@ pub struct EdgeChecker {
     design: dexopt_common::robot::Design,
     insertion_max: f64,
     pub resolution: f64,
-    /// `r_max + 2 half_diagonal` of the certification test.
+    /// `r_max + 2 half_diagonal` of the certification test by EDT (without skip fields).
     cert_radius: f64,
+    /// The largest tube radius, which the certificates require everywhere.
+    r_max: f64,
 }
 
 /// Anchors of the coarse pass over a long edge, and the order they are checked in (each
@@ -98,6 +100,7 @@ impl EdgeChecker {
             resolution,
             cert_radius: kin.params.outer_radius.max(kin.params.inner_radius)
                 + 2.0 * grid.half_diagonal,
+            r_max: kin.params.outer_radius.max(kin.params.inner_radius),
         }
     }
 
@@ -376,13 +379,15 @@ impl EdgeChecker {
         .total();
         let tc = rule.tip_contact.unwrap_or(kin.params.inner_radius);
         let body = shortest - tc - 1e-9;
-        let cert = self.cert_radius + 0.5 * d;
-        let from =
-            if body > 0.0 && grid.clear_below(sa, body, cert) && grid.clear_below(sb, body, cert) {
-                body
-            } else {
-                0.0
-            };
+        let body_clear = |s: &ArmShape| {
+            grid.clear_by_reach(s, body, false, self.r_max, 0.5 * d)
+                .unwrap_or_else(|| grid.clear_below(s, body, self.cert_radius + 0.5 * d))
+        };
+        let from = if body > 0.0 && body_clear(sa) && body_clear(sb) {
+            body
+        } else {
+            0.0
+        };
         let path = Path {
             kin,
             grid,
@@ -477,8 +482,12 @@ impl EdgeChecker {
     #[inline]
     fn certified(&self, p: &Path<'_>, i0: u32, s0: &ArmShape, i1: u32, s1: &ArmShape) -> bool {
         let half = 0.5 * p.step * f64::from(i1 - i0);
-        p.grid.clear_with_radius(s0, self.cert_radius + half)
-            && p.grid.clear_with_radius(s1, self.cert_radius + half)
+        let clear = |s: &ArmShape| {
+            p.grid
+                .clear_by_reach(s, f64::INFINITY, true, self.r_max, half)
+                .unwrap_or_else(|| p.grid.clear_with_radius(s, self.cert_radius + half))
+        };
+        clear(s0) && clear(s1)
     }
 
     /// Checks the configurations strictly between steps `i0` and `i1` (whose shapes are
