@@ -184,6 +184,7 @@ pub fn run_arm(
     let mut roadmap = Roadmap::new(goals, 0, opts.witnesses);
     roadmap.add(q0, s0.tip.into(), env.cell_of(&s0));
     let mut forest8 = ConfigForest::new(FOREST_BUFFER);
+    // Inserted into `forest8` at the start of the next batch.
     let goal_points: Vec<[f64; 3]> = env.goals.iter().map(|g| [g.x, g.y, g.z]).collect();
     let mut nearest = NearestToGoals::new(&goal_points);
     forest8.insert(&[(START, embed(&q0, settings.w_rot, settings.w_k))]);
@@ -242,24 +243,41 @@ pub fn run_arm(
         }
         // Phase 1: samples and walks against the frozen roadmap.
         let t1 = Instant::now();
-        {
+        let index_ns = {
             let cx = &cx;
             let roadmap = &roadmap;
             let nearest = &nearest;
-            // Single-sample leaves: a walk costs up to hundreds of times a random sample, and
-            // rayon's default leaves (up to a quarter of the batch on two threads) left one
-            // thread idle while the other finished a leaf of long walks (docs/MODEL.md).
-            slots
-                .par_iter_mut()
-                .with_max_len(1)
-                .enumerate()
-                .for_each(|(i, slot)| {
-                    // Keyed by the global sample number `batch * batch_size + index`, so runs with
-                    // different batch sizes draw the same samples (paired comparisons).
-                    let rng = Stream::new(&[opts.seed, arm.index(), b * batch as u64 + i as u64]);
-                    sample(cx, roadmap, nearest, rng, slot);
-                });
-        }
+            let (forest8, new8) = (&mut forest8, &new8);
+            // The previous batch's nodes join the configuration forest while this batch
+            // samples: nothing in this phase reads the forest, and the insertion (a tree
+            // build in most batches) is the largest serial step of a batch. One task builds,
+            // the other threads sample, and the builder joins them when done.
+            let (build_ns, ()) = rayon::join(
+                || {
+                    let t = Instant::now();
+                    forest8.insert(new8);
+                    t.elapsed().as_nanos() as u64
+                },
+                || {
+                    // Single-sample leaves: a walk costs up to hundreds of times a random
+                    // sample, and rayon's default leaves (up to a quarter of the batch on two
+                    // threads) left one thread idle while the other finished a leaf of long
+                    // walks (docs/MODEL.md).
+                    slots
+                        .par_iter_mut()
+                        .with_max_len(1)
+                        .enumerate()
+                        .for_each(|(i, slot)| {
+                            // Keyed by the global sample number `batch * batch_size + index`,
+                            // so runs with different batch sizes draw the same samples.
+                            let key = b * batch as u64 + i as u64;
+                            let rng = Stream::new(&[opts.seed, arm.index(), key]);
+                            sample(cx, roadmap, nearest, rng, slot);
+                        });
+                },
+            );
+            build_ns
+        };
         if settings.refresh_origins && batch > 1 {
             refresh_origins(&cx, &roadmap, &mut slots, &mut batch_tips, &mut refresh);
         }
@@ -272,10 +290,12 @@ pub fn run_arm(
             edge_stats.edges += s.edges.edges;
             edge_stats.configurations += s.edges.configurations;
         }
-        let all = all_ns.max(1) as f64;
+        // The phase's wall time, shared out in proportion to the busy time of each kind.
+        let all = (all_ns + index_ns).max(1) as f64;
         times.collision_s += phase1 * c_ns as f64 / all;
         times.edges_s += phase1 * e_ns as f64 / all;
         times.sampling_s += phase1 * (all_ns - c_ns - e_ns) as f64 / all;
+        times.bookkeeping_s += phase1 * index_ns as f64 / all;
 
         // Phases 2 and 3: neighbours and edges of every new free node. One parallel region
         // for both: on this scale (a batch takes a few milliseconds) every region costs tens of
@@ -493,18 +513,10 @@ pub fn run_arm(
                 }
             }
         }
-        // Phase 5: index the new nodes (on two tasks only when a tree is built: most batches
-        // only append to the buffer, and a parallel region costs more than that).
-        let update_nearest = |nearest: &mut NearestToGoals| {
-            for (id, tip) in &new_tips {
-                nearest.insert(*id, tip);
-            }
-        };
-        if forest8.builds_on_insert(new8.len()) {
-            rayon::join(|| forest8.insert(&new8), || update_nearest(&mut nearest));
-        } else {
-            forest8.insert(&new8);
-            update_nearest(&mut nearest);
+        // Phase 5: the goal table (walks read it next batch); the forest takes the new nodes
+        // during the next batch's sampling.
+        for (id, tip) in &new_tips {
+            nearest.insert(*id, tip);
         }
         times.bookkeeping_s += t4.elapsed().as_secs_f64();
         b += 1;
