@@ -50,8 +50,8 @@ pub struct ClearanceGrid {
     skip: Vec<SkipField>,
 }
 
-/// For one tube radius `r`: per crop voxel `v`, a lower bound (mm, less [`SKIP_EPS`], so
-/// negative next to a failing voxel) on the distance from any point whose nearest voxel is
+/// For one tube radius `r`: per crop voxel `v`, a lower bound (mm, less [`SKIP_EPS`], rounded
+/// down to a multiple of `step / 64`) on the distance from any point whose nearest voxel is
 /// `v` to any point whose nearest voxel fails `clearance >= r` or lies outside the grid. A
 /// sample at `s_i` in voxel `v` therefore lets the walk skip every sample with
 /// `s_j - s_i <= reach[v]` whose required radius is at most `r`: the centerline has unit
@@ -64,8 +64,14 @@ pub struct ClearanceGrid {
 #[derive(Clone, Debug)]
 struct SkipField {
     radius: f64,
-    reach: Vec<f32>,
+    /// In units of [`ClearanceGrid::reach_unit`], rounded down; 0 also stands for negative.
+    reach: Vec<u16>,
 }
+
+/// Reach counts per sampling step: the fields are stored as `u16` multiples of `step / 64`
+/// (a quarter of the memory of `f64`, half of `f32`), rounded down, so a stored reach never
+/// exceeds the true one; the walk's skips, whole steps, lose nothing to the rounding.
+const REACH_PER_STEP: f64 = 64.0;
 
 impl ClearanceGrid {
     pub fn new(anatomy: &Anatomy) -> Self {
@@ -123,7 +129,7 @@ impl ClearanceGrid {
             .collect();
     }
 
-    fn reach_field(&self, radius: f64, to_mm: f64) -> Vec<f32> {
+    fn reach_field(&self, radius: f64, to_mm: f64) -> Vec<u16> {
         let failing: Vec<bool> = self
             .edt
             .iter()
@@ -131,13 +137,26 @@ impl ClearanceGrid {
             .collect();
         squared_cell_distance(self.dims, &failing)
             .into_iter()
-            .map(|d2| (d2.sqrt() * to_mm - SKIP_EPS) as f32)
+            .map(|d2| self.quantize(d2.sqrt() * to_mm - SKIP_EPS))
             .collect()
+    }
+
+    /// Millimetres per reach count.
+    #[inline]
+    fn reach_unit(&self) -> f64 {
+        self.step / REACH_PER_STEP
+    }
+
+    /// A reach in mm as a count, rounded down (negative to 0, large to `u16::MAX`).
+    fn quantize(&self, reach: f64) -> u16 {
+        (reach.max(0.0) / self.reach_unit())
+            .floor()
+            .min(f64::from(u16::MAX)) as u16
     }
 
     /// The skip field for the smallest radius `>= r`.
     #[inline]
-    fn skip_field(&self, r: f64) -> Option<&[f32]> {
+    fn skip_field(&self, r: f64) -> Option<&[u16]> {
         self.skip
             .iter()
             .find(|f| f.radius >= r)
@@ -276,8 +295,9 @@ impl ClearanceGrid {
     /// with the EDT margin instead).
     ///
     /// A point in voxel `v` is at least `reach[v] + SKIP_EPS` from those points, so a sample
-    /// certifies itself when `reach[v] >= margin`, and every later sample within
-    /// `reach[v] - margin` of arc length, which is at least `margin + SKIP_EPS` from them too.
+    /// certifies itself when `reach[v] > margin` (strictly: a stored 0 may stand for a
+    /// negative reach), and every later sample within `reach[v] - margin` of arc length,
+    /// which is more than `margin` from them too.
     #[inline]
     pub fn clear_by_reach(
         &self,
@@ -288,8 +308,9 @@ impl ClearanceGrid {
         margin: f64,
     ) -> Option<bool> {
         let reach = self.skip_field(radius)?;
-        let at = |p: &Vector3<f64>| self.voxel(p).map_or(-1.0, |v| f64::from(reach[v]));
-        if tip && at(&shape.tip) < margin {
+        let unit = self.reach_unit();
+        let at = |p: &Vector3<f64>| self.voxel(p).map_or(-1.0, |v| f64::from(reach[v]) * unit);
+        if tip && at(&shape.tip) <= margin {
             return Some(false);
         }
         let end = shape.length().min(to);
@@ -301,7 +322,7 @@ impl ClearanceGrid {
                 return Some(true);
             }
             let slack = at(&shape.point_at(s)) - margin;
-            if slack < 0.0 {
+            if slack <= 0.0 {
                 return Some(false);
             }
             i += (slack * inv_step) as u32 + 1;
@@ -333,6 +354,7 @@ impl ClearanceGrid {
         let bound = 2.0 * self.half_diagonal + self.half_spacing + r_max + SKIP_EPS;
         let reach_head = self.skip_field(r_max);
         let reach_tail = self.skip_field(tail.radius.min(r_max));
+        let unit = self.reach_unit();
         let inv_step = 1.0 / self.step;
         // The first sample index with i * step >= from (same arithmetic as the plain rule).
         let mut i = if from > 0.0 {
@@ -384,7 +406,7 @@ impl ClearanceGrid {
                 reach_head
             };
             let slack = match field {
-                Some(reach) => (e - bound).max(f64::from(reach[v])),
+                Some(reach) => (e - bound).max(f64::from(reach[v]) * unit),
                 None => e - bound,
             };
             dense = slack < self.step;
@@ -465,8 +487,9 @@ mod tests {
         !passes(f64::from(g.edt[v]), g.half_spacing, radius)
     }
 
-    /// The reach field equals, to the bit, the brute-force distance between voxel cells (over
-    /// every failing voxel and the outside shell), scaled by the affine's smallest singular value.
+    /// The reach field equals the brute-force distance between voxel cells (over
+    /// every failing voxel and the outside shell), scaled by the affine's smallest singular
+    /// value, less the margin, stored as the same count.
     #[test]
     fn reach_equals_brute_force_cell_distance() {
         let mut rng = Stream::new(&[601]);
@@ -491,7 +514,7 @@ mod tests {
                                 }
                             }
                         }
-                        let want = ((best as f64).sqrt() * to_mm - SKIP_EPS) as f32;
+                        let want = g.quantize((best as f64).sqrt() * to_mm - SKIP_EPS);
                         let v = (x + nx * (y + ny * z)) as usize;
                         assert_eq!(reach[v], want, "seed 601 case {case} voxel {v}");
                     }
@@ -511,7 +534,13 @@ mod tests {
             let radius = rng.range(0.5, 4.0);
             g.set_skip_radii(&[radius]);
             let inv = g.m.try_inverse().unwrap();
-            let reach = g.skip_field(radius).unwrap().to_vec();
+            let unit = g.reach_unit();
+            let reach: Vec<f64> = g
+                .skip_field(radius)
+                .unwrap()
+                .iter()
+                .map(|&c| f64::from(c) * unit)
+                .collect();
             let point = |rng: &mut Stream| {
                 let f = Vector3::new(
                     rng.range(-1.0, g.dims[0] as f64),
@@ -531,11 +560,11 @@ mod tests {
                 if failing {
                     let d = (p - q).norm();
                     assert!(
-                        d >= f64::from(reach[v]),
+                        d >= reach[v],
                         "seed 602 case {case} trial {trial}: |p - q| = {d} < reach {}",
                         reach[v]
                     );
-                    tight += usize::from(d < f64::from(reach[v]) + 1.0);
+                    tight += usize::from(d < reach[v] + 1.0);
                 }
             }
         }
