@@ -137,7 +137,7 @@ impl ClearanceGrid {
             .collect();
         squared_cell_distance(self.dims, &failing)
             .into_iter()
-            .map(|d2| self.quantize(d2.sqrt() * to_mm - SKIP_EPS))
+            .map(|d2| self.quantize(f64::from(d2).sqrt() * to_mm - SKIP_EPS))
             .collect()
     }
 

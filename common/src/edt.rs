@@ -50,15 +50,19 @@ pub fn squared_edt(
 /// Squared distance, in index units, from the cell of each voxel (the unit cube around its
 /// centre) to the nearest cell of a site voxel, everything outside the grid counting as a
 /// site. Between the cells of voxels `v` and `w` that is `sum_a max(|v_a - w_a| - 1, 0)^2`,
-/// an integer, so the result is exact.
+/// an integer, so the result is exact (below `u32::MAX`, where it saturates).
 ///
 /// Separable like [`squared_edt`]: `max(|d| - 1, 0)^2 = min over delta in {-1, 0, 1} of
 /// (d - delta)^2` for integer `d`, so each axis pass is the plain lower envelope followed by
 /// a three-wide minimum filter; the first pass, on 0/infinity input, is a linear scan.
-pub fn squared_cell_distance(dims: [usize; 3], is_site: &[bool]) -> Vec<f64> {
+pub fn squared_cell_distance(dims: [usize; 3], is_site: &[bool]) -> Vec<u32> {
     let n = dims[0] * dims[1] * dims[2];
     assert_eq!(is_site.len(), n);
-    let mut d = vec![0.0f64; n];
+    // Integers below `nx^2 + ny^2 + nz^2`: u32 halves the transient memory of f64 on large
+    // crops; the row transform runs in f64, where these integers and its envelope are exact.
+    // Beyond u32 (an axis of over 37,000 voxels) values saturate, which only lowers them: the
+    // result stays a lower bound, all its users need.
+    let mut d = vec![0u32; n];
     let nx = dims[0];
     if nx == 0 {
         return d;
@@ -71,15 +75,15 @@ pub fn squared_cell_distance(dims: [usize; 3], is_site: &[bool]) -> Vec<f64> {
             if site {
                 last = x as i64;
             }
-            *out = (x as i64 - last) as f64;
+            *out = (x as i64 - last) as u32;
         }
         let mut next = nx as i64;
         for (x, (out, &site)) in row.iter_mut().zip(row_site).enumerate().rev() {
             if site {
                 next = x as i64;
             }
-            let gap = (out.min((next - x as i64) as f64) - 1.0).max(0.0);
-            *out = gap * gap;
+            let gap = (*out).min((next - x as i64) as u32).saturating_sub(1);
+            *out = gap.saturating_mul(gap);
         }
     }
     let maxn = *dims.iter().max().unwrap_or(&0);
@@ -93,15 +97,15 @@ pub fn squared_cell_distance(dims: [usize; 3], is_site: &[bool]) -> Vec<f64> {
             for a in 0..dims[o1] {
                 let start = a * strides[o1] + b * strides[o2];
                 for t in 0..len {
-                    buf.f[t] = d[start + t * stride];
+                    buf.f[t] = f64::from(d[start + t * stride]);
                 }
                 buf.transform(len, 1.0, true);
                 // The outside, one step beyond either end, is a site.
                 for t in 0..len {
                     d[start + t * stride] = if t == 0 || t + 1 == len {
-                        0.0
+                        0
                     } else {
-                        buf.out[t - 1].min(buf.out[t]).min(buf.out[t + 1])
+                        buf.out[t - 1].min(buf.out[t]).min(buf.out[t + 1]) as u32
                     };
                 }
             }
@@ -270,6 +274,48 @@ mod tests {
                             a == b || (a - b).abs() <= 1e-9 * b,
                             "seed 41 case {case} voxel {i}: {a} vs {b}"
                         );
+                    }
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn cell_distance_matches_brute_force() {
+        let mut rng = Stream::new(&[42]);
+        for case in 0..200 {
+            let dims = [
+                1 + rng.below(9) as usize,
+                1 + rng.below(9) as usize,
+                1 + rng.below(9) as usize,
+            ];
+            let density = [0.0, 0.02, 0.1, 0.5][case % 4];
+            let site: Vec<bool> = (0..dims[0] * dims[1] * dims[2])
+                .map(|_| rng.uniform() < density)
+                .collect();
+            let fast = squared_cell_distance(dims, &site);
+            let [nx, ny, nz] = dims.map(|d| d as i64);
+            let is_site = |a: i64, b: i64, c: i64| {
+                a < 0 || b < 0 || c < 0 || a >= nx || b >= ny || c >= nz || {
+                    site[(a + nx * (b + ny * c)) as usize]
+                }
+            };
+            let gap = |d: i64| (d.abs() - 1).max(0).pow(2) as u32;
+            for z in 0..nz {
+                for y in 0..ny {
+                    for x in 0..nx {
+                        let mut best = u32::MAX;
+                        for c in -1..=nz {
+                            for b in -1..=ny {
+                                for a in -1..=nx {
+                                    if is_site(a, b, c) {
+                                        best = best.min(gap(a - x) + gap(b - y) + gap(c - z));
+                                    }
+                                }
+                            }
+                        }
+                        let v = (x + nx * (y + ny * z)) as usize;
+                        assert_eq!(fast[v], best, "seed 42 case {case} voxel {v} dims {dims:?}");
                     }
                 }
             }
