@@ -218,7 +218,6 @@ pub fn run_arm(
     let mut free_in_start: Vec<bool> = Vec::with_capacity(max_new);
     let mut accepted: Vec<Accepted> = vec![Accepted::default(); max_new];
     let mut new8: Vec<(u32, [f64; 8])> = Vec::with_capacity(max_new);
-    let mut new_tips: Vec<(u32, [f64; 3])> = Vec::with_capacity(max_new);
 
     let checkpoints: Vec<u64> = opts
         .checkpoints
@@ -343,7 +342,7 @@ pub fn run_arm(
                 .push(slot.origin_in_start && slot.steps[..=j as usize].iter().all(|s| s.linked));
         }
         neighbour_queries += queried.iter().filter(|&&q| q).count() as u64;
-        {
+        let goals_ns = {
             let roadmap = &roadmap;
             let slots = &slots;
             let free_index = &free_index;
@@ -352,85 +351,110 @@ pub fn run_arm(
             let forest8 = &forest8;
             let free_emb = &free_emb;
             let free_in_start = &free_in_start;
+            // The goal table takes this batch's free nodes while the edges are checked: the
+            // apply gives them the next ids in this order (checked there), the edges never
+            // read the table, and the next batch's walks do. Nodes the apply cuts off at the
+            // budget end the run, after which the table is not read.
+            let base_id = roadmap.len() as u32;
+            let nearest = &mut nearest;
+            let goal_update = || {
+                let t = Instant::now();
+                for (n, &(si, j)) in free_index.iter().enumerate() {
+                    let tip = slots[si as usize].steps[j as usize].shape.tip;
+                    nearest.insert(base_id + n as u32, &tip.into());
+                }
+                t.elapsed().as_nanos() as u64
+            };
             // Small leaves for the same reason: a few nodes query and check edges, most return
             // at once.
-            accepted[..free_index.len()]
-                .par_iter_mut()
-                .with_max_len(4)
-                .enumerate()
-                .for_each(|(n, acc)| {
-                    let (si, j) = free_index[n];
-                    let slot = &slots[si as usize];
-                    let st = &slot.steps[j as usize];
-                    *acc = Accepted::default();
-                    if !queried[n] {
-                        return;
-                    }
-                    let t = Instant::now();
-                    // PRM* `k` of the roadmap as the sequential planner has it at this sample:
-                    // the frozen nodes and the earlier samples' free nodes.
-                    let k = prm_star_k(
-                        roadmap.len() + free_base[n] as usize,
-                        settings.max_neighbours as usize,
-                    );
-                    let me = &free_emb[n];
-                    let mut cands = Neighbours::default();
-                    forest8.nearest_n(me, k, &mut cands);
-                    acc.neighbour_ns = t.elapsed().as_nanos() as u64;
-                    let mut joined = [NONE; MAX_K + 1];
-                    let mut nj = 0usize;
-                    // A walk step linked all the way back to its origin is in its component.
-                    if slot.steps[..=j as usize].iter().all(|s| s.linked) {
-                        let root = match slot.origin {
-                            Origin::Frozen(id) => Some(roadmap.find_frozen(id)),
-                            Origin::Batch { .. } if slot.origin_in_start => {
-                                Some(roadmap.find_frozen(START))
+            let edges = || {
+                accepted[..free_index.len()]
+                    .par_iter_mut()
+                    .with_max_len(4)
+                    .enumerate()
+                    .for_each(|(n, acc)| {
+                        let (si, j) = free_index[n];
+                        let slot = &slots[si as usize];
+                        let st = &slot.steps[j as usize];
+                        *acc = Accepted::default();
+                        if !queried[n] {
+                            return;
+                        }
+                        let t = Instant::now();
+                        // PRM* `k` of the roadmap as the sequential planner has it at this sample:
+                        // the frozen nodes and the earlier samples' free nodes.
+                        let k = prm_star_k(
+                            roadmap.len() + free_base[n] as usize,
+                            settings.max_neighbours as usize,
+                        );
+                        let me = &free_emb[n];
+                        let mut cands = Neighbours::default();
+                        forest8.nearest_n(me, k, &mut cands);
+                        acc.neighbour_ns = t.elapsed().as_nanos() as u64;
+                        let mut joined = [NONE; MAX_K + 1];
+                        let mut nj = 0usize;
+                        // A walk step linked all the way back to its origin is in its component.
+                        if slot.steps[..=j as usize].iter().all(|s| s.linked) {
+                            let root = match slot.origin {
+                                Origin::Frozen(id) => Some(roadmap.find_frozen(id)),
+                                Origin::Batch { .. } if slot.origin_in_start => {
+                                    Some(roadmap.find_frozen(START))
+                                }
+                                _ => None,
+                            };
+                            if let Some(r) = root {
+                                joined[0] = r;
+                                nj = 1;
                             }
-                            _ => None,
-                        };
-                        if let Some(r) = root {
-                            joined[0] = r;
-                            nj = 1;
                         }
-                    }
-                    // The k nearest among the frozen roadmap and the earlier samples' nodes.
-                    for (m, e) in free_emb[..n].iter().enumerate() {
-                        if free_index[m].0 == si {
-                            break;
+                        // The k nearest among the frozen roadmap and the earlier samples' nodes.
+                        for (m, e) in free_emb[..n].iter().enumerate() {
+                            if free_index[m].0 == si {
+                                break;
+                            }
+                            cands.offer(k, (sq_dist(e, me), BATCH | m as u32));
                         }
-                        cands.offer(k, (sq_dist(e, me), BATCH | m as u32));
-                    }
-                    for &(_, nb) in cands.as_slice() {
-                        let root = if nb & BATCH == 0 {
-                            roadmap.find_frozen(nb)
-                        } else if free_in_start[(nb & !BATCH) as usize] {
-                            roadmap.find_frozen(START)
-                        } else {
-                            nb
-                        };
-                        // Most candidates are already joined: their shapes are never needed.
-                        if joined[..nj].contains(&root) {
-                            continue;
+                        for &(_, nb) in cands.as_slice() {
+                            let root = if nb & BATCH == 0 {
+                                roadmap.find_frozen(nb)
+                            } else if free_in_start[(nb & !BATCH) as usize] {
+                                roadmap.find_frozen(START)
+                            } else {
+                                nb
+                            };
+                            // Most candidates are already joined: their shapes are never needed.
+                            if joined[..nj].contains(&root) {
+                                continue;
+                            }
+                            let (qn, sn) = if nb & BATCH == 0 {
+                                let qn = roadmap.q[nb as usize];
+                                (qn, kin.shape(&qn))
+                            } else {
+                                let (sm, km) = free_index[(nb & !BATCH) as usize];
+                                let o = &slots[sm as usize].steps[km as usize];
+                                (o.q, o.shape)
+                            };
+                            if edge.check(
+                                kin,
+                                grid,
+                                &rule,
+                                &st.q,
+                                &st.shape,
+                                &qn,
+                                &sn,
+                                &mut acc.edges,
+                            ) {
+                                acc.ids[acc.len] = nb;
+                                acc.len += 1;
+                                joined[nj] = root;
+                                nj += 1;
+                            }
                         }
-                        let (qn, sn) = if nb & BATCH == 0 {
-                            let qn = roadmap.q[nb as usize];
-                            (qn, kin.shape(&qn))
-                        } else {
-                            let (sm, km) = free_index[(nb & !BATCH) as usize];
-                            let o = &slots[sm as usize].steps[km as usize];
-                            (o.q, o.shape)
-                        };
-                        if edge.check(kin, grid, &rule, &st.q, &st.shape, &qn, &sn, &mut acc.edges)
-                        {
-                            acc.ids[acc.len] = nb;
-                            acc.len += 1;
-                            joined[nj] = root;
-                            nj += 1;
-                        }
-                    }
-                    acc.total_ns = t.elapsed().as_nanos() as u64;
-                });
-        }
+                        acc.total_ns = t.elapsed().as_nanos() as u64;
+                    })
+            };
+            rayon::join(goal_update, edges).0
+        };
         let (mut nb_ns, mut all_ns) = (0u64, 0u64);
         for acc in &accepted[..free_index.len()] {
             edge_stats.edges += acc.edges.edges;
@@ -439,14 +463,15 @@ pub fn run_arm(
             all_ns += acc.total_ns;
         }
         let phase3 = t3.elapsed().as_secs_f64();
-        let nb_share = nb_ns as f64 / all_ns.max(1) as f64;
-        times.neighbours_s += phase3 * nb_share;
-        times.edges_s += phase3 * (1.0 - nb_share);
+        let busy = (all_ns + goals_ns).max(1) as f64;
+        times.neighbours_s += phase3 * nb_ns as f64 / busy;
+        times.edges_s += phase3 * (all_ns - nb_ns) as f64 / busy;
+        times.bookkeeping_s += phase3 * goals_ns as f64 / busy;
 
         // Phase 4: apply in sample order, stopping at exactly the budget.
         let t4 = Instant::now();
         new8.clear();
-        new_tips.clear();
+        let base_id = roadmap.len();
         let mut n = 0usize;
         for slot in slots.iter_mut() {
             slot.ids.clear();
@@ -478,6 +503,8 @@ pub fn run_arm(
                 chain &= st.linked;
                 if st.free {
                     let id = roadmap.add(st.q, st.shape.tip.into(), st.cell);
+                    // The id the goal table was given for this node in phase 3.
+                    debug_assert_eq!(id as usize, base_id + n);
                     *slot.ids.last_mut().unwrap() = id;
                     if st.linked && prev != NONE {
                         roadmap.union(id, prev);
@@ -500,7 +527,6 @@ pub fn run_arm(
                     new8.push((id, free_emb[n]));
                     n += 1;
                     prev = id;
-                    new_tips.push((id, st.shape.tip.into()));
                 }
                 while next_cp < checkpoints.len() && evaluated >= checkpoints[next_cp] {
                     convergence.push(ConvergencePoint {
@@ -512,11 +538,6 @@ pub fn run_arm(
                     next_cp += 1;
                 }
             }
-        }
-        // Phase 5: the goal table (walks read it next batch); the forest takes the new nodes
-        // during the next batch's sampling.
-        for (id, tip) in &new_tips {
-            nearest.insert(*id, tip);
         }
         times.bookkeeping_s += t4.elapsed().as_secs_f64();
         b += 1;

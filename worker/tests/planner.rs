@@ -496,10 +496,15 @@ fn a_cancelled_evaluation_stops_within_a_batch() {
         matches!(got, Err(dexopt_worker::WorkerError::Cancelled)),
         "{got:?}"
     );
-    let batch = PlannerSettings::default().batch_size as u64;
+    // The count is the sum over both arms. After the batch that crossed 2,000, each arm
+    // finishes at most the batch it is in when the flag is set: three batches of at most
+    // `batch_size * walk_length` nodes each (a bound of 4 * 256 failed under load, when the
+    // other arm's batch in flight happened to be a long one).
+    let s = PlannerSettings::default();
+    let batch = u64::from(s.batch_size) * u64::from(s.walk_length);
     assert!(
-        most.load(Ordering::Relaxed) < 2_000 + 4 * batch,
-        "planned {} samples after the cancel",
+        most.load(Ordering::Relaxed) < 2_000 + 3 * batch,
+        "planned {} nodes in all (both arms), cancelled after 2,000",
         most.load(Ordering::Relaxed)
     );
     // Cancelled before it starts: nothing is planned.
