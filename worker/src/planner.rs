@@ -11,7 +11,9 @@
 //!    neighbours in the roadmap frozen at the batch start and among the batch's earlier nodes,
 //!    then edges to them, skipping neighbours whose component is already joined;
 //! 4. *apply* (sequential, in sample order): nodes and unions, stopping at exactly the budget;
-//! 5. *index*: the new nodes enter the kd-forests.
+//! 5. *index*: the new nodes enter the goal table (during phase 3, on a task of its own: the
+//!    apply's ids are known in advance) and the configuration forest (during the next batch's
+//!    phase 1, which does not read it).
 //!
 //! Nothing depends on the thread count, and a run with a larger budget applies the same events
 //! in the same order past a smaller one's end, so scores never drop as the budget grows.
@@ -184,7 +186,6 @@ pub fn run_arm(
     let mut roadmap = Roadmap::new(goals, 0, opts.witnesses);
     roadmap.add(q0, s0.tip.into(), env.cell_of(&s0));
     let mut forest8 = ConfigForest::new(FOREST_BUFFER);
-    // Inserted into `forest8` at the start of the next batch.
     let goal_points: Vec<[f64; 3]> = env.goals.iter().map(|g| [g.x, g.y, g.z]).collect();
     let mut nearest = NearestToGoals::new(&goal_points);
     forest8.insert(&[(START, embed(&q0, settings.w_rot, settings.w_k))]);
@@ -217,6 +218,7 @@ pub fn run_arm(
     let mut free_emb: Vec<[f64; 8]> = Vec::with_capacity(max_new);
     let mut free_in_start: Vec<bool> = Vec::with_capacity(max_new);
     let mut accepted: Vec<Accepted> = vec![Accepted::default(); max_new];
+    // A batch's new nodes, inserted into `forest8` during the next batch's sampling.
     let mut new8: Vec<(u32, [f64; 8])> = Vec::with_capacity(max_new);
 
     let checkpoints: Vec<u64> = opts
