@@ -130,8 +130,8 @@ pub struct EvaluateBench {
     pub throughput_budget: u64,
     /// Thread counts of the throughput runs.
     pub threads: Vec<usize>,
-    /// Each throughput figure is the best of this many runs (shared machines are noisy; the
-    /// fastest run is the one least disturbed).
+    /// Each throughput figure is the best of this many runs, the thread counts taking turns
+    /// (shared machines are noisy; the fastest run is the one least disturbed).
     pub throughput_repeats: usize,
     /// Largest budget of the score-versus-budget runs (checkpoints at every power of ten).
     pub max_budget: u64,
@@ -166,7 +166,7 @@ impl EvaluateBench {
             design: Design::new([20.0, 20.0, 30.0]).unwrap(),
             throughput_budget: 100_000,
             threads,
-            throughput_repeats: 3,
+            throughput_repeats: 5,
             max_budget: 1_000_000,
             sweep_budget: 100_000,
             sweep_seeds: 4,
@@ -291,16 +291,24 @@ pub fn evaluate_table(cfg: &EvaluateBench, out: &mut dyn Write) -> std::io::Resu
             write!(out, "{:<12} {:<9}", env.name, label)?;
             let mut base = 0.0;
             let mut last_eff = 0.0;
-            for (ti, &t) in cfg.threads.iter().enumerate() {
-                let pool = thread_pool(t).map_err(std::io::Error::other)?;
-                let mut best = (0u64, f64::INFINITY);
-                for _ in 0..cfg.throughput_repeats.max(1) {
-                    let (nodes, secs) = once(env, kind, &pool)?;
-                    if secs < best.1 {
-                        best = (nodes, secs);
+            let pools: Vec<rayon::ThreadPool> = cfg
+                .threads
+                .iter()
+                .map(|&t| thread_pool(t).map_err(std::io::Error::other))
+                .collect::<std::io::Result<_>>()?;
+            // Repeats cycle through the thread counts, so that the machine's drift (a shared
+            // machine speeds up and slows down over minutes) falls on every count alike.
+            let mut best = vec![(0u64, f64::INFINITY); cfg.threads.len()];
+            for _ in 0..cfg.throughput_repeats.max(1) {
+                for (ti, pool) in pools.iter().enumerate() {
+                    let (nodes, secs) = once(env, kind, pool)?;
+                    if secs < best[ti].1 {
+                        best[ti] = (nodes, secs);
                     }
                 }
-                let (nodes, secs) = best;
+            }
+            for (ti, &t) in cfg.threads.iter().enumerate() {
+                let (nodes, secs) = best[ti];
                 let rate = nodes as f64 / secs.max(1e-9);
                 let per = rate / t as f64;
                 if ti == 0 {
