@@ -108,8 +108,10 @@ impl ClearanceGrid {
         grid
     }
 
-    /// Replaces the skip fields by fields for these tube radii (the defaults are the default
-    /// robot's four). A check whose radius exceeds every field's falls back to the EDT bound.
+    /// Replaces the skip fields by fields for these tube radii (the defaults: the default
+    /// robot's largest outer and largest inner radius). A check uses the field of the smallest
+    /// radius at least its own (valid, as a larger radius fails more voxels); one whose radius
+    /// exceeds every field's falls back to the EDT bound.
     pub fn set_skip_radii(&mut self, radii: &[f64]) {
         let mut radii: Vec<f64> = radii.iter().copied().filter(|r| r.is_finite()).collect();
         radii.sort_by(f64::total_cmp);
@@ -405,9 +407,11 @@ impl ClearanceGrid {
             } else {
                 reach_head
             };
+            // (An outside sample has failed above, as `half_spacing > 0`; the guard keeps the
+            // index in bounds regardless.)
             let slack = match field {
-                Some(reach) => (e - bound).max(f64::from(reach[v]) * unit),
-                None => e - bound,
+                Some(reach) if v != OUTSIDE => (e - bound).max(f64::from(reach[v]) * unit),
+                _ => e - bound,
             };
             dense = slack < self.step;
             i += if dense {
