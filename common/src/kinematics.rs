@@ -96,6 +96,34 @@ fn planar(k: f64, t: f64) -> (f64, f64) {
     }
 }
 
+/// An arc's points at the local arc lengths `t0 + i h` (`planar` at each, mapped by `map`),
+/// the half-angle sine and cosine advanced by the angle-addition formulas.
+#[inline]
+fn arc_points(
+    arc: &Arc,
+    t0: f64,
+    h: f64,
+    out: &mut [Vector3<f64>],
+    map: impl Fn(Vector3<f64>) -> Vector3<f64>,
+) {
+    let k = arc.k;
+    let (mut sh, mut ch) = libm::sincos(0.5 * k * t0);
+    let (ds, dc) = libm::sincos(0.5 * k * h);
+    for (i, o) in out.iter_mut().enumerate() {
+        let t = t0 + i as f64 * h;
+        if i > 0 {
+            (sh, ch) = (sh * dc + ch * ds, ch * dc - sh * ds);
+        }
+        let theta = k * t;
+        let (x, z) = if theta.abs() < 1e-9 {
+            (0.5 * k * t * t, t)
+        } else {
+            (2.0 * sh * sh / k, 2.0 * sh * ch / k)
+        };
+        *o = map(Vector3::new(arc.cos_phi * x, arc.sin_phi * x, z));
+    }
+}
+
 /// `(1 - cos t, sin t, cos t)` for `t = k l`, stable for small `t`.
 #[inline]
 fn bend(theta: f64) -> (f64, f64, f64) {
@@ -155,11 +183,49 @@ impl Arc {
         )
     }
 
+    /// The end point and the end rotation, from one half-angle sine and cosine: bit for bit
+    /// `(self.point(self.len), self.rotation())`, which compute the same one twice (the
+    /// shape of every configuration needs both, for both arcs).
+    #[inline]
+    pub fn end(&self) -> (Vector3<f64>, Matrix3<f64>) {
+        let (k, t) = (self.k, self.len);
+        let theta = k * t;
+        // `planar(k, t)` and `bend(theta)`, sharing their `sincos`.
+        let (x, z, v, s, c) = if theta.abs() < 1e-9 {
+            (
+                0.5 * k * t * t,
+                t,
+                0.5 * theta * theta,
+                theta,
+                1.0 - 0.5 * theta * theta,
+            )
+        } else {
+            let (sh, ch) = libm::sincos(0.5 * theta);
+            let v = 2.0 * sh * sh;
+            (
+                2.0 * sh * sh / k,
+                2.0 * sh * ch / k,
+                v,
+                2.0 * sh * ch,
+                1.0 - v,
+            )
+        };
+        let (cp, sp) = (self.cos_phi, self.sin_phi);
+        (
+            Vector3::new(cp * x, sp * x, z),
+            Self::rotation_from(cp, sp, v, s, c),
+        )
+    }
+
     /// The rotation at the end of the segment, `Rz(phi) Ry(k l) Rz(-phi)`.
     #[inline]
     pub fn rotation(&self) -> Matrix3<f64> {
         let (v, s, c) = bend(self.k * self.len);
-        let (cp, sp) = (self.cos_phi, self.sin_phi);
+        Self::rotation_from(self.cos_phi, self.sin_phi, v, s, c)
+    }
+
+    #[inline]
+    fn rotation_from(cp: f64, sp: f64, v: f64, s: f64, c: f64) -> Matrix3<f64> {
         Matrix3::new(
             1.0 - cp * cp * v,
             -cp * sp * v,
@@ -275,11 +341,12 @@ impl ArmKinematics {
         let base = Vector3::new(self.params.channel[0], self.params.channel[1], 0.0);
         let arc_a = Arc::new(q[2], q[1], len.a);
         let arc_c = Arc::new(q[5], q[4], len.c);
-        let rot_a = arc_a.rotation();
-        let a_end = base + arc_a.point(len.a);
+        let (pa, rot_a) = arc_a.end();
+        let a_end = base + pa;
         let b_end = a_end + rot_a.column(2) * len.b;
-        let tip = b_end + rot_a * arc_c.point(len.c);
-        let tangent = rot_a * arc_c.rotation().column(2);
+        let (pc, rot_c) = arc_c.end();
+        let tip = b_end + rot_a * pc;
+        let tangent = rot_a * rot_c.column(2);
         ArmShape {
             len,
             base,
@@ -371,6 +438,49 @@ impl ArmShape {
             self.a_end + self.rot_a.column(2) * (s - la)
         } else {
             self.b_end + self.rot_a * self.arc_c.point(s - lab)
+        }
+    }
+
+    /// The centerline points at the knots `s_j = j h`, `j = 1 ..= m`, `h = end / m`
+    /// (`0 < end <= L`, `m <= out.len()`), written to `out[j - 1]`: [`Self::point_at`] at
+    /// each knot, but with the half-angle sines and cosines of each arc advanced by the
+    /// angle-addition formulas from the arc's first knot, so three `sincos` per shape instead
+    /// of one per knot. The recurrence's rounding grows with the knot count; positions agree
+    /// with `point_at` to well under 1e-9 mm for the knot counts of arms up to a metre
+    /// (`uniform_points_match_point_at`), which is what the edge checker's bounds allow for.
+    pub fn uniform_points(&self, end: f64, m: u32, out: &mut [Vector3<f64>]) {
+        let la = self.len.a;
+        let lab = la + self.len.b;
+        let h = end / f64::from(m);
+        let m = m as usize;
+        let knot = |j: usize| if j == m { end } else { j as f64 * h };
+        // Knots `1 ..= a_end` lie on A, then up to `b_end` on B, the rest on C.
+        let mut j = 1;
+        while j <= m && knot(j) <= la {
+            j += 1;
+        }
+        let a_end = j - 1;
+        while j <= m && knot(j) <= lab {
+            j += 1;
+        }
+        let b_end = j - 1;
+        if a_end >= 1 {
+            let base = self.base;
+            arc_points(&self.arc_a, h, h, &mut out[..a_end], |p| base + p);
+        }
+        let dir = self.rot_a.column(2).into_owned();
+        for (i, o) in out[a_end..b_end].iter_mut().enumerate() {
+            *o = self.a_end + dir * (knot(a_end + 1 + i) - la);
+        }
+        if b_end < m {
+            let (b, r) = (self.b_end, self.rot_a);
+            arc_points(
+                &self.arc_c,
+                knot(b_end + 1) - lab,
+                h,
+                &mut out[b_end..m],
+                |p| b + r * p,
+            );
         }
     }
 
@@ -694,5 +804,77 @@ mod tests {
                 );
             }
         }
+    }
+
+    #[test]
+    fn arc_end_is_point_and_rotation_bit_for_bit() {
+        let mut rng = Stream::new(&[23]);
+        for trial in 0..5000 {
+            let k = match trial % 5 {
+                0 => 0.0,
+                1 => rng.range(-1e-10, 1e-10),
+                _ => rng.range(-0.2, 0.2),
+            };
+            let arc = Arc::new(k, rng.range(-PI, PI), rng.range(0.0, 60.0));
+            let (p, r) = arc.end();
+            let (p0, r0) = (arc.point(arc.len), arc.rotation());
+            for (x, y) in p.iter().chain(r.iter()).zip(p0.iter().chain(r0.iter())) {
+                assert_eq!(x.to_bits(), y.to_bits(), "seed 23 trial {trial}");
+            }
+        }
+    }
+
+    #[test]
+    fn uniform_points_match_point_at() {
+        // Random shapes (straight and nearly straight arcs among them), knot counts up to 64,
+        // ends short of and at the arm's length: within 1e-11 mm of the direct evaluation.
+        let mut rng = Stream::new(&[29]);
+        let mut out = [Vector3::zeros(); 64];
+        let mut worst = 0.0f64;
+        for trial in 0..3000 {
+            let k = kin(
+                if trial % 2 == 0 {
+                    Arm::Left
+                } else {
+                    Arm::Right
+                },
+                [
+                    rng.range(0.0, 50.0),
+                    rng.range(0.0, 50.0),
+                    rng.range(0.0, 50.0),
+                ],
+            );
+            let mut q = k.limits.sample(&mut rng);
+            match trial % 6 {
+                0 => q[2] = 0.0,
+                1 => q[5] = 1e-12,
+                _ => {}
+            }
+            let sh = k.shape(&q);
+            let end = if trial % 3 == 0 {
+                sh.length()
+            } else {
+                sh.length() * rng.range(0.05, 1.0)
+            };
+            if end <= 0.0 {
+                continue;
+            }
+            let m = 1 + rng.below(64) as u32;
+            sh.uniform_points(end, m, &mut out[..m as usize]);
+            for j in 1..=m {
+                let s = if j == m {
+                    end
+                } else {
+                    end * f64::from(j) / f64::from(m)
+                };
+                let e = (out[j as usize - 1] - sh.point_at(s)).norm();
+                worst = worst.max(e);
+                assert!(e < 1e-11, "seed 29 trial {trial} knot {j}/{m}: {e} mm");
+            }
+        }
+        assert!(
+            worst > 0.0,
+            "the recurrence should differ from point_at somewhere"
+        );
     }
 }

@@ -60,6 +60,10 @@ impl NullSpace {
     }
 }
 
+/// How far below the largest estimated squared residual a completion candidate is skipped
+/// (the estimates are accurate to ~1e-14; see [`null_space`]).
+const SCREEN: f64 = 1e-6;
+
 /// Relative tolerance below which a singular value counts as zero.
 pub const RANK_TOL: f64 = 1e-10;
 
@@ -74,6 +78,12 @@ fn dot6(a: &[f64; 6], b: &[f64; 6]) -> f64 {
 
 /// The null space of `j` by SVD (see the module docs).
 pub fn null_space(j: &Matrix3x6<f64>) -> NullSpace {
+    null_space_screened(j, SCREEN)
+}
+
+/// [`null_space`] with the completion's screen at `screen` (`INFINITY`: every candidate is
+/// computed, the reference its tests compare against).
+fn null_space_screened(j: &Matrix3x6<f64>, screen: f64) -> NullSpace {
     // Columns of J^T, i.e. rows of J.
     let mut a = [[0.0; 6]; 3];
     for (r, row) in a.iter_mut().enumerate() {
@@ -133,9 +143,24 @@ pub fn null_space(j: &Matrix3x6<f64>) -> NullSpace {
     let mut basis = [[0.0; 6]; 6];
     let dim = 6 - rank;
     for slot in basis.iter_mut().take(dim) {
+        // The squared residual of `e_k` is `1 - sum_u u_k^2` for an orthonormal span: a
+        // cheap estimate, within ~1e-14 of what the two passes below compute. Their sum is
+        // `6 - spanned >= 1`, so the largest is at least 1/6; a candidate more than `SCREEN`
+        // below the largest estimate cannot have the largest computed norm, and skipping it
+        // leaves the choice (the first largest, in `k` order) and its bits unchanged.
+        let mut est = [1.0f64; 6];
+        for u in &span[..spanned] {
+            for k in 0..6 {
+                est[k] -= u[k] * u[k];
+            }
+        }
+        let top = est.iter().copied().fold(f64::NEG_INFINITY, f64::max);
         let mut best = [0.0; 6];
         let mut best_norm = -1.0;
         for k in 0..6 {
+            if est[k] < top - screen {
+                continue;
+            }
             let mut v = [0.0; 6];
             v[k] = 1.0;
             // Two passes of Gram-Schmidt for orthogonality to working precision.
@@ -247,6 +272,36 @@ mod tests {
                 p += &v * v.transpose();
             }
             assert!((p - p_ref).norm() < 1e-8, "case {i}");
+        }
+    }
+
+    #[test]
+    fn screened_completion_is_bit_identical_to_the_full_one() {
+        // Random arms and designs, straight and clamped configurations among them, and
+        // Jacobians with exactly tied columns (zeroed rows and duplicated columns).
+        let mut js = random_jacobians(71, 4000);
+        let mut rng = Stream::new(&[72]);
+        for i in 0..2000 {
+            let mut j = js[i];
+            match i % 4 {
+                0 => j.row_mut(rng.below(3) as usize).fill(0.0),
+                1 => {
+                    let (a, b) = (rng.below(6) as usize, rng.below(6) as usize);
+                    let c = j.column(a).into_owned();
+                    j.set_column(b, &c);
+                }
+                2 => j = Matrix3x6::zeros(),
+                _ => j.column_mut(rng.below(6) as usize).fill(0.0),
+            }
+            js.push(j);
+        }
+        for (i, j) in js.iter().enumerate() {
+            let a = null_space(j);
+            let b = null_space_screened(j, f64::INFINITY);
+            assert_eq!(a.dim, b.dim, "seeds 71/72 case {i}");
+            for (x, y) in a.basis.iter().flatten().zip(b.basis.iter().flatten()) {
+                assert_eq!(x.to_bits(), y.to_bits(), "seeds 71/72 case {i}");
+            }
         }
     }
 

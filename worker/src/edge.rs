@@ -24,6 +24,7 @@
 use dexopt_common::collision::{ClearanceGrid, CollisionRule};
 use dexopt_common::kinematics::{ArmKinematics, ArmShape, SegmentLengths};
 use dexopt_common::robot::{Config, wrap_angle};
+use nalgebra::Vector3;
 
 /// The local-path checker of one arm under one design.
 #[derive(Clone, Copy, Debug)]
@@ -60,6 +61,10 @@ enum Piece {
 
 /// Knot spacing (mm) of [`EdgeChecker::end_difference`].
 const KNOT_SPACING: f64 = 4.0;
+
+/// Knots evaluated by recurrence in [`EdgeChecker::end_difference`] (arms up to 256 mm; longer
+/// ones evaluate each knot directly).
+const MAX_KNOTS: usize = 64;
 
 /// The parts of the second-order bound of one edge, per unit of the path parameter.
 #[derive(Clone, Copy, Debug)]
@@ -245,13 +250,26 @@ impl EdgeChecker {
         // At s = 0 both arms leave the same channel: e = 0.
         let mut best = 0.0f64;
         let m = m as u32;
-        for j in 1..=m {
-            let s = if j == m {
-                end
-            } else {
-                end * f64::from(j) / f64::from(m)
-            };
-            best = best.max((sb.point_at(s) - sa.point_at(s)).norm_squared());
+        if m as usize <= MAX_KNOTS {
+            // The knots' points by recurrence (`ArmShape::uniform_points`: within ~1e-12 mm of
+            // `point_at`, far inside the bound's rounding margin in `SecondOrder::total`).
+            let mut pa = [Vector3::zeros(); MAX_KNOTS];
+            let mut pb = [Vector3::zeros(); MAX_KNOTS];
+            let n = m as usize;
+            sa.uniform_points(end, m, &mut pa[..n]);
+            sb.uniform_points(end, m, &mut pb[..n]);
+            for (a, b) in pa[..n].iter().zip(&pb[..n]) {
+                best = best.max((b - a).norm_squared());
+            }
+        } else {
+            for j in 1..=m {
+                let s = if j == m {
+                    end
+                } else {
+                    end * f64::from(j) / f64::from(m)
+                };
+                best = best.max((sb.point_at(s) - sa.point_at(s)).norm_squared());
+            }
         }
         best.sqrt() + 0.125 * curvature * h * h
     }
