@@ -46,6 +46,17 @@ impl Neighbours {
         a.0 < b.0 || (a.0 == b.0 && a.1 < b.1)
     }
 
+    /// The distance a candidate must not exceed to enter a list limited to `k` entries
+    /// (infinite while it holds fewer).
+    #[inline]
+    pub fn worst(&self, k: usize) -> f64 {
+        if self.len < k {
+            f64::INFINITY
+        } else {
+            self.items[k - 1].0
+        }
+    }
+
     /// Offers a candidate to a list limited to `k` entries.
     #[inline]
     pub fn offer(&mut self, k: usize, cand: (f64, u32)) {

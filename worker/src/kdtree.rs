@@ -64,6 +64,38 @@ pub struct KdTree<const K: usize> {
     nodes: Vec<Node>,
     /// `boxes[n]`: the smallest and largest coordinates of node `n`'s points.
     boxes: Vec<[[f64; K]; 2]>,
+    /// The leaves' coordinates in `f32`, one column of [`LEAF`] per dimension
+    /// (`lanes[b * K + d]` for the leaf with block `b`), for the screen in [`Self::search`].
+    lanes: Vec<[f32; LEAF]>,
+    /// The largest coordinate magnitude, for the screen's error bound.
+    max_abs: f64,
+}
+
+/// `f32` unit roundoff.
+const E32: f64 = 1.0 / 16_777_216.0;
+
+/// A squared distance that every point whose exact squared distance is at most `worst`
+/// keeps in the `f32` screen, given coordinates (tree and query) of magnitude at most `c`:
+/// rounding each coordinate to `f32` and each difference moves a difference by at most
+/// `4 E32 c`, so the vector of differences by at most `a = sqrt(K) 4 E32 c` and its length
+/// to at most `sqrt(worst) + a`; the `K` squares and sums add a relative `(K + 2) E32`. The
+/// result is rounded up to an `f32`. Infinite when `worst` is, or for coordinates so large
+/// that `f32` could overflow.
+#[inline]
+fn screen_bound<const K: usize>(worst: f64, c: f64) -> f32 {
+    // (Beyond 1e15 a square could overflow f32: no screen.)
+    if !worst.is_finite() || c > 1e15 {
+        return f32::INFINITY;
+    }
+    let a = (K as f64).sqrt() * 4.0 * E32 * c;
+    let r = worst.sqrt() + a;
+    let b = r * r * (1.0 + (K as f64 + 2.0) * E32) * (1.0 + 1e-12);
+    let b32 = b as f32;
+    if f64::from(b32) < b {
+        b32.next_up()
+    } else {
+        b32
+    }
 }
 
 /// The squared distance from `q` to the box `b`, summed in dimension order like [`sq_dist`].
@@ -94,10 +126,30 @@ impl<const K: usize> KdTree<K> {
         let mut nodes = vec![Node::default(); count];
         let mut boxes = vec![[[0.0; K]; 2]; count];
         build_rec(&mut entries, 0, 0, &mut nodes, &mut boxes);
+        // Each leaf's block of f32 columns; a leaf's `right` (unused by leaves) holds its block.
+        let mut lanes = Vec::new();
+        for node in nodes.iter_mut().filter(|n| n.dim == IS_LEAF) {
+            let b = lanes.len() / K;
+            node.right = b as u32;
+            let pts = &entries[node.start as usize..node.end as usize];
+            for d in 0..K {
+                let mut col = [0.0f32; LEAF];
+                for (c, (_, p)) in col.iter_mut().zip(pts) {
+                    *c = p[d] as f32;
+                }
+                lanes.push(col);
+            }
+        }
+        let max_abs = entries
+            .iter()
+            .flat_map(|(_, p)| p.iter())
+            .fold(0.0f64, |m, x| m.max(x.abs()));
         Self {
             entries,
             nodes,
             boxes,
+            lanes,
+            max_abs,
         }
     }
 
@@ -115,6 +167,7 @@ impl<const K: usize> KdTree<K> {
         self.entries.capacity() * std::mem::size_of::<(u32, [f64; K])>()
             + self.nodes.capacity() * std::mem::size_of::<Node>()
             + self.boxes.capacity() * std::mem::size_of::<[[f64; K]; 2]>()
+            + self.lanes.capacity() * std::mem::size_of::<[f32; LEAF]>()
     }
 
     /// Offers every point that can enter `nb` (the `k` best by `(distance, id)`) to it.
@@ -123,22 +176,41 @@ impl<const K: usize> KdTree<K> {
         if self.entries.is_empty() {
             return;
         }
-        if nb.len < k || box_dist(q, &self.boxes[0]) <= nb.items[k - 1].0 {
-            self.search(0, q, k, nb);
+        if box_dist(q, &self.boxes[0]) <= nb.worst(k) {
+            let mut q32 = [0.0f32; K];
+            let mut c = self.max_abs;
+            for (a, &x) in q32.iter_mut().zip(q) {
+                *a = x as f32;
+                c = c.max(x.abs());
+            }
+            let query = Query { q, q32, c };
+            self.search(0, &query, k, nb);
         }
     }
 
-    fn search(&self, n: usize, q: &[f64; K], k: usize, nb: &mut Neighbours) {
+    fn search(&self, n: usize, query: &Query<'_, K>, k: usize, nb: &mut Neighbours) {
+        let q = query.q;
         let node = self.nodes[n];
         if node.dim == IS_LEAF {
-            // Most leaf points are farther than the current k-th: skip `offer` for them (a
-            // point at exactly that distance may still win its tie by id).
-            let mut worst = if nb.len < k {
-                f64::INFINITY
-            } else {
-                nb.items[k - 1].0
-            };
-            for (id, p) in &self.entries[node.start as usize..node.end as usize] {
+            let mut worst = nb.worst(k);
+            // A screen in f32 over the whole leaf (vectorised: one column per dimension),
+            // conservative by `screen_bound`: only points it keeps get the exact distance, so
+            // the answer is the exact one (most leaf points are farther than the k-th).
+            let bound = screen_bound::<K>(worst, query.c);
+            let cols = &self.lanes[node.right as usize * K..][..K];
+            let mut d32 = [0.0f32; LEAF];
+            for d in 0..K {
+                let (col, qd) = (&cols[d], query.q32[d]);
+                for i in 0..LEAF {
+                    let t = col[i] - qd;
+                    d32[i] += t * t;
+                }
+            }
+            let pts = &self.entries[node.start as usize..node.end as usize];
+            for ((id, p), &d32) in pts.iter().zip(&d32) {
+                if d32 > bound {
+                    continue;
+                }
                 // The first half of the sum already exceeds the k-th distance for most points;
                 // the rest is added in the same order, so `d` has the bits of `sq_dist`.
                 let mut d = 0.0;
@@ -154,11 +226,10 @@ impl<const K: usize> KdTree<K> {
                     d += t * t;
                 }
                 debug_assert_eq!(d.to_bits(), sq_dist(q, p).to_bits());
+                // (A point at exactly the k-th distance may still win its tie by id.)
                 if d <= worst {
                     nb.offer(k, (d, *id));
-                    if nb.len == k {
-                        worst = nb.items[k - 1].0;
-                    }
+                    worst = nb.worst(k);
                 }
             }
             return;
@@ -171,11 +242,18 @@ impl<const K: usize> KdTree<K> {
             (node.right as usize, n + 1)
         };
         for child in [near, far] {
-            if nb.len < k || box_dist(q, &self.boxes[child]) <= nb.items[k - 1].0 {
-                self.search(child, q, k, nb);
+            if box_dist(q, &self.boxes[child]) <= nb.worst(k) {
+                self.search(child, query, k, nb);
             }
         }
     }
+}
+
+/// A query point, with its `f32` rounding and the coordinate bound of the screen.
+struct Query<'a, const K: usize> {
+    q: &'a [f64; K],
+    q32: [f32; K],
+    c: f64,
 }
 
 /// Builds the subtree over `e` (points `offset..offset + e.len()` of the tree) into
@@ -307,6 +385,69 @@ mod tests {
                     }
                 }
             }
+        }
+    }
+
+    /// The f32 screen never drops a point the exact answer holds: coordinates far from 0
+    /// with differences below f32 resolution (many points round to the same f32 values),
+    /// exact and near ties at the k-th distance.
+    #[test]
+    fn the_f32_screen_keeps_the_exact_answer() {
+        let mut rng = Stream::new(&[75]);
+        for trial in 0..20 {
+            let scale = [1.0, 1e3, 1e6, 1e-3][trial % 4];
+            let n = 2000;
+            let pts: Vec<(u32, [f64; 8])> = (0..n)
+                .map(|i| {
+                    let mut p = [0.0; 8];
+                    for c in p.iter_mut() {
+                        *c = scale * (3.0 + rng.below(3) as f64 + rng.below(3) as f64 * 1e-9);
+                    }
+                    (i as u32, p)
+                })
+                .collect();
+            let tree = KdTree::build(pts.clone());
+            for j in 0..40 {
+                let mut q = pts[rng.below(n as u64) as usize].1;
+                if j % 2 == 0 {
+                    q[rng.below(8) as usize] += scale * 1e-9;
+                }
+                for k in [1usize, 7, 48] {
+                    let mut nb = Neighbours::default();
+                    tree.knn_into(&q, k, &mut nb);
+                    assert_eq!(
+                        nb.as_slice(),
+                        &linear(&pts, &q, k)[..],
+                        "seed 75 trial {trial} k {k}"
+                    );
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn screen_bound_covers_the_rounding() {
+        // The f32 distance of random pairs never exceeds the bound of their exact distance.
+        let mut rng = Stream::new(&[76]);
+        for trial in 0..100_000 {
+            let c = [1.0, 50.0, 1e4][trial % 3];
+            let mut p = [0.0f64; 8];
+            let mut q = [0.0f64; 8];
+            for i in 0..8 {
+                p[i] = rng.range(-c, c);
+                q[i] = if trial % 2 == 0 {
+                    p[i] + rng.range(-1e-4, 1e-4) * c
+                } else {
+                    rng.range(-c, c)
+                };
+            }
+            let d = sq_dist(&p, &q);
+            let mut d32 = 0.0f32;
+            for i in 0..8 {
+                let t = p[i] as f32 - q[i] as f32;
+                d32 += t * t;
+            }
+            assert!(d32 <= screen_bound::<8>(d, c), "seed 76 trial {trial}");
         }
     }
 

@@ -590,10 +590,10 @@ pub fn run_arm(
     )
 }
 
-/// Rough heap use of the configuration kd-forest (points, ids, nodes with their boxes, and
-/// the copy a merge makes).
+/// Rough heap use of the configuration kd-forest (points, ids, nodes with their boxes, the
+/// leaves' f32 copy of the points, and the copy a merge makes).
 fn forest_bytes(n: usize) -> usize {
-    n * (8 * 8 + 4 + 8 + 16 + 32)
+    n * (8 * 8 + 4 + 8 + 16 + 8 * 4 + 32)
 }
 
 /// What every sample and walk of one arm's run reads.
