@@ -331,6 +331,17 @@ impl ClearanceGrid {
         }
     }
 
+    /// The skip field's bound for `radius` at `p` (mm; negative outside the grid): `p` is
+    /// farther than this from every point whose voxel fails `radius`. `None` without a field.
+    #[inline]
+    pub fn reach_at(&self, p: &Vector3<f64>, radius: f64) -> Option<f64> {
+        let reach = self.skip_field(radius)?;
+        Some(
+            self.voxel(p)
+                .map_or(-1.0, |v| f64::from(reach[v]) * self.reach_unit()),
+        )
+    }
+
     /// Skip-ahead walk over the samples with `from <= s < to` (and `s < L`): each must satisfy
     /// `clearance >= required(s)`; the tip, if `tip_required` is given, must satisfy
     /// `clearance >= tip_required`; `r_max` bounds `required` from above, and `tail.radius`

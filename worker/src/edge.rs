@@ -397,7 +397,22 @@ impl EdgeChecker {
         .total();
         let tc = rule.tip_contact.unwrap_or(kin.params.inner_radius);
         let body = shortest - tc - 1e-9;
+        // The last body sample first: a goal-seeking arm is nearest the wall at its distal
+        // end, where the walk from the base arrives last (measured: this cuts the body
+        // certificates' instructions by four fifths). A certificate only spares checks, it
+        // never decides an edge, so the stricter test is as sound.
+        let last = {
+            let s = (body / grid.step).floor() * grid.step;
+            if s >= body { s - grid.step } else { s }
+        };
         let body_clear = |s: &ArmShape| {
+            if last >= 0.0
+                && grid
+                    .reach_at(&s.point_at(last), self.r_max)
+                    .is_some_and(|r| r <= 0.5 * d)
+            {
+                return false;
+            }
             grid.clear_by_reach(s, body, false, self.r_max, 0.5 * d)
                 .unwrap_or_else(|| grid.clear_below(s, body, self.cert_radius + 0.5 * d))
         };
