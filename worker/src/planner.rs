@@ -211,8 +211,11 @@ pub fn run_arm(
         .collect();
     let max_new = batch * walk;
     let mut free_index: Vec<(u32, u32)> = Vec::with_capacity(max_new);
-    let mut batch_tips: Vec<(u32, u32, [f64; 3])> = Vec::with_capacity(max_new);
-    let mut refresh: Vec<Option<Origin>> = vec![None; batch];
+    let mut refresh = RefreshScratch {
+        tips: Vec::with_capacity(max_new),
+        changed_tips: Vec::with_capacity(max_new),
+        ..RefreshScratch::default()
+    };
     let mut queried: Vec<bool> = Vec::with_capacity(max_new);
     let mut free_base: Vec<u32> = Vec::with_capacity(max_new);
     let mut free_emb: Vec<[f64; 8]> = Vec::with_capacity(max_new);
@@ -280,7 +283,7 @@ pub fn run_arm(
             build_ns
         };
         if settings.refresh_origins && batch > 1 {
-            refresh_origins(&cx, &roadmap, &mut slots, &mut batch_tips, &mut refresh);
+            refresh_origins(&cx, &roadmap, &mut slots, &mut refresh);
         }
         let phase1 = t1.elapsed().as_secs_f64();
         let (mut c_ns, mut e_ns, mut all_ns) = (0u64, 0u64, 0u64);
@@ -684,63 +687,106 @@ fn refresh_origins(
     cx: &WalkContext<'_>,
     roadmap: &Roadmap,
     slots: &mut [Slot],
-    batch_tips: &mut Vec<(u32, u32, [f64; 3])>,
-    refresh: &mut [Option<Origin>],
+    scratch: &mut RefreshScratch,
 ) {
     let WalkContext { env, kin, .. } = *cx;
     let stale = |slots: &[Slot], i: usize| match slots[i].origin {
         Origin::Batch { slot: j, .. } => slots[j as usize].version != slots[i].origin_version,
         _ => false,
     };
-    for _ in 0..=slots.len() {
-        collect_batch_tips(slots, batch_tips);
+    let RefreshScratch {
+        tips,
+        changed_tips,
+        best,
+        rerun,
+        decision,
+    } = scratch;
+    best.clear();
+    best.resize(slots.len(), (f64::INFINITY, FROZEN_POSITION));
+    rerun.clear();
+    rerun.resize(slots.len(), false);
+    decision.clear();
+    decision.resize(slots.len(), None);
+    for pass in 0..=slots.len() {
+        collect_batch_tips(slots, tips, |_| true);
+        let first = pass == 0;
+        if !first {
+            collect_batch_tips(slots, changed_tips, |j| rerun[j]);
+        }
         {
             let slots = &*slots;
-            let tips = &*batch_tips;
-            refresh.par_iter_mut().enumerate().for_each(|(i, r)| {
-                *r = None;
-                let slot = &slots[i];
-                if matches!(slot.origin, Origin::None) {
-                    return;
-                }
-                let g = env.goals[slot.goal as usize];
-                let mut best = slot.frozen.0;
-                let mut choice = Origin::Frozen(slot.frozen.1);
-                for &(sj, k, t) in tips {
-                    if sj as usize >= i {
-                        break;
+            let (tips, changed_tips, rerun) = (&*tips, &*changed_tips, &*rerun);
+            // A walk's origin is the lexicographic minimum of `(squared distance, position)`
+            // over its frozen node (position 0) and the earlier walks' free steps (positions
+            // in sample order): exactly the first nearest in a scan in that order. After the
+            // first pass only the walks re-run since the last one have new steps, so a walk
+            // whose last best is not among them compares that best with their steps alone;
+            // the others scan everything again.
+            decision
+                .par_iter_mut()
+                .zip(best.par_iter_mut())
+                .enumerate()
+                .for_each(|(i, (r, best))| {
+                    *r = None;
+                    let slot = &slots[i];
+                    if matches!(slot.origin, Origin::None) {
+                        return;
                     }
-                    let d = (t[0] - g.x) * (t[0] - g.x)
-                        + (t[1] - g.y) * (t[1] - g.y)
-                        + (t[2] - g.z) * (t[2] - g.z);
-                    if d < best {
-                        best = d;
-                        choice = Origin::Batch { slot: sj, step: k };
+                    let g = env.goals[slot.goal as usize];
+                    let from_rerun =
+                        best.1 != FROZEN_POSITION && rerun[(best.1 >> 32) as usize - 1];
+                    let (mut bd, mut bp, scan) = if first || from_rerun {
+                        (slot.frozen.0, FROZEN_POSITION, tips)
+                    } else {
+                        (best.0, best.1, changed_tips)
+                    };
+                    for &(sj, k, t) in scan {
+                        if sj as usize >= i {
+                            break;
+                        }
+                        let d = (t[0] - g.x) * (t[0] - g.x)
+                            + (t[1] - g.y) * (t[1] - g.y)
+                            + (t[2] - g.z) * (t[2] - g.z);
+                        let pos = position(sj, k);
+                        if d < bd || (d == bd && pos < bp) {
+                            bd = d;
+                            bp = pos;
+                        }
                     }
-                }
-                if choice != slot.origin || stale(slots, i) {
-                    *r = Some(choice);
-                }
-            });
+                    *best = (bd, bp);
+                    let choice = if bp == FROZEN_POSITION {
+                        Origin::Frozen(slot.frozen.1)
+                    } else {
+                        Origin::Batch {
+                            slot: (bp >> 32) as u32 - 1,
+                            step: bp as u32,
+                        }
+                    };
+                    if choice != slot.origin || stale(slots, i) {
+                        *r = Some(choice);
+                    }
+                });
         }
+        rerun.fill(false);
         let mut changed = 0usize;
         for i in 0..slots.len() {
-            if let Some(o) = refresh[i] {
+            if let Some(o) = decision[i] {
                 changed += 1;
                 // An origin in a walk that is re-run in this pass is decided again next pass.
                 if let Origin::Batch { slot: j, .. } = o
-                    && refresh[j as usize].is_some()
+                    && decision[j as usize].is_some()
                 {
-                    refresh[i] = None;
+                    decision[i] = None;
                     continue;
                 }
                 restart_from(roadmap, kin, slots, i, o);
+                rerun[i] = true;
             }
         }
         if changed == 0 {
             return;
         }
-        rerun(cx, slots);
+        rerun_walks(cx, slots);
     }
     // Out of passes: walks whose origin walk changed since restart from their frozen origin
     // (in sample order, so a reset propagates to the walks that started from it).
@@ -753,8 +799,32 @@ fn refresh_origins(
         }
     }
     if reset {
-        rerun(cx, slots);
+        rerun_walks(cx, slots);
     }
+}
+
+/// The frozen node's place in the refresh's scan order (before every step of the batch).
+const FROZEN_POSITION: u64 = 0;
+
+/// Step `k` of walk `sj` in the refresh's scan order.
+#[inline]
+fn position(sj: u32, k: u32) -> u64 {
+    ((u64::from(sj) + 1) << 32) | u64::from(k)
+}
+
+/// Scratch of the origin refresh, kept across batches (no allocation per batch).
+#[derive(Default)]
+struct RefreshScratch {
+    /// The free steps of every walk, in sample order.
+    tips: Vec<(u32, u32, [f64; 3])>,
+    /// Those of the walks re-run in the last pass.
+    changed_tips: Vec<(u32, u32, [f64; 3])>,
+    /// Each walk's best origin of the last pass: `(squared distance, position)`.
+    best: Vec<(f64, u64)>,
+    /// Whether each walk was re-run in the last pass.
+    rerun: Vec<bool>,
+    /// Each walk's new origin, if it changes.
+    decision: Vec<Option<Origin>>,
 }
 
 /// Points walk `i` at a new origin, to be re-run.
@@ -778,7 +848,7 @@ fn restart_from(roadmap: &Roadmap, kin: &ArmKinematics, slots: &mut [Slot], i: u
 }
 
 /// Re-runs, in parallel, the walks given a new origin.
-fn rerun(cx: &WalkContext<'_>, slots: &mut [Slot]) {
+fn rerun_walks(cx: &WalkContext<'_>, slots: &mut [Slot]) {
     slots.par_iter_mut().with_max_len(1).for_each(|slot| {
         if let Some((q, shape)) = slot.restart.take() {
             let t0 = Instant::now();
@@ -790,9 +860,13 @@ fn rerun(cx: &WalkContext<'_>, slots: &mut [Slot]) {
 }
 
 /// The free steps of the batch, the candidate walk origins of the refresh.
-fn collect_batch_tips(slots: &[Slot], out: &mut Vec<(u32, u32, [f64; 3])>) {
+fn collect_batch_tips(
+    slots: &[Slot],
+    out: &mut Vec<(u32, u32, [f64; 3])>,
+    take: impl Fn(usize) -> bool,
+) {
     out.clear();
-    for (si, slot) in slots.iter().enumerate() {
+    for (si, slot) in slots.iter().enumerate().filter(|(si, _)| take(*si)) {
         for (k, st) in slot.steps.iter().enumerate() {
             if st.free {
                 out.push((si as u32, k as u32, st.shape.tip.into()));
