@@ -241,10 +241,15 @@ impl<const K: usize> KdTree<K> {
         } else {
             (node.right as usize, n + 1)
         };
-        for child in [near, far] {
-            if box_dist(q, &self.boxes[child]) <= nb.worst(k) {
-                self.search(child, query, k, nb);
-            }
+        // The near child without a box test: it holds the query's side of the split, and
+        // its box rarely prunes (measured: 1.6% fewer instructions in the evaluator).
+        self.search(near, query, k, nb);
+        // The far child's points lie beyond the split plane, so its box is at least `diff^2`
+        // away (rounded arithmetic is monotone, so the computed box distance is too): a far
+        // child pruned by the plane needs no box distance.
+        let worst = nb.worst(k);
+        if diff * diff <= worst && box_dist(q, &self.boxes[far]) <= worst {
+            self.search(far, query, k, nb);
         }
     }
 }
