@@ -23,7 +23,9 @@ use crate::anatomy::Anatomy;
 use crate::edt::{squared_cell_distance, squared_edt};
 use crate::kinematics::ArmShape;
 use crate::robot::RobotModel;
-use crate::volume::{LUMEN, nearest_index};
+use crate::volume::LUMEN;
+#[cfg(test)]
+use crate::volume::nearest_index;
 
 /// Safety margin of the skip bound, mm (f32 rounding of EDTs up to ~1 m is below 1e-4 mm).
 const SKIP_EPS: f64 = 1e-3;
@@ -35,6 +37,8 @@ const LOOK_AHEAD: usize = 4;
 #[derive(Clone, Debug)]
 pub struct ClearanceGrid {
     pub dims: [usize; 3],
+    /// `dims` as `f64`, for the bounds test of [`Self::voxel`].
+    dims_f: [f64; 3],
     /// EDT (mm) per crop voxel: distance from its centre to the nearest tissue centre.
     pub edt: Vec<f32>,
     /// Scope frame point to fractional crop index: `m * p + t`.
@@ -91,6 +95,7 @@ impl ClearanceGrid {
         let o = inv * Vector4::new(p.x, p.y, p.z, 1.0);
         let mut grid = Self {
             dims: g.dims,
+            dims_f: g.dims.map(|d| d as f64),
             edt,
             m: lin * r,
             t: Vector3::new(o[0], o[1], o[2]),
@@ -169,17 +174,17 @@ impl ClearanceGrid {
     #[inline]
     pub fn voxel(&self, p: &Vector3<f64>) -> Option<usize> {
         let f = self.m * p + self.t;
-        let (x, y, z) = (nearest_index(f.x), nearest_index(f.y), nearest_index(f.z));
-        if x < 0
-            || y < 0
-            || z < 0
-            || x as usize >= self.dims[0]
-            || y as usize >= self.dims[1]
-            || z as usize >= self.dims[2]
-        {
+        // `nearest_index` and the bounds test in one: `x + 0.5` in `[0, dims)` is exactly an
+        // index `floor(x + 0.5)` in `0..dims` (NaN fails both comparisons), and truncation
+        // is the floor there (`voxel_equals_nearest_index_with_bounds`).
+        let (x, y, z) = (f.x + 0.5, f.y + 0.5, f.z + 0.5);
+        let d = &self.dims_f;
+        if !(x >= 0.0 && x < d[0] && y >= 0.0 && y < d[1] && z >= 0.0 && z < d[2]) {
             return None;
         }
-        Some(x as usize + self.dims[0] * (y as usize + self.dims[1] * z as usize))
+        // (Through i64: a float-to-u64 cast costs more instructions on x86-64.)
+        let (x, y, z) = (x as i64 as usize, y as i64 as usize, z as i64 as usize);
+        Some(x + self.dims[0] * (y + self.dims[1] * z))
     }
 
     /// EDT at the voxel nearest to `p`; 0 (tissue) outside.
@@ -479,6 +484,7 @@ mod tests {
         ));
         ClearanceGrid {
             dims,
+            dims_f: dims.map(|d| d as f64),
             edt,
             m: scale * rot.matrix(),
             t: Vector3::new(
@@ -491,6 +497,43 @@ mod tests {
             step: 0.25,
             skip: Vec::new(),
         }
+    }
+
+    #[test]
+    fn voxel_equals_nearest_index_with_bounds() {
+        // Points on and next to the half-integer boundaries of every axis, outside on both
+        // sides, and NaN: the fused test gives the voxel of `nearest_index` and the bounds.
+        let mut rng = Stream::new(&[88]);
+        let mut g = random_grid(&mut rng);
+        g.m = Matrix3::identity();
+        g.t = Vector3::zeros();
+        let reference = |p: &Vector3<f64>| {
+            let idx = [p.x, p.y, p.z].map(nearest_index);
+            if (0..3).all(|a| idx[a] >= 0 && (idx[a] as usize) < g.dims[a]) {
+                Some(idx[0] as usize + g.dims[0] * (idx[1] as usize + g.dims[1] * idx[2] as usize))
+            } else {
+                None
+            }
+        };
+        let mut coord = |a: usize| -> f64 {
+            let d = g.dims[a] as f64;
+            let base = match rng.below(4) {
+                0 => rng.below(g.dims[a] as u64 + 3) as f64 - 1.5,
+                1 => rng.range(-2.0, d + 2.0),
+                2 => d - 0.5,
+                _ => -0.5,
+            };
+            match rng.below(3) {
+                0 => base,
+                1 => f64::from_bits(base.to_bits() + 1),
+                _ => f64::from_bits(base.to_bits().wrapping_sub(1)),
+            }
+        };
+        for trial in 0..200_000 {
+            let p = Vector3::new(coord(0), coord(1), coord(2));
+            assert_eq!(g.voxel(&p), reference(&p), "seed 88 trial {trial}: {p:?}");
+        }
+        assert_eq!(g.voxel(&Vector3::new(f64::NAN, 0.0, 0.0)), None);
     }
 
     fn fails(g: &ClearanceGrid, idx: [i64; 3], radius: f64) -> bool {

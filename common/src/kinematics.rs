@@ -109,6 +109,8 @@ fn arc_points(
     let k = arc.k;
     let (mut sh, mut ch) = libm::sincos(0.5 * k * t0);
     let (ds, dc) = libm::sincos(0.5 * k * h);
+    // (These points need not have `point_at`'s bits: a product for the two quotients.)
+    let two_over_k = 2.0 / k;
     for (i, o) in out.iter_mut().enumerate() {
         let t = t0 + i as f64 * h;
         if i > 0 {
@@ -118,7 +120,7 @@ fn arc_points(
         let (x, z) = if theta.abs() < 1e-9 {
             (0.5 * k * t * t, t)
         } else {
-            (2.0 * sh * sh / k, 2.0 * sh * ch / k)
+            (sh * sh * two_over_k, sh * ch * two_over_k)
         };
         *o = map(Vector3::new(arc.cos_phi * x, arc.sin_phi * x, z));
     }
