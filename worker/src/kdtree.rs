@@ -10,14 +10,16 @@
 //!
 //! Splits are at the median of the dimension of largest spread, ordered by `(coordinate, id)`,
 //! so the tree is a function of its point set alone (not of the input order or of how many
-//! threads built it). Each node keeps the bounding box of its points, and a subtree is visited
-//! only if the distance from the query to its box is within the current k-th distance: in
-//! 8D, and for queries far from the roadmap (most random samples), the box prunes far more
-//! than the split planes on the path from the root (measured in `docs/MODEL.md`, "Neighbour
-//! search"). Pruning is exact: the box distance is summed like a point's distance
-//! ([`sq_dist`]), from per-dimension offsets that are never larger than the point's own, so
-//! by the monotonicity of rounded arithmetic it never exceeds the computed distance of any
-//! point in the box, and a pruned box holds no point that could enter the list.
+//! threads built it). Each node keeps the bounding box of its points, and a far child is
+//! visited only if its split plane and then the distance from the query to its box are within
+//! the current k-th distance (the near child always is): in 8D, and for queries far from the
+//! roadmap (most random samples), the box prunes far more than the split planes on the path
+//! from the root (measured in `docs/MODEL.md`, "Neighbour search"). Pruning is exact: the box
+//! distance is summed like a point's distance ([`sq_dist`]), from per-dimension offsets that
+//! are never larger than the point's own, so by the monotonicity of rounded arithmetic it
+//! never exceeds the computed distance of any point in the box, and a pruned box holds no
+//! point that could enter the list. A leaf is first screened in `f32` (`screen_bound`):
+//! only points that could enter the list get their exact distance.
 
 use crate::forest::Neighbours;
 
