@@ -769,24 +769,30 @@ mod tests {
         assert!(same > 15_000, "{same}");
     }
 
+    /// Left and right arms in turn, under a random design.
+    fn random_arm(rng: &mut Stream, trial: usize) -> ArmKinematics {
+        let arm = if trial % 2 == 0 {
+            Arm::Left
+        } else {
+            Arm::Right
+        };
+        kin(
+            arm,
+            [
+                rng.range(0.0, 50.0),
+                rng.range(0.0, 50.0),
+                rng.range(0.0, 50.0),
+            ],
+        )
+    }
+
     /// `point_tangent_at` agrees with `point_at`, its tangent with a central difference of
     /// it, and it ends at the tip.
     #[test]
     fn point_tangent_matches_points_and_their_derivative() {
         let mut rng = Stream::new(&[19]);
         for trial in 0..500 {
-            let k = kin(
-                if trial % 2 == 0 {
-                    Arm::Left
-                } else {
-                    Arm::Right
-                },
-                [
-                    rng.range(0.0, 50.0),
-                    rng.range(0.0, 50.0),
-                    rng.range(0.0, 50.0),
-                ],
-            );
+            let k = random_arm(&mut rng, trial);
             let q = k.limits.sample(&mut rng);
             let sh = k.shape(&q);
             let total = sh.length();
@@ -834,18 +840,7 @@ mod tests {
         let mut out = [Vector3::zeros(); 64];
         let mut worst = 0.0f64;
         for trial in 0..3000 {
-            let k = kin(
-                if trial % 2 == 0 {
-                    Arm::Left
-                } else {
-                    Arm::Right
-                },
-                [
-                    rng.range(0.0, 50.0),
-                    rng.range(0.0, 50.0),
-                    rng.range(0.0, 50.0),
-                ],
-            );
+            let k = random_arm(&mut rng, trial);
             let mut q = k.limits.sample(&mut rng);
             match trial % 6 {
                 0 => q[2] = 0.0,
