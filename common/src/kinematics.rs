@@ -771,7 +771,7 @@ mod tests {
 
     /// Left and right arms in turn, under a random design.
     fn random_arm(rng: &mut Stream, trial: usize) -> ArmKinematics {
-        let arm = if trial % 2 == 0 {
+        let arm = if trial.is_multiple_of(2) {
             Arm::Left
         } else {
             Arm::Right
