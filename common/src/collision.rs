@@ -316,7 +316,7 @@ impl ClearanceGrid {
     ) -> Option<bool> {
         let reach = self.skip_field(radius)?;
         let unit = self.reach_unit();
-        let at = |p: &Vector3<f64>| self.voxel(p).map_or(-1.0, |v| f64::from(reach[v]) * unit);
+        let at = |p: &Vector3<f64>| self.reach_in(reach, unit, p);
         if tip && at(&shape.tip) <= margin {
             return Some(false);
         }
@@ -341,10 +341,13 @@ impl ClearanceGrid {
     #[inline]
     pub fn reach_at(&self, p: &Vector3<f64>, radius: f64) -> Option<f64> {
         let reach = self.skip_field(radius)?;
-        Some(
-            self.voxel(p)
-                .map_or(-1.0, |v| f64::from(reach[v]) * self.reach_unit()),
-        )
+        Some(self.reach_in(reach, self.reach_unit(), p))
+    }
+
+    /// `p`'s reach in one skip field (mm; negative outside the grid).
+    #[inline]
+    fn reach_in(&self, reach: &[u16], unit: f64, p: &Vector3<f64>) -> f64 {
+        self.voxel(p).map_or(-1.0, |v| f64::from(reach[v]) * unit)
     }
 
     /// Skip-ahead walk over the samples with `from <= s < to` (and `s < L`): each must satisfy

@@ -363,6 +363,19 @@ mod tests {
             .collect()
     }
 
+    /// One tree's k nearest to `q` are the linear scan's, ties included.
+    fn assert_knn_is_linear(
+        tree: &KdTree<8>,
+        pts: &[(u32, [f64; 8])],
+        q: &[f64; 8],
+        k: usize,
+        ctx: &str,
+    ) {
+        let mut nb = Neighbours::default();
+        tree.knn_into(q, k, &mut nb);
+        assert_eq!(nb.as_slice(), &linear(pts, q, k)[..], "{ctx} k {k}");
+    }
+
     #[test]
     fn knn_equals_a_linear_scan() {
         for (seed, lattice) in [(71u64, false), (72, true)] {
@@ -382,13 +395,7 @@ mod tests {
                         q
                     };
                     for k in [1usize, 3, 34, 64] {
-                        let mut nb = Neighbours::default();
-                        tree.knn_into(&q, k, &mut nb);
-                        assert_eq!(
-                            nb.as_slice(),
-                            &linear(&pts, &q, k)[..],
-                            "seed {seed} n {n} k {k}"
-                        );
+                        assert_knn_is_linear(&tree, &pts, &q, k, &format!("seed {seed} n {n}"));
                     }
                 }
             }
@@ -420,13 +427,7 @@ mod tests {
                     q[rng.below(8) as usize] += scale * 1e-9;
                 }
                 for k in [1usize, 7, 48] {
-                    let mut nb = Neighbours::default();
-                    tree.knn_into(&q, k, &mut nb);
-                    assert_eq!(
-                        nb.as_slice(),
-                        &linear(&pts, &q, k)[..],
-                        "seed 75 trial {trial} k {k}"
-                    );
+                    assert_knn_is_linear(&tree, &pts, &q, k, &format!("seed 75 trial {trial}"));
                 }
             }
         }
