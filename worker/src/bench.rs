@@ -282,6 +282,7 @@ pub fn evaluate_table(cfg: &EvaluateBench, out: &mut dyn Write) -> std::io::Resu
             witnesses: false,
             progress: None,
             cancel: None,
+            exhaustive_neighbours: false,
         };
         let a = pool.install(|| run_arm(env, &kin, &settings, &opts));
         Ok((a.nodes_evaluated, a.timings.total_s))

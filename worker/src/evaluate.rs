@@ -146,6 +146,7 @@ pub fn evaluate(
             witnesses: opts.witnesses,
             progress: Some(&report),
             cancel: opts.cancel.as_deref(),
+            exhaustive_neighbours: false,
         };
         run_arm(env, &kin, &req.planner, &run)
     };

@@ -205,6 +205,24 @@ impl<const K: usize> Forest<K, KdTree<K>> {
             out.offer(k, (sq_dist(q, p), *id));
         }
     }
+
+    /// How many points have a `(distance, id)` to `q` better than `key`, counted up to `cap`
+    /// (see [`KdTree::count_better`]).
+    pub fn count_better(&self, q: &[f64; K], key: (f64, u32), cap: usize) -> usize {
+        let mut count = 0;
+        for t in &self.trees {
+            t.count_better(q, key, cap, &mut count);
+        }
+        for (id, p) in &self.buffer {
+            if count >= cap {
+                break;
+            }
+            if Neighbours::better((sq_dist(q, p), *id), key) {
+                count += 1;
+            }
+        }
+        count.min(cap)
+    }
 }
 
 #[cfg(test)]
@@ -279,6 +297,52 @@ mod tests {
         }
         assert!(f.tree_count() <= 12, "{} trees", f.tree_count());
         assert_eq!(f.len(), all.len());
+    }
+
+    /// The rank test of the planner's neighbour search: the count of better keys equals a
+    /// linear count (capped), for keys of the set's own points (ties by id included) and
+    /// for keys between them, on clamped and duplicated points.
+    #[test]
+    fn count_better_equals_linear_count() {
+        let mut rng = Stream::new(&[62]);
+        let mut f = ConfigForest::new(64);
+        let mut all = Vec::new();
+        for batch in 0..30 {
+            let count = 1 + rng.below(300) as usize;
+            let pts = clamped_points::<8>(&mut rng, count, all.len() as u32);
+            f.insert(&pts);
+            all.extend_from_slice(&pts);
+            for j in 0..40 {
+                let q = if j % 4 == 0 {
+                    all[rng.below(all.len() as u64) as usize].1
+                } else {
+                    let mut q = [0.0; 8];
+                    for c in q.iter_mut() {
+                        *c = rng.range(-2.0, 30.0);
+                    }
+                    q
+                };
+                let (_, p) = all[rng.below(all.len() as u64) as usize];
+                // A point's own key, or one with its distance and a random id.
+                let id = if j % 2 == 0 {
+                    rng.below(all.len() as u64) as u32
+                } else {
+                    rng.below(u64::from(u32::MAX)) as u32
+                };
+                let key = (sq_dist(&q, &p), id);
+                let want = all
+                    .iter()
+                    .filter(|(i, x)| Neighbours::better((sq_dist(&q, x), *i), key))
+                    .count();
+                for cap in [1usize, 5, 48, usize::MAX] {
+                    assert_eq!(
+                        f.count_better(&q, key, cap),
+                        want.min(cap),
+                        "seed 62 batch {batch} query {j} cap {cap}"
+                    );
+                }
+            }
+        }
     }
 
     #[test]

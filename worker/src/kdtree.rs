@@ -256,6 +256,46 @@ impl<const K: usize> KdTree<K> {
     }
 }
 
+impl<const K: usize> KdTree<K> {
+    /// Adds to `count` the points whose `(distance, id)` to `q` is better than `key` (in
+    /// [`Neighbours::better`]'s order), stopping once `count` reaches `cap`: whether a point
+    /// with key `key` is among the `cap` nearest, without finding them (the planner's
+    /// neighbour search asks it of the few points outside the start component). Boxes and
+    /// split planes prune as in [`Self::knn_into`], with `key`'s distance as the bound.
+    pub fn count_better(&self, q: &[f64; K], key: (f64, u32), cap: usize, count: &mut usize) {
+        if self.entries.is_empty() || *count >= cap || box_dist(q, &self.boxes[0]) > key.0 {
+            return;
+        }
+        self.count_rec(0, q, key, cap, count);
+    }
+
+    fn count_rec(&self, n: usize, q: &[f64; K], key: (f64, u32), cap: usize, count: &mut usize) {
+        let node = self.nodes[n];
+        if node.dim == IS_LEAF {
+            for (id, p) in &self.entries[node.start as usize..node.end as usize] {
+                if Neighbours::better((sq_dist(q, p), *id), key) {
+                    *count += 1;
+                    if *count >= cap {
+                        return;
+                    }
+                }
+            }
+            return;
+        }
+        let dim = node.dim as usize;
+        let diff = q[dim] - node.split;
+        let (near, far) = if diff < 0.0 {
+            (n + 1, node.right as usize)
+        } else {
+            (node.right as usize, n + 1)
+        };
+        self.count_rec(near, q, key, cap, count);
+        if *count < cap && diff * diff <= key.0 && box_dist(q, &self.boxes[far]) <= key.0 {
+            self.count_rec(far, q, key, cap, count);
+        }
+    }
+}
+
 /// A query point, with its `f32` rounding and the coordinate bound of the screen.
 struct Query<'a, const K: usize> {
     q: &'a [f64; K],

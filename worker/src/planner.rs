@@ -42,6 +42,11 @@ const NONE: u32 = u32::MAX;
 /// nodes) rather than a frozen roadmap node.
 const BATCH: u32 = 1 << 31;
 
+/// Neighbours found before the rest are sought only outside the start component, and the
+/// most frozen nodes outside it for which that is done (docs/MODEL.md, "Neighbour search").
+const NEIGHBOUR_PREFIX: usize = 1;
+const OUTSIDE_MAX: usize = 256;
+
 /// Points kept in a forest's linear buffer before they become a tree.
 const FOREST_BUFFER: usize = 128;
 
@@ -152,6 +157,9 @@ pub struct RunOptions<'a> {
     /// Checked before every batch: once set, the run stops early and its result is partial
     /// (the caller discards it).
     pub cancel: Option<&'a std::sync::atomic::AtomicBool>,
+    /// Every neighbour query finds all `k` nearest, without the start-component shortcut:
+    /// the reference that tests hold the shortcut to (the same results, more slowly).
+    pub exhaustive_neighbours: bool,
 }
 
 /// Runs the planner for one arm on the current rayon pool.
@@ -223,6 +231,8 @@ pub fn run_arm(
     let mut accepted: Vec<Accepted> = vec![Accepted::default(); max_new];
     // A batch's new nodes, inserted into `forest8` during the next batch's sampling.
     let mut new8: Vec<(u32, [f64; 8])> = Vec::with_capacity(max_new);
+    let mut outside: Vec<(u32, [f64; 8])> = Vec::new();
+    let mut batch_out: Vec<u32> = Vec::with_capacity(max_new);
 
     let checkpoints: Vec<u64> = opts
         .checkpoints
@@ -309,6 +319,13 @@ pub fn run_arm(
         queried.clear();
         free_base.clear();
         let start_root = roadmap.find_frozen(START);
+        // The frozen nodes outside the start component: last batch's list, less those that
+        // joined it, plus last batch's new nodes that did not.
+        outside.retain(|&(id, _)| roadmap.find_frozen(id) != start_root);
+        outside.extend(
+            new8.iter()
+                .filter(|&&(id, _)| roadmap.find_frozen(id) != start_root),
+        );
         for si in 0..slots.len() {
             let in_start = match slots[si].origin {
                 Origin::None => false,
@@ -346,6 +363,15 @@ pub fn run_arm(
             free_in_start
                 .push(slot.origin_in_start && slot.steps[..=j as usize].iter().all(|s| s.linked));
         }
+        // The batch's free nodes outside the start component, ascending.
+        batch_out.clear();
+        batch_out.extend(
+            free_in_start
+                .iter()
+                .enumerate()
+                .filter(|&(_, &s)| !s)
+                .map(|(m, _)| m as u32),
+        );
         neighbour_queries += queried.iter().filter(|&&q| q).count() as u64;
         let goals_ns = {
             let roadmap = &roadmap;
@@ -356,6 +382,9 @@ pub fn run_arm(
             let forest8 = &forest8;
             let free_emb = &free_emb;
             let free_in_start = &free_in_start;
+            let outside = (!opts.exhaustive_neighbours && outside.len() <= OUTSIDE_MAX)
+                .then_some(&outside[..]);
+            let batch_out = &batch_out;
             // The goal table takes this batch's free nodes while the edges are checked: the
             // apply gives them the next ids in this order (checked there), the edges never
             // read the table, and the next batch's walks do. Nodes the apply cuts off at the
@@ -393,43 +422,55 @@ pub fn run_arm(
                             settings.max_neighbours as usize,
                         );
                         let me = &free_emb[n];
+                        // The earlier samples' free nodes are candidates too (the slots'
+                        // nodes are contiguous, so these are the ones before this slot's).
+                        // The earlier samples' free nodes are candidates too (the slots' nodes
+                        // are contiguous, so these are the ones before this slot's).
+                        let earlier = &free_emb[..free_base[n] as usize];
+                        let offer_earlier = |cands: &mut Neighbours, k: usize| {
+                            for (m, e) in earlier.iter().enumerate() {
+                                cands.offer(k, (sq_dist(e, me), BATCH | m as u32));
+                            }
+                        };
+                        // The k nearest are visited in order, and once the node has joined
+                        // the start component only those outside it can matter: so first only
+                        // a prefix (docs/MODEL.md, "Neighbour search").
+                        let prefix = if outside.is_some() {
+                            k.min(NEIGHBOUR_PREFIX)
+                        } else {
+                            k
+                        };
                         let mut cands = Neighbours::default();
-                        forest8.nearest_n(me, k, &mut cands);
-                        acc.neighbour_ns = t.elapsed().as_nanos() as u64;
-                        let mut joined = [NONE; MAX_K + 1];
-                        let mut nj = 0usize;
+                        forest8.nearest_n(me, prefix, &mut cands);
+                        offer_earlier(&mut cands, prefix);
+                        let mut nb_ns = t.elapsed().as_nanos() as u64;
+                        // Roots of the components the node has joined.
+                        let mut joined = ([NONE; MAX_K + 1], 0usize);
                         // A walk step linked all the way back to its origin is in its component.
                         if slot.steps[..=j as usize].iter().all(|s| s.linked) {
                             let root = match slot.origin {
                                 Origin::Frozen(id) => Some(roadmap.find_frozen(id)),
-                                Origin::Batch { .. } if slot.origin_in_start => {
-                                    Some(roadmap.find_frozen(START))
-                                }
+                                Origin::Batch { .. } if slot.origin_in_start => Some(start_root),
                                 _ => None,
                             };
                             if let Some(r) = root {
-                                joined[0] = r;
-                                nj = 1;
+                                joined.0[0] = r;
+                                joined.1 = 1;
                             }
                         }
-                        // The k nearest among the frozen roadmap and the earlier samples' nodes.
-                        for (m, e) in free_emb[..n].iter().enumerate() {
-                            if free_index[m].0 == si {
-                                break;
-                            }
-                            cands.offer(k, (sq_dist(e, me), BATCH | m as u32));
-                        }
-                        for &(_, nb) in cands.as_slice() {
+                        let consider = |nb: u32,
+                                        (joined, nj): &mut ([u32; MAX_K + 1], usize),
+                                        acc: &mut Accepted| {
                             let root = if nb & BATCH == 0 {
                                 roadmap.find_frozen(nb)
                             } else if free_in_start[(nb & !BATCH) as usize] {
-                                roadmap.find_frozen(START)
+                                start_root
                             } else {
                                 nb
                             };
                             // Most candidates are already joined: their shapes are never needed.
-                            if joined[..nj].contains(&root) {
-                                continue;
+                            if joined[..*nj].contains(&root) {
+                                return;
                             }
                             let (qn, sn) = if nb & BATCH == 0 {
                                 let qn = roadmap.q[nb as usize];
@@ -451,10 +492,68 @@ pub fn run_arm(
                             ) {
                                 acc.ids[acc.len] = nb;
                                 acc.len += 1;
-                                joined[nj] = root;
-                                nj += 1;
+                                joined[*nj] = root;
+                                *nj += 1;
+                            }
+                        };
+                        for &(_, nb) in cands.as_slice() {
+                            consider(nb, &mut joined, acc);
+                        }
+                        if prefix < k && cands.len == prefix {
+                            match outside {
+                                Some(outside) if joined.0[..joined.1].contains(&start_root) => {
+                                    // The rest of the k nearest that lie outside the start
+                                    // component, in order: those of the outsiders past the
+                                    // prefix that fewer than k candidates beat.
+                                    let t = Instant::now();
+                                    let last = cands.items[prefix - 1];
+                                    let mut rest = Neighbours::default();
+                                    let room = k - prefix;
+                                    for (id, e) in outside {
+                                        let key = (sq_dist(e, me), *id);
+                                        if Neighbours::better(last, key) {
+                                            rest.offer(room, key);
+                                        }
+                                    }
+                                    let ms = batch_out
+                                        .partition_point(|&m| (m as usize) < earlier.len());
+                                    for &m in &batch_out[..ms] {
+                                        let e = &free_emb[m as usize];
+                                        let key = (sq_dist(e, me), BATCH | m);
+                                        if Neighbours::better(last, key) {
+                                            rest.offer(room, key);
+                                        }
+                                    }
+                                    nb_ns += t.elapsed().as_nanos() as u64;
+                                    for &key in rest.as_slice() {
+                                        let t = Instant::now();
+                                        let mut better = forest8.count_better(me, key, k);
+                                        for (m, e) in earlier.iter().enumerate() {
+                                            if better >= k {
+                                                break;
+                                            }
+                                            let c = (sq_dist(e, me), BATCH | m as u32);
+                                            better += usize::from(Neighbours::better(c, key));
+                                        }
+                                        nb_ns += t.elapsed().as_nanos() as u64;
+                                        if better >= k {
+                                            break;
+                                        }
+                                        consider(key.1, &mut joined, acc);
+                                    }
+                                }
+                                _ => {
+                                    let t = Instant::now();
+                                    forest8.nearest_n(me, k, &mut cands);
+                                    offer_earlier(&mut cands, k);
+                                    nb_ns += t.elapsed().as_nanos() as u64;
+                                    for &(_, nb) in &cands.as_slice()[prefix..] {
+                                        consider(nb, &mut joined, acc);
+                                    }
+                                }
                             }
                         }
+                        acc.neighbour_ns = nb_ns;
                         acc.total_ns = t.elapsed().as_nanos() as u64;
                     })
             };

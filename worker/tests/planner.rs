@@ -515,3 +515,70 @@ fn a_cancelled_evaluation_stops_within_a_batch() {
     let got = evaluate(env, &RobotModel::default(), &req, &opts, &pool, None);
     assert!(matches!(got, Err(dexopt_worker::WorkerError::Cancelled)));
 }
+
+/// The neighbour search's start-component shortcut (a prefix of the k nearest, then only
+/// the nodes outside the start component that rank among them) changes nothing: every field
+/// of every arm's result, witnesses and edge counts included, equals the exhaustive search's,
+/// for each strategy (random-only has too many components for the shortcut and takes the
+/// exhaustive path), for small `k` (the prefix is all of it) and for batch size 1.
+#[test]
+fn the_neighbour_shortcut_changes_nothing() {
+    use dexopt_worker::planner::{RunOptions, run_arm};
+    let cases = [
+        (0, Strategy::Combined, PlannerSettings::default()),
+        (2, Strategy::Combined, PlannerSettings::default()),
+        (4, Strategy::JacobianOnly, PlannerSettings::default()),
+        (1, Strategy::RandomOnly, PlannerSettings::default()),
+        (
+            3,
+            Strategy::Combined,
+            PlannerSettings {
+                max_neighbours: 3,
+                ..PlannerSettings::default()
+            },
+        ),
+        (
+            1,
+            Strategy::Combined,
+            PlannerSettings {
+                batch_size: 1,
+                ..PlannerSettings::default()
+            },
+        ),
+    ];
+    let pool = thread_pool(2).unwrap();
+    for (n, strategy, settings) in cases {
+        let settings = PlannerSettings {
+            strategy,
+            ..settings
+        };
+        let kin = ArmKinematics::new(
+            &RobotModel::default(),
+            dexopt_common::robot::Arm::Left,
+            Design::new([20.0, 20.0, 30.0]).unwrap(),
+        );
+        let result = |exhaustive: bool| {
+            let opts = RunOptions {
+                budget: 12_000,
+                seed: 9,
+                checkpoints: vec![3_000, 6_000, 12_000],
+                witnesses: true,
+                progress: None,
+                cancel: None,
+                exhaustive_neighbours: exhaustive,
+            };
+            let a = pool.install(|| run_arm(synthetic(n), &kin, &settings, &opts));
+            let mut v = serde_json::to_value(&a).unwrap();
+            v["timings"] = 0.into();
+            v["memory_bytes"] = 0.into();
+            format!("{v}{:?}", a.witnesses)
+        };
+        assert_eq!(
+            result(false),
+            result(true),
+            "synthetic-{n} {strategy:?} k<={} batch {}",
+            settings.max_neighbours,
+            settings.batch_size
+        );
+    }
+}
