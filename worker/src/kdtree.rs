@@ -100,6 +100,30 @@ fn screen_bound<const K: usize>(worst: f64, c: f64) -> f32 {
     }
 }
 
+/// The other side of [`screen_bound`]: every point whose exact squared distance is at least
+/// `least` has an `f32` distance of at least this, so a point screened below it is strictly
+/// nearer than `least` (the vector of differences is at least `sqrt(least) - a` long, and the
+/// squares and sums lose at most a relative `(K + 2) E32`). Rounded down to an `f32`; zero
+/// (no point is known nearer) when the rounding could be as large as the distance.
+#[inline]
+fn screen_floor<const K: usize>(least: f64, c: f64) -> f32 {
+    if !least.is_finite() || c > 1e15 {
+        return 0.0;
+    }
+    let a = (K as f64).sqrt() * 4.0 * E32 * c;
+    let r = least.sqrt() - a;
+    if r <= 0.0 {
+        return 0.0;
+    }
+    let b = r * r * (1.0 - (K as f64 + 2.0) * E32) * (1.0 - 1e-12);
+    let b32 = b as f32;
+    if f64::from(b32) > b {
+        b32.next_down()
+    } else {
+        b32
+    }
+}
+
 /// The squared distance from `q` to the box `b`, summed in dimension order like [`sq_dist`].
 #[inline]
 fn box_dist<const K: usize>(q: &[f64; K], b: &[[f64; K]; 2]) -> f64 {
@@ -261,19 +285,54 @@ impl<const K: usize> KdTree<K> {
     /// [`Neighbours::better`]'s order), stopping once `count` reaches `cap`: whether a point
     /// with key `key` is among the `cap` nearest, without finding them (the planner's
     /// neighbour search asks it of the few points outside the start component). Boxes and
-    /// split planes prune as in [`Self::knn_into`], with `key`'s distance as the bound.
+    /// split planes prune as in [`Self::knn_into`], with `key`'s distance as the bound, and
+    /// the `f32` screen settles most leaf points both ways ([`screen_floor`]).
     pub fn count_better(&self, q: &[f64; K], key: (f64, u32), cap: usize, count: &mut usize) {
         if self.entries.is_empty() || *count >= cap || box_dist(q, &self.boxes[0]) > key.0 {
             return;
         }
-        self.count_rec(0, q, key, cap, count);
+        let mut q32 = [0.0f32; K];
+        let mut c = self.max_abs;
+        for (a, &x) in q32.iter_mut().zip(q) {
+            *a = x as f32;
+            c = c.max(x.abs());
+        }
+        // Leaves are screened in `f32` on both sides: only points whose `f32` distance falls
+        // between the two bounds get the exact one.
+        let screen = Screen {
+            q32,
+            above: screen_bound::<K>(key.0, c),
+            below: screen_floor::<K>(key.0, c),
+        };
+        self.count_rec(0, q, key, &screen, cap, count);
     }
 
-    fn count_rec(&self, n: usize, q: &[f64; K], key: (f64, u32), cap: usize, count: &mut usize) {
+    fn count_rec(
+        &self,
+        n: usize,
+        q: &[f64; K],
+        key: (f64, u32),
+        screen: &Screen<K>,
+        cap: usize,
+        count: &mut usize,
+    ) {
         let node = self.nodes[n];
         if node.dim == IS_LEAF {
-            for (id, p) in &self.entries[node.start as usize..node.end as usize] {
-                if Neighbours::better((sq_dist(q, p), *id), key) {
+            let cols = &self.lanes[node.right as usize * K..][..K];
+            let mut d32 = [0.0f32; LEAF];
+            for d in 0..K {
+                let (col, qd) = (&cols[d], screen.q32[d]);
+                for i in 0..LEAF {
+                    let t = col[i] - qd;
+                    d32[i] += t * t;
+                }
+            }
+            let pts = &self.entries[node.start as usize..node.end as usize];
+            for ((id, p), &d32) in pts.iter().zip(&d32) {
+                if d32 > screen.above {
+                    continue;
+                }
+                if d32 < screen.below || Neighbours::better((sq_dist(q, p), *id), key) {
                     *count += 1;
                     if *count >= cap {
                         return;
@@ -289,11 +348,18 @@ impl<const K: usize> KdTree<K> {
         } else {
             (node.right as usize, n + 1)
         };
-        self.count_rec(near, q, key, cap, count);
+        self.count_rec(near, q, key, screen, cap, count);
         if *count < cap && diff * diff <= key.0 && box_dist(q, &self.boxes[far]) <= key.0 {
-            self.count_rec(far, q, key, cap, count);
+            self.count_rec(far, q, key, screen, cap, count);
         }
     }
+}
+
+/// The `f32` query and the two bounds of [`KdTree::count_better`]'s screen.
+struct Screen<const K: usize> {
+    q32: [f32; K],
+    above: f32,
+    below: f32,
 }
 
 /// A query point, with its `f32` rounding and the coordinate bound of the screen.
@@ -475,7 +541,8 @@ mod tests {
 
     #[test]
     fn screen_bound_covers_the_rounding() {
-        // The f32 distance of random pairs never exceeds the bound of their exact distance.
+        // The f32 distance of random pairs lies between the floor and the bound of their
+        // exact distance.
         let mut rng = Stream::new(&[76]);
         for trial in 0..100_000 {
             let c = [1.0, 50.0, 1e4][trial % 3];
@@ -496,6 +563,10 @@ mod tests {
                 d32 += t * t;
             }
             assert!(d32 <= screen_bound::<8>(d, c), "seed 76 trial {trial}");
+            assert!(
+                d32 >= screen_floor::<8>(d, c),
+                "seed 76 trial {trial} floor"
+            );
         }
     }
 
