@@ -520,7 +520,8 @@ fn a_cancelled_evaluation_stops_within_a_batch() {
 /// the nodes outside the start component that rank among them) changes nothing: every field
 /// of every arm's result, witnesses and edge counts included, equals the exhaustive search's,
 /// for each strategy (random-only has too many components for the shortcut and takes the
-/// exhaustive path), for small `k` (the prefix is all of it) and for batch size 1.
+/// exhaustive path), for small `k` (the prefix is all of it), for batch size 1, and with
+/// linked walk steps queried too and no origin refresh.
 #[test]
 fn the_neighbour_shortcut_changes_nothing() {
     use dexopt_worker::planner::{RunOptions, run_arm};
@@ -542,6 +543,15 @@ fn the_neighbour_shortcut_changes_nothing() {
             Strategy::Combined,
             PlannerSettings {
                 batch_size: 1,
+                ..PlannerSettings::default()
+            },
+        ),
+        (
+            2,
+            Strategy::Combined,
+            PlannerSettings {
+                connect_linked_walks: true,
+                refresh_origins: false,
                 ..PlannerSettings::default()
             },
         ),
