@@ -104,10 +104,12 @@ fn screen_bound<const K: usize>(worst: f64, c: f64) -> f32 {
 /// `least` has an `f32` distance of at least this, so a point screened below it is strictly
 /// nearer than `least` (the vector of differences is at least `sqrt(least) - a` long, and the
 /// squares and sums lose at most a relative `(K + 2) E32`). Rounded down to an `f32`; zero
-/// (no point is known nearer) when the rounding could be as large as the distance.
+/// (no point is known nearer) when the rounding could be as large as the distance, or the
+/// distance is small enough for `f32` underflow.
 #[inline]
 fn screen_floor<const K: usize>(least: f64, c: f64) -> f32 {
-    if !least.is_finite() || c > 1e15 {
+    // (Below 1e-30 the `f32` squares could be subnormal, whose rounding is not relative.)
+    if !least.is_finite() || least < 1e-30 || c > 1e15 {
         return 0.0;
     }
     let a = (K as f64).sqrt() * 4.0 * E32 * c;

@@ -9,7 +9,9 @@
 //!    one by a checked edge;
 //! 2. *neighbours* and 3. *edges* (parallel, one task per new free node): its PRM* k nearest
 //!    neighbours in the roadmap frozen at the batch start and among the batch's earlier nodes,
-//!    then edges to them, skipping neighbours whose component is already joined;
+//!    then edges to them, skipping neighbours whose component is already joined (once the
+//!    node is in the start component, only the few nodes outside it are sought among the k
+//!    nearest, by a rank count instead of the full search: the same neighbours, in order);
 //! 4. *apply* (sequential, in sample order): nodes and unions, stopping at exactly the budget;
 //! 5. *index*: the new nodes enter the goal table (during phase 3, on a task of its own: the
 //!    apply's ids are known in advance) and the configuration forest (during the next batch's
@@ -422,8 +424,6 @@ pub fn run_arm(
                             settings.max_neighbours as usize,
                         );
                         let me = &free_emb[n];
-                        // The earlier samples' free nodes are candidates too (the slots'
-                        // nodes are contiguous, so these are the ones before this slot's).
                         // The earlier samples' free nodes are candidates too (the slots' nodes
                         // are contiguous, so these are the ones before this slot's).
                         let earlier = &free_emb[..free_base[n] as usize];
