@@ -255,6 +255,18 @@ mod tests {
             .collect()
     }
 
+    /// A query: one of the points (`own`), or uniform over a box a little larger than theirs.
+    fn query_point(rng: &mut Stream, all: &[(u32, [f64; 8])], own: bool) -> [f64; 8] {
+        if own {
+            return all[rng.below(all.len() as u64) as usize].1;
+        }
+        let mut q = [0.0; 8];
+        for c in q.iter_mut() {
+            *c = rng.range(-2.0, 30.0);
+        }
+        q
+    }
+
     #[test]
     fn knn_equals_linear_scan_with_duplicates_and_clamping() {
         let mut rng = Stream::new(&[61]);
@@ -266,17 +278,7 @@ mod tests {
             f.insert(&pts);
             all.extend_from_slice(&pts);
             let queries: Vec<[f64; 8]> = (0..50)
-                .map(|j| {
-                    if j % 5 == 0 {
-                        all[rng.below(all.len() as u64) as usize].1
-                    } else {
-                        let mut q = [0.0; 8];
-                        for c in q.iter_mut() {
-                            *c = rng.range(-2.0, 30.0);
-                        }
-                        q
-                    }
-                })
+                .map(|j| query_point(&mut rng, &all, j % 5 == 0))
                 .collect();
             for k in [1usize, 5, 48] {
                 let mut out = vec![Neighbours::default(); queries.len()];
@@ -313,15 +315,7 @@ mod tests {
             f.insert(&pts);
             all.extend_from_slice(&pts);
             for j in 0..40 {
-                let q = if j % 4 == 0 {
-                    all[rng.below(all.len() as u64) as usize].1
-                } else {
-                    let mut q = [0.0; 8];
-                    for c in q.iter_mut() {
-                        *c = rng.range(-2.0, 30.0);
-                    }
-                    q
-                };
+                let q = query_point(&mut rng, &all, j % 4 == 0);
                 let (_, p) = all[rng.below(all.len() as u64) as usize];
                 // A point's own key, or one with its distance and a random id.
                 let id = if j % 2 == 0 {

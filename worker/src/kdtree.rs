@@ -225,15 +225,7 @@ impl<const K: usize> KdTree<K> {
             // conservative by `screen_bound`: only points it keeps get the exact distance, so
             // the answer is the exact one (most leaf points are farther than the k-th).
             let bound = screen_bound::<K>(worst, query.c);
-            let cols = &self.lanes[node.right as usize * K..][..K];
-            let mut d32 = [0.0f32; LEAF];
-            for d in 0..K {
-                let (col, qd) = (&cols[d], query.q32[d]);
-                for i in 0..LEAF {
-                    let t = col[i] - qd;
-                    d32[i] += t * t;
-                }
-            }
+            let d32 = self.leaf_d32(&node, &query.q32);
             let pts = &self.entries[node.start as usize..node.end as usize];
             for ((id, p), &d32) in pts.iter().zip(&d32) {
                 if d32 > bound {
@@ -283,6 +275,22 @@ impl<const K: usize> KdTree<K> {
 }
 
 impl<const K: usize> KdTree<K> {
+    /// The `f32` squared distances from `q32` to a leaf's points (its columns, one per
+    /// dimension, so the loop vectorises; lanes past the leaf's points are padding).
+    #[inline]
+    fn leaf_d32(&self, leaf: &Node, q32: &[f32; K]) -> [f32; LEAF] {
+        let cols = &self.lanes[leaf.right as usize * K..][..K];
+        let mut d32 = [0.0f32; LEAF];
+        for d in 0..K {
+            let (col, qd) = (&cols[d], q32[d]);
+            for i in 0..LEAF {
+                let t = col[i] - qd;
+                d32[i] += t * t;
+            }
+        }
+        d32
+    }
+
     /// Adds to `count` the points whose `(distance, id)` to `q` is better than `key` (in
     /// [`Neighbours::better`]'s order), stopping once `count` reaches `cap`: whether a point
     /// with key `key` is among the `cap` nearest, without finding them (the planner's
@@ -320,15 +328,7 @@ impl<const K: usize> KdTree<K> {
     ) {
         let node = self.nodes[n];
         if node.dim == IS_LEAF {
-            let cols = &self.lanes[node.right as usize * K..][..K];
-            let mut d32 = [0.0f32; LEAF];
-            for d in 0..K {
-                let (col, qd) = (&cols[d], screen.q32[d]);
-                for i in 0..LEAF {
-                    let t = col[i] - qd;
-                    d32[i] += t * t;
-                }
-            }
+            let d32 = self.leaf_d32(&node, &screen.q32);
             let pts = &self.entries[node.start as usize..node.end as usize];
             for ((id, p), &d32) in pts.iter().zip(&d32) {
                 if d32 > screen.above {
