@@ -58,6 +58,20 @@ struct Node {
     split: f64,
 }
 
+impl Node {
+    /// An inner node `n`'s child on the query's side of the split, the other child, and the
+    /// query's signed offset from the split plane.
+    #[inline]
+    fn sides<const K: usize>(&self, n: usize, q: &[f64; K]) -> (usize, usize, f64) {
+        let diff = q[self.dim as usize] - self.split;
+        if diff < 0.0 {
+            (n + 1, self.right as usize, diff)
+        } else {
+            (self.right as usize, n + 1, diff)
+        }
+    }
+}
+
 /// A static kd-tree over `(id, point)` entries.
 #[derive(Clone, Debug)]
 pub struct KdTree<const K: usize> {
@@ -254,13 +268,7 @@ impl<const K: usize> KdTree<K> {
             }
             return;
         }
-        let dim = node.dim as usize;
-        let diff = q[dim] - node.split;
-        let (near, far) = if diff < 0.0 {
-            (n + 1, node.right as usize)
-        } else {
-            (node.right as usize, n + 1)
-        };
+        let (near, far, diff) = node.sides(n, q);
         // The near child without a box test: it holds the query's side of the split, and
         // its box rarely prunes (measured: 1.6% fewer instructions in the evaluator).
         self.search(near, query, k, nb);
@@ -343,13 +351,7 @@ impl<const K: usize> KdTree<K> {
             }
             return;
         }
-        let dim = node.dim as usize;
-        let diff = q[dim] - node.split;
-        let (near, far) = if diff < 0.0 {
-            (n + 1, node.right as usize)
-        } else {
-            (node.right as usize, n + 1)
-        };
+        let (near, far, diff) = node.sides(n, q);
         self.count_rec(near, q, key, screen, cap, count);
         if *count < cap && diff * diff <= key.0 && box_dist(q, &self.boxes[far]) <= key.0 {
             self.count_rec(far, q, key, screen, cap, count);
