@@ -283,6 +283,7 @@ pub fn evaluate_table(cfg: &EvaluateBench, out: &mut dyn Write) -> std::io::Resu
             progress: None,
             cancel: None,
             exhaustive_neighbours: false,
+            eager_batch_edges: false,
         };
         let a = pool.install(|| run_arm(env, &kin, &settings, &opts));
         Ok((a.nodes_evaluated, a.timings.total_s))

@@ -147,6 +147,7 @@ pub fn evaluate(
             progress: Some(&report),
             cancel: opts.cancel.as_deref(),
             exhaustive_neighbours: false,
+            eager_batch_edges: false,
         };
         run_arm(env, &kin, &req.planner, &run)
     };

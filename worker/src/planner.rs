@@ -12,6 +12,8 @@
 //!    then edges to them, skipping neighbours whose component is already joined (once the
 //!    node is in the start component, only the few nodes outside it are sought among the k
 //!    nearest, by a rank count instead of the full search: the same neighbours, in order);
+//!    an edge to an earlier batch node whose component is unknown is deferred, and 3b.
+//!    (parallel) checks only the deferred edges that the apply may need (`precheck_deferred`);
 //! 4. *apply* (sequential, in sample order): nodes and unions, stopping at exactly the budget;
 //! 5. *index*: the new nodes enter the goal table (during phase 3, on a task of its own: the
 //!    apply's ids are known in advance) and the configuration forest (during the next batch's
@@ -106,6 +108,13 @@ struct Slot {
 struct Accepted {
     len: usize,
     ids: [u32; MAX_K],
+    /// Bit `i` set: `ids[i]` is an earlier node of the batch whose component the frozen
+    /// roadmap cannot tell, and its edge was not checked with the others: it matters only if
+    /// the two nodes are not yet connected when the apply reaches it (see [`precheck_deferred`]).
+    deferred: u64,
+    /// Deferred edges checked before the apply, and those of them that are free.
+    checked: u64,
+    passed: u64,
     edges: EdgeStats,
     /// Time in the neighbour query, and in the whole task.
     neighbour_ns: u64,
@@ -117,6 +126,9 @@ impl Default for Accepted {
         Self {
             len: 0,
             ids: [NONE; MAX_K],
+            deferred: 0,
+            checked: 0,
+            passed: 0,
             edges: EdgeStats::default(),
             neighbour_ns: 0,
             total_ns: 0,
@@ -162,6 +174,10 @@ pub struct RunOptions<'a> {
     /// Every neighbour query finds all `k` nearest, without the start-component shortcut:
     /// the reference that tests hold the shortcut to (the same results, more slowly).
     pub exhaustive_neighbours: bool,
+    /// Every edge to an earlier node of the batch is checked with the node's other edges,
+    /// none deferred to phase 3b: the reference that tests hold the deferral to (the same
+    /// results, with more edges checked).
+    pub eager_batch_edges: bool,
 }
 
 /// Runs the planner for one arm on the current rayon pool.
@@ -180,8 +196,10 @@ pub fn run_arm(
     let goals = env.goal_count();
     let q0 = [0.0; 6];
     let s0 = kin.shape(&q0);
-    if grid.collides(&s0, &rule) || goals == 0 {
-        return ArmResult::empty(arm, goals, opts.budget, goals > 0);
+    let start_collides = grid.collides(&s0, &rule);
+    if start_collides || goals == 0 {
+        // Nothing is sampled: no node counts as evaluated (throughput figures stay honest).
+        return ArmResult::empty(arm, goals, start_collides);
     }
     let edge = EdgeChecker::new(kin, grid, settings.edge_resolution);
     let cx = WalkContext {
@@ -228,6 +246,8 @@ pub fn run_arm(
     };
     let mut queried: Vec<bool> = Vec::with_capacity(max_new);
     let mut free_base: Vec<u32> = Vec::with_capacity(max_new);
+    let mut slot_base: Vec<u32> = Vec::with_capacity(batch);
+    let mut precheck = PrecheckScratch::default();
     let mut free_emb: Vec<[f64; 8]> = Vec::with_capacity(max_new);
     let mut free_in_start: Vec<bool> = Vec::with_capacity(max_new);
     let mut accepted: Vec<Accepted> = vec![Accepted::default(); max_new];
@@ -320,6 +340,7 @@ pub fn run_arm(
         free_index.clear();
         queried.clear();
         free_base.clear();
+        slot_base.clear();
         let start_root = roadmap.find_frozen(START);
         // The frozen nodes outside the start component: last batch's list, less those that
         // joined it, plus last batch's new nodes that did not.
@@ -346,6 +367,7 @@ pub fn run_arm(
             let in_start = slot.origin_in_start && !settings.connect_linked_walks;
             let mut chain = true;
             let base = free_index.len() as u32;
+            slot_base.push(base);
             for (j, st) in slot.steps.iter().enumerate() {
                 chain &= st.linked;
                 if st.free {
@@ -384,6 +406,7 @@ pub fn run_arm(
             let forest8 = &forest8;
             let free_emb = &free_emb;
             let free_in_start = &free_in_start;
+            let eager_batch_edges = opts.eager_batch_edges;
             let outside = (!opts.exhaustive_neighbours && outside.len() <= OUTSIDE_MAX)
                 .then_some(&outside[..]);
             let batch_out = &batch_out;
@@ -470,6 +493,15 @@ pub fn run_arm(
                             };
                             // Most candidates are already joined: their shapes are never needed.
                             if joined[..*nj].contains(&root) {
+                                return;
+                            }
+                            // A batch node whose component is unknown here is its own root:
+                            // joining it suppresses no other candidate, so its edge can wait
+                            // for the apply, which knows whether it still matters.
+                            if root == nb && nb & BATCH != 0 && !eager_batch_edges {
+                                acc.deferred |= 1 << acc.len;
+                                acc.ids[acc.len] = nb;
+                                acc.len += 1;
                                 return;
                             }
                             let (qn, sn) = if nb & BATCH == 0 {
@@ -572,6 +604,21 @@ pub fn run_arm(
         times.edges_s += phase3 * (all_ns - nb_ns) as f64 / busy;
         times.bookkeeping_s += phase3 * goals_ns as f64 / busy;
 
+        // Phase 3b: the deferred edges to earlier batch nodes that may still matter.
+        let t3b = Instant::now();
+        let deferred = DeferredInputs {
+            roadmap: &roadmap,
+            slots: &slots,
+            slot_base: &slot_base,
+            free_index: &free_index,
+            start_root,
+            remaining: opts.budget - evaluated,
+        };
+        let pre = precheck_deferred(&cx, &deferred, &mut accepted, &mut precheck);
+        edge_stats.edges += pre.edges;
+        edge_stats.configurations += pre.configurations;
+        times.edges_s += t3b.elapsed().as_secs_f64();
+
         // Phase 4: apply in sample order, stopping at exactly the budget.
         let t4 = Instant::now();
         new8.clear();
@@ -619,13 +666,41 @@ pub fn run_arm(
                     } else {
                         &acc.ids[..acc.len]
                     };
-                    for &nb in nbs {
+                    for (i, &nb) in nbs.iter().enumerate() {
                         let other = if nb & BATCH == 0 {
                             nb
                         } else {
                             let (sm, km) = free_index[(nb & !BATCH) as usize];
                             before[sm as usize].ids[km as usize]
                         };
+                        if acc.deferred >> i & 1 == 1 {
+                            // Already connected, the edge would change nothing (`union` of one
+                            // component is a no-op); otherwise its verdict decides as it would
+                            // have. Phase 3b checked every edge that can reach this line.
+                            if roadmap.connected(id, other) {
+                                continue;
+                            }
+                            let pass = if acc.checked >> i & 1 == 1 {
+                                acc.passed >> i & 1 == 1
+                            } else {
+                                debug_assert!(false, "a deferred edge was not prechecked");
+                                let (sm, km) = free_index[(nb & !BATCH) as usize];
+                                let o = &before[sm as usize].steps[km as usize];
+                                edge.check(
+                                    kin,
+                                    grid,
+                                    &rule,
+                                    &st.q,
+                                    &st.shape,
+                                    &o.q,
+                                    &o.shape,
+                                    &mut edge_stats,
+                                )
+                            };
+                            if !pass {
+                                continue;
+                            }
+                        }
                         roadmap.union(id, other);
                     }
                     new8.push((id, free_emb[n]));
@@ -690,6 +765,163 @@ pub fn run_arm(
         witnesses,
         memory,
     )
+}
+
+/// What [`precheck_deferred`] reads of the batch.
+struct DeferredInputs<'a> {
+    roadmap: &'a Roadmap,
+    slots: &'a [Slot],
+    slot_base: &'a [u32],
+    free_index: &'a [(u32, u32)],
+    start_root: u32,
+    /// Samples the apply takes before the budget is spent.
+    remaining: u64,
+}
+
+/// Phase 3b: checks, in parallel, the deferred edges to earlier nodes of the batch that the
+/// apply may need, and records their verdicts in `accepted`.
+///
+/// The apply unions a deferred edge only if its two nodes are not connected when it gets
+/// there. A pass in sample order finds, for every node, whether it is certainly in the start
+/// component at each point of its list of edges (a lower bound: linked to such a node, or
+/// joined to one by an edge checked in phase 3 or found free here); an edge from such a node
+/// to such a node is certainly redundant and is never checked. The first other deferred edge
+/// of each node is checked (in parallel over nodes), and the pass runs again with the new
+/// verdicts, which can only prove more edges redundant; after [`PRECHECK_ROUNDS`] rounds
+/// every remaining one is checked. So every edge the apply can need has a verdict, and the
+/// union-find evolves exactly as if every edge had been checked in phase 3. (The apply's
+/// dropping of linked steps' edges is ignored here: a dropped step is in the start
+/// component through its link, which is all this concludes from it.)
+fn precheck_deferred(
+    cx: &WalkContext<'_>,
+    input: &DeferredInputs<'_>,
+    accepted: &mut [Accepted],
+    scratch: &mut PrecheckScratch,
+) -> EdgeStats {
+    let DeferredInputs {
+        roadmap,
+        slots,
+        slot_base,
+        free_index,
+        start_root,
+        remaining,
+    } = *input;
+    // (Phase 3 checks an edge to a batch node only when it is known to be in the start
+    // component, so an accepted one leads there.)
+    let joins_start = |nb: u32| nb & BATCH != 0 || roadmap.find_frozen(nb) == start_root;
+    let (kin, grid, rule, edge) = (cx.kin, &cx.env.clearance, cx.rule, cx.edge);
+    let mut stats = EdgeStats::default();
+    let PrecheckScratch {
+        lower,
+        todo,
+        verdicts,
+    } = scratch;
+    for round in 0..PRECHECK_ROUNDS {
+        let last = round + 1 == PRECHECK_ROUNDS;
+        lower.clear();
+        lower.resize(free_index.len(), false);
+        todo.clear();
+        let mut left = remaining;
+        'pass: for (si, slot) in slots.iter().enumerate() {
+            let mut prev_in = match slot.origin {
+                Origin::None => false,
+                Origin::Frozen(id) => roadmap.find_frozen(id) == start_root,
+                Origin::Batch { slot: so, step } => lower[(slot_base[so as usize] + step) as usize],
+            };
+            for (j, st) in slot.steps.iter().enumerate() {
+                if left == 0 {
+                    break 'pass;
+                }
+                left -= 1;
+                if !st.free {
+                    continue;
+                }
+                // A walk's steps before its last are free, so step `j` has this flat index.
+                let n = (slot_base[si] + j as u32) as usize;
+                debug_assert_eq!(free_index[n], (si as u32, j as u32));
+                let acc = &accepted[n];
+                let mut inside = st.linked && prev_in;
+                let mut open = false;
+                for (i, &nb) in acc.ids[..acc.len].iter().enumerate() {
+                    let m = (nb & !BATCH) as usize;
+                    if acc.deferred >> i & 1 == 0 {
+                        inside |= joins_start(nb);
+                    } else if acc.checked >> i & 1 == 1 {
+                        inside |= acc.passed >> i & 1 == 1 && lower[m];
+                    } else if !(inside && lower[m]) {
+                        if !open {
+                            todo.push((n as u32, st.linked && prev_in));
+                        }
+                        open = true;
+                        // Unknown: counted as failing, which keeps `inside` a lower bound.
+                    }
+                }
+                lower[n] = inside;
+                prev_in = inside;
+            }
+        }
+        if todo.is_empty() {
+            break;
+        }
+        let (acc_ro, lower_ro) = (&*accepted, &lower[..]);
+        todo.par_iter()
+            .with_max_len(1)
+            .map(|&(n, mut inside)| {
+                let acc = &acc_ro[n as usize];
+                let (sx, jx) = free_index[n as usize];
+                let x = &slots[sx as usize].steps[jx as usize];
+                let (mut checked, mut passed) = (acc.checked, acc.passed);
+                let mut es = EdgeStats::default();
+                for (i, &nb) in acc.ids[..acc.len].iter().enumerate() {
+                    let m = (nb & !BATCH) as usize;
+                    if acc.deferred >> i & 1 == 0 {
+                        inside |= joins_start(nb);
+                        continue;
+                    }
+                    if checked >> i & 1 == 0 {
+                        if inside && lower_ro[m] {
+                            continue;
+                        }
+                        let (sy, jy) = free_index[m];
+                        let y = &slots[sy as usize].steps[jy as usize];
+                        checked |= 1 << i;
+                        if edge.check(kin, grid, rule, &x.q, &x.shape, &y.q, &y.shape, &mut es) {
+                            passed |= 1 << i;
+                        }
+                        if !last {
+                            // One new verdict per node and round: the next pass may prove
+                            // this node's other edges redundant.
+                            break;
+                        }
+                    }
+                    inside |= passed >> i & 1 == 1 && lower_ro[m];
+                }
+                (checked, passed, es)
+            })
+            .collect_into_vec(verdicts);
+        for (&(n, _), &(checked, passed, es)) in todo.iter().zip(verdicts.iter()) {
+            let acc = &mut accepted[n as usize];
+            acc.checked = checked;
+            acc.passed = passed;
+            stats.edges += es.edges;
+            stats.configurations += es.configurations;
+        }
+    }
+    stats
+}
+
+/// Passes of [`precheck_deferred`]; the last checks every edge still open.
+const PRECHECK_ROUNDS: usize = 6;
+
+/// Buffers of [`precheck_deferred`], kept across batches.
+#[derive(Default)]
+struct PrecheckScratch {
+    /// Whether each node of the batch is certainly in the start component after its edges.
+    lower: Vec<bool>,
+    /// Nodes with a deferred edge to check, and whether their link puts them in the start.
+    todo: Vec<(u32, bool)>,
+    /// Each such node's `(checked, passed)` masks and edge counters.
+    verdicts: Vec<(u64, u64, EdgeStats)>,
 }
 
 /// Rough heap use of the configuration kd-forest (points, ids, nodes with their boxes, the

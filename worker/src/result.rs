@@ -83,7 +83,7 @@ pub struct ArmResult {
 }
 
 impl ArmResult {
-    pub(crate) fn empty(arm: Arm, goals: usize, budget: u64, start_collides: bool) -> Self {
+    pub(crate) fn empty(arm: Arm, goals: usize, start_collides: bool) -> Self {
         Self {
             arm,
             rvdsa_sr: 0.0,
@@ -93,7 +93,7 @@ impl ArmResult {
             reached_cells: 0,
             reached_voxels: 0,
             goal_voxels: goals,
-            nodes_evaluated: budget,
+            nodes_evaluated: 0,
             roadmap_nodes: 0,
             start_component_nodes: 0,
             components: 0,

@@ -97,6 +97,12 @@ impl Roadmap {
         x
     }
 
+    /// Whether `a` and `b` are in one component.
+    #[inline]
+    pub fn connected(&mut self, a: u32, b: u32) -> bool {
+        self.find(a) == self.find(b)
+    }
+
     /// Whether `x` is connected to the start node.
     pub fn in_start(&self, x: u32) -> bool {
         self.find_frozen(x) == self.find_frozen(START)

@@ -285,6 +285,8 @@ fn a_colliding_start_scores_zero_with_a_flag() {
     for a in &e.arms {
         assert!(a.start_collides);
         assert_eq!(a.rvdsa_sr, 0.0);
+        // Nothing was sampled.
+        assert_eq!((a.nodes_evaluated, a.roadmap_nodes), (0, 0));
     }
     assert_eq!(e.rvdsa_sr, 0.0);
 }
@@ -576,6 +578,7 @@ fn the_neighbour_shortcut_changes_nothing() {
                 progress: None,
                 cancel: None,
                 exhaustive_neighbours: exhaustive,
+                eager_batch_edges: false,
             };
             let a = pool.install(|| run_arm(synthetic(n), &kin, &settings, &opts));
             let mut v = serde_json::to_value(&a).unwrap();
@@ -590,5 +593,104 @@ fn the_neighbour_shortcut_changes_nothing() {
             settings.max_neighbours,
             settings.batch_size
         );
+    }
+}
+
+/// Deferring the edges to earlier nodes of the batch whose component the frozen roadmap
+/// cannot tell (phase 3b checks only those the apply may need) changes nothing but the edge
+/// counters: every other field of every arm's result, witnesses and convergence included,
+/// equals that of checking them all with the node's other edges, for each strategy, for
+/// batches of 1, 256 and 2048, small `k`, and with linked walk steps queried and no origin
+/// refresh. And it checks fewer edges. (Debug builds also assert that the apply never meets
+/// a deferred edge that matters without a verdict.)
+#[test]
+fn deferred_batch_edges_change_nothing_but_the_edge_count() {
+    use dexopt_worker::planner::{RunOptions, run_arm};
+    let cases = [
+        (0, Strategy::Combined, PlannerSettings::default(), 3_000),
+        (2, Strategy::Combined, PlannerSettings::default(), 12_000),
+        (4, Strategy::JacobianOnly, PlannerSettings::default(), 6_000),
+        (1, Strategy::RandomOnly, PlannerSettings::default(), 6_000),
+        (
+            3,
+            Strategy::Combined,
+            PlannerSettings {
+                max_neighbours: 3,
+                ..PlannerSettings::default()
+            },
+            6_000,
+        ),
+        (
+            1,
+            Strategy::Combined,
+            PlannerSettings {
+                batch_size: 1,
+                ..PlannerSettings::default()
+            },
+            3_000,
+        ),
+        (
+            3,
+            Strategy::Combined,
+            PlannerSettings {
+                batch_size: 2048,
+                ..PlannerSettings::default()
+            },
+            6_000,
+        ),
+        (
+            2,
+            Strategy::Combined,
+            PlannerSettings {
+                connect_linked_walks: true,
+                refresh_origins: false,
+                ..PlannerSettings::default()
+            },
+            6_000,
+        ),
+    ];
+    let pool = thread_pool(2).unwrap();
+    for (n, strategy, settings, budget) in cases {
+        let settings = PlannerSettings {
+            strategy,
+            ..settings
+        };
+        for arm in dexopt_common::robot::Arm::BOTH {
+            let kin = ArmKinematics::new(
+                &RobotModel::default(),
+                arm,
+                Design::new([20.0, 20.0, 30.0]).unwrap(),
+            );
+            let result = |eager: bool| {
+                let opts = RunOptions {
+                    budget,
+                    seed: 5,
+                    checkpoints: vec![budget / 7, budget / 3, budget],
+                    witnesses: true,
+                    progress: None,
+                    cancel: None,
+                    exhaustive_neighbours: false,
+                    eager_batch_edges: eager,
+                };
+                let a = pool.install(|| run_arm(synthetic(n), &kin, &settings, &opts));
+                let mut v = serde_json::to_value(&a).unwrap();
+                let edges = (a.edges_checked, a.edge_configurations_checked);
+                v["timings"] = 0.into();
+                v["memory_bytes"] = 0.into();
+                v["edges_checked"] = 0.into();
+                v["edge_configurations_checked"] = 0.into();
+                (format!("{v}{:?}", a.witnesses), edges)
+            };
+            let ((deferred, fewer), (eager, all)) = (result(false), result(true));
+            let what = format!(
+                "synthetic-{n} {arm:?} {strategy:?} k<={} batch {}",
+                settings.max_neighbours, settings.batch_size
+            );
+            assert_eq!(deferred, eager, "{what}");
+            assert!(
+                fewer.0 <= all.0 && fewer.1 <= all.1,
+                "{what}: {fewer:?} > {all:?}"
+            );
+        }
     }
 }
