@@ -150,7 +150,14 @@ impl Asa {
         let mut next = state.clone();
         next.iteration = iteration;
         let c = candidate.to_array();
-        next.history.push((c, value));
+        let ri = self.settings.reanneal_interval;
+        // Only re-annealing reads the history, and the state is stored with every iteration:
+        // without it the history would grow by one pair per iteration for the whole run.
+        if ri > 0 {
+            next.history.push((c, value));
+        } else {
+            next.history.clear();
+        }
         if accept {
             next.current = c;
             next.current_value = value;
@@ -160,7 +167,6 @@ impl Asa {
             next.best = c;
             next.best_value = value;
         }
-        let ri = self.settings.reanneal_interval;
         if ri > 0 && iteration.is_multiple_of(ri) {
             self.reanneal(&mut next, iteration);
         }
@@ -200,6 +206,9 @@ impl Asa {
         }
         let smax = s.iter().cloned().fold(0.0, f64::max);
         if smax <= 0.0 {
+            // No dimension matters (e.g. every value 0): nothing to learn, start afresh
+            // rather than keep a history that would only grow.
+            state.history.clear();
             return;
         }
         for i in 0..3 {
@@ -256,6 +265,29 @@ mod tests {
         // Better is always accepted and becomes the best.
         let (n, acc) = asa.decide(&st, 5, c, 0.3);
         assert!(acc && n.best_value == 0.3 && n.current == c.to_array());
+    }
+
+    /// The state is stored with every iteration: it must not grow with the run.
+    #[test]
+    fn the_state_stays_small_over_a_long_run() {
+        for (reanneal, bound) in [(0, 0), (10, 18)] {
+            let settings = AsaSettings {
+                reanneal_interval: reanneal,
+                ..AsaSettings::default()
+            };
+            let asa = Asa::new(settings, 3);
+            let mut st = asa.initial_state(asa.initial(), 0.0);
+            for i in 1..=2_000 {
+                let c = asa.candidate(&st, i);
+                // Flat values (no sensitivity) half the time, the worst case for the history.
+                let v = if i < 1_000 { 0.0 } else { c.d1 * 1e-3 };
+                st = asa.decide(&st, i, c, v).0;
+                assert!(
+                    st.history.len() <= bound,
+                    "reanneal {reanneal}, iteration {i}"
+                );
+            }
+        }
     }
 
     #[test]

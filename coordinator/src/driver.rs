@@ -17,7 +17,7 @@ use std::time::{Duration, Instant};
 use dexopt_common::robot::Design;
 use dexopt_worker::Objective;
 use tokio::sync::mpsc;
-use tracing::{debug, info};
+use tracing::{debug, info, warn};
 
 use crate::asa::{Asa, AsaState};
 use crate::error::{CoordinatorError, Result};
@@ -53,14 +53,17 @@ pub async fn drive<S: Storage>(
     let iterations = store.iterations(hub.run_id).await?;
     let mut known: HashMap<(u64, String, String), f64> = HashMap::new();
     let mut generated: HashMap<u64, u64> = HashMap::new();
-    let mut seen_designs: HashMap<(u64, String), ()> = HashMap::new();
+    // The candidate number each stored (iteration, design) was given: a resumed run gives a
+    // design it generates again the same number.
+    let mut numbered: HashMap<(u64, String), u64> = HashMap::new();
     for e in store.evaluations(hub.run_id).await? {
         let key = EvaluationRecord::design_key(&e.design);
-        if seen_designs
-            .insert((e.iteration, key.clone()), ())
-            .is_none()
+        if let std::collections::hash_map::Entry::Vacant(v) =
+            numbered.entry((e.iteration, key.clone()))
         {
-            *generated.entry(e.iteration).or_default() += 1;
+            v.insert(e.candidate);
+            let g = generated.entry(e.iteration).or_default();
+            *g = (*g).max(e.candidate + 1);
         }
         known.insert(
             (e.iteration, key, e.anatomy_hash.clone()),
@@ -111,11 +114,15 @@ pub async fn drive<S: Storage>(
                 Some(s) => asa.candidate(s, i),
             };
             let key = EvaluationRecord::design_key(&design.to_array());
-            let candidate = {
-                let c = generated.entry(i).or_default();
-                let n = *c;
-                *c += 1;
-                n
+            let candidate = match numbered.get(&(i, key.clone())) {
+                Some(&n) => n,
+                None => {
+                    let c = generated.entry(i).or_default();
+                    let n = *c;
+                    *c += 1;
+                    numbered.insert((i, key.clone()), n);
+                    n
+                }
             };
             let mut values = vec![None; n_anat];
             for (pos, (hash, _)) in hub.anatomies.iter().enumerate() {
@@ -161,11 +168,17 @@ pub async fn drive<S: Storage>(
                 state: serde_json::to_string(&new_state).expect("state serialises"),
                 created_ms: now_ms(),
             };
-            store.insert_iteration(&rec).await?;
-            hub.decided
-                .lock()
-                .unwrap()
-                .insert(i, EvaluationRecord::design_key(&rec.candidate));
+            {
+                // With the service's submissions shut out (see `Hub::decision`), so that a
+                // late result of a discarded candidate is either marked by this transaction
+                // or sees the decision.
+                let _decision = hub.decision.write().await;
+                store.insert_iteration(&rec).await?;
+                hub.decided
+                    .lock()
+                    .unwrap()
+                    .insert(i, EvaluationRecord::design_key(&rec.candidate));
+            }
             let regenerate = i == 0 || asa.changes_generation(accepted, i);
             if regenerate {
                 let mut sch = hub.scheduler.lock().unwrap();
@@ -173,7 +186,7 @@ pub async fn drive<S: Storage>(
                     for (pos, v) in p.values.iter().enumerate() {
                         if v.is_none() {
                             let key = EvaluationRecord::design_key(&p.design.to_array());
-                            sch.cancel(&crate::hub::job_id(p.iteration, pos, &key));
+                            sch.cancel(&hub.job_id(p.iteration, pos, &key));
                         }
                     }
                 }
@@ -238,6 +251,20 @@ pub async fn drive<S: Storage>(
                     attempts,
                     error,
                 } => {
+                    // Only a job the optimiser still waits for can stop the run: one of a
+                    // discarded candidate would never have run sequentially.
+                    let wanted = crate::hub::parse_job_id(&job_id).is_some_and(|k| {
+                        window.iter().any(|p| {
+                            p.iteration == k.iteration
+                                && p.values.get(k.pos).is_some_and(Option::is_none)
+                                && EvaluationRecord::design_key(&p.design.to_array())
+                                    == k.design_key
+                        })
+                    });
+                    if !wanted {
+                        warn!(job = %job_id, attempts, error = %error, "a job no longer needed failed for good; ignored");
+                        continue;
+                    }
                     return Err(CoordinatorError::JobFailed {
                         job: job_id,
                         attempts,

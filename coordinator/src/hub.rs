@@ -48,6 +48,9 @@ pub type ProgressFn = Box<dyn Fn(&Progress) + Send>;
 pub struct Hub {
     pub run_id: i64,
     pub run_name: String,
+    /// Prefix of this run's job ids ([`run_tag`]): a result or heartbeat for another run's
+    /// job is refused, not stored under this one.
+    pub run_tag: String,
     pub settings: RunSettings,
     /// Anatomy blobs by hash, in run order.
     pub anatomies: Vec<(String, Arc<Vec<u8>>)>,
@@ -57,6 +60,11 @@ pub struct Hub {
     /// The decided candidate of every decided iteration (design key), for marking late
     /// results of discarded candidates as speculative.
     pub decided: Mutex<HashMap<u64, String>>,
+    /// Held for reading by a submission from its `is_discarded` test to its insert, and for
+    /// writing by the driver while it stores a decision and records it in `decided`: so a
+    /// result is either stored before the decision's transaction (which marks it
+    /// speculative) or tested after `decided` has the decision.
+    pub decision: tokio::sync::RwLock<()>,
     pub progress: Mutex<Progress>,
     pub heartbeat_ms: u64,
 }
@@ -104,7 +112,7 @@ impl Hub {
     ) -> JobSpec {
         let key = EvaluationRecord::design_key(&design.to_array());
         JobSpec {
-            job_id: job_id(iteration, pos, &key),
+            job_id: self.job_id(iteration, pos, &key),
             run: self.run_name.clone(),
             iteration,
             candidate,
@@ -119,6 +127,11 @@ impl Hub {
         }
     }
 
+    /// The id of the job for `(iteration, anatomy position, design key)`.
+    pub fn job_id(&self, iteration: u64, pos: usize, design_key: &str) -> String {
+        job_id(&self.run_tag, iteration, pos, design_key)
+    }
+
     /// Whether a result for `(iteration, design)` belongs to a discarded candidate.
     pub fn is_discarded(&self, iteration: u64, design_key: &str) -> bool {
         self.decided
@@ -129,18 +142,52 @@ impl Hub {
     }
 }
 
-/// `i<iteration>-a<anatomy position>-<design key>`: stable across coordinator restarts.
-pub fn job_id(iteration: u64, pos: usize, design_key: &str) -> String {
-    format!("i{iteration}-a{pos}-{design_key}")
+/// `r` and 12 hex digits of SHA-256 over the run's name and the identity of its settings
+/// (all but the iteration count, which a resume may extend): the same for every restart of
+/// one run, different for another run on the same deployment (another name, or other
+/// settings), whose jobs can otherwise have the same iteration, anatomy and design.
+pub fn run_tag(name: &str, settings: &RunSettings) -> String {
+    use sha2::{Digest, Sha256};
+    let mut h = Sha256::new();
+    h.update(name.as_bytes());
+    h.update([0]);
+    h.update(serde_json::to_string(&settings.identity()).expect("settings serialise"));
+    let d = h.finalize();
+    format!("r{}", hex::encode(&d[..6]))
 }
 
-/// Parses a job id into `(iteration, anatomy position, design key)`.
-pub fn parse_job_id(id: &str) -> Option<(u64, usize, String)> {
-    let rest = id.strip_prefix('i')?;
-    let (it, rest) = rest.split_once("-a")?;
-    let (pos, key) = rest.split_once('-')?;
-    if key.len() != 48 || !key.bytes().all(|b| b.is_ascii_hexdigit()) {
+/// `<run tag>-i<iteration>-a<anatomy position>-<design key>`: stable across coordinator
+/// restarts.
+pub fn job_id(run_tag: &str, iteration: u64, pos: usize, design_key: &str) -> String {
+    format!("{run_tag}-i{iteration}-a{pos}-{design_key}")
+}
+
+/// A parsed job id.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct JobKey {
+    pub run_tag: String,
+    pub iteration: u64,
+    pub pos: usize,
+    pub design_key: String,
+}
+
+/// Parses a job id (see [`job_id`]).
+pub fn parse_job_id(id: &str) -> Option<JobKey> {
+    let (tag, rest) = id.split_once('-')?;
+    let hex = |s: &str, n: usize| s.len() == n && s.bytes().all(|b| b.is_ascii_hexdigit());
+    if !tag.strip_prefix('r').is_some_and(|t| hex(t, 12)) {
         return None;
     }
-    Some((it.parse().ok()?, pos.parse().ok()?, key.to_string()))
+    let rest = rest.strip_prefix('i')?;
+    let (it, rest) = rest.split_once("-a")?;
+    let (pos, key) = rest.split_once('-')?;
+    if !hex(key, 48) {
+        return None;
+    }
+    Some(JobKey {
+        run_tag: tag.to_string(),
+        iteration: it.parse().ok()?,
+        pos: pos.parse().ok()?,
+        design_key: key.to_string(),
+    })
 }

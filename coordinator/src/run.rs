@@ -75,6 +75,11 @@ pub async fn open_run<S: Storage>(
             detail,
         });
     }
+    if stored.iterations != settings.iterations {
+        // A resume with another iteration count (the identity matched): the report and a
+        // later resume read the count from here.
+        store.set_run_settings(rec.id, &json).await?;
+    }
     if rec.status != "running" {
         store.set_run_status(rec.id, "running", None).await?;
     }
@@ -89,12 +94,14 @@ pub async fn open_run<S: Storage>(
     let hub = Hub {
         run_id: rec.id,
         run_name: name.to_string(),
+        run_tag: crate::hub::run_tag(name, &settings),
         settings,
         anatomies,
         scheduler: Mutex::new(Scheduler::new(lease, timing.max_failures)),
         events: tx,
         finished: AtomicBool::new(false),
         decided: Mutex::new(HashMap::new()),
+        decision: tokio::sync::RwLock::new(()),
         progress: Mutex::new(Progress::default()),
         heartbeat_ms: timing.heartbeat_ms,
     };

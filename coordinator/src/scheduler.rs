@@ -39,8 +39,19 @@ pub struct WorkerInfo {
 /// What a reported failure led to.
 #[derive(Clone, Debug, PartialEq, Eq)]
 pub enum FailureOutcome {
-    Requeued { failures: u32 },
-    GaveUp { failures: u32, error: String },
+    Requeued {
+        failures: u32,
+    },
+    GaveUp {
+        failures: u32,
+        error: String,
+    },
+    /// The job was cancelled (a discarded candidate): dropped, not retried.
+    Dropped,
+    /// The reporting worker does not hold the job's lease (it expired and went elsewhere):
+    /// ignored, so a stale report cannot count against the job or re-queue it under its
+    /// new holder.
+    NotHolder,
     Unknown,
 }
 
@@ -72,6 +83,10 @@ pub struct Scheduler {
     queue: BTreeSet<((u64, u32), String)>,
     workers: HashMap<String, WorkerInfo>,
     next_worker: u64,
+    /// Distinguishes this coordinator process's worker ids from a predecessor's: a worker
+    /// still using an id from before a restart gets `NotFound` and registers again, instead
+    /// of being taken for the new worker that drew the same counter.
+    epoch: String,
     lease_timeout: Duration,
     max_failures: u32,
     done: u64,
@@ -88,6 +103,13 @@ impl Scheduler {
             queue: BTreeSet::new(),
             workers: HashMap::new(),
             next_worker: 1,
+            epoch: {
+                let t = std::time::SystemTime::now()
+                    .duration_since(std::time::UNIX_EPOCH)
+                    .map_or(0, |d| d.as_nanos() as u64);
+                let x = dexopt_common::rng::mix64(t ^ (u64::from(std::process::id()) << 32));
+                format!("{:06x}", x & 0xff_ffff)
+            },
             lease_timeout,
             max_failures: max_failures.max(1),
             done: 0,
@@ -98,7 +120,7 @@ impl Scheduler {
     }
 
     pub fn register(&mut self, name: &str, cores: u32, slots: u32) -> String {
-        let id = format!("w{}-{}", self.next_worker, name);
+        let id = format!("w{}.{}-{}", self.next_worker, self.epoch, name);
         self.next_worker += 1;
         self.workers.insert(
             id.clone(),
@@ -281,13 +303,20 @@ impl Scheduler {
     }
 
     /// A worker reports that a job failed: re-queued, or given up after `max_failures`.
-    pub fn fail(&mut self, job_id: &str, error: &str) -> FailureOutcome {
+    pub fn fail(&mut self, job_id: &str, worker: &str, error: &str) -> FailureOutcome {
         let max = self.max_failures;
         let Some(j) = self.jobs.get_mut(job_id) else {
             return FailureOutcome::Unknown;
         };
-        if matches!(j.state, JobState::Done | JobState::Failed) {
-            return FailureOutcome::Unknown;
+        match &j.state {
+            JobState::Done | JobState::Failed => return FailureOutcome::Unknown,
+            JobState::Leased { worker: w, .. } if w == worker => {}
+            _ => return FailureOutcome::NotHolder,
+        }
+        if j.cancelled {
+            // Nobody needs it: a discarded speculative candidate must not end the run.
+            self.jobs.remove(job_id);
+            return FailureOutcome::Dropped;
         }
         j.failures += 1;
         j.last_error = error.to_string();
@@ -400,18 +429,33 @@ mod tests {
         s.enqueue(job("x"), (1, 0));
         s.lease(&w, 1);
         assert_eq!(
-            s.fail("x", "boom"),
+            s.fail("x", &w, "boom"),
             FailureOutcome::Requeued { failures: 1 }
         );
+        // Queued again: a report now is stale.
+        assert_eq!(s.fail("x", &w, "late"), FailureOutcome::NotHolder);
         s.lease(&w, 1);
+        assert_eq!(s.fail("x", "w99-other", "?"), FailureOutcome::NotHolder);
         assert_eq!(
-            s.fail("x", "boom again"),
+            s.fail("x", &w, "boom again"),
             FailureOutcome::GaveUp {
                 failures: 2,
                 error: "boom again".into()
             }
         );
-        assert_eq!(s.fail("nope", "?"), FailureOutcome::Unknown);
+        assert_eq!(s.fail("nope", &w, "?"), FailureOutcome::Unknown);
+        // A cancelled job that fails is dropped, however often it failed before.
+        s.enqueue(job("z"), (3, 0));
+        s.lease(&w, 1);
+        assert_eq!(
+            s.fail("z", &w, "boom"),
+            FailureOutcome::Requeued { failures: 1 }
+        );
+        s.lease(&w, 1);
+        s.cancel("z");
+        assert_eq!(s.fail("z", &w, "boom"), FailureOutcome::Dropped);
+        assert!(s.spec("z").is_none());
+        assert_eq!(s.counts().failed, 1, "x only");
         s.enqueue(job("y"), (2, 0));
         s.lease(&w, 1);
         s.cancel("y");

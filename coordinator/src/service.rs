@@ -10,10 +10,10 @@ use dexopt_proto::v1::coordinator_server::Coordinator;
 use dexopt_worker::convert::{SubmittedResult, check_hash, design_to};
 use tokio_stream::Stream;
 use tonic::{Request, Response, Status};
-use tracing::{info, warn};
+use tracing::{debug, info, warn};
 
 use crate::asa::evaluation_seed;
-use crate::hub::{DriverEvent, Hub, parse_job_id};
+use crate::hub::{DriverEvent, Hub, JobKey, parse_job_id};
 use crate::scheduler::FailureOutcome;
 use crate::storage::{EvaluationRecord, Inserted, Storage, now_ms};
 
@@ -66,7 +66,8 @@ impl<S: Storage> CoordinatorService<S> {
         let hub = &self.hub;
         match parse_job_id(job_id) {
             None => true,
-            Some((iteration, pos, _)) => {
+            Some(k) if k.run_tag != hub.run_tag => true,
+            Some(JobKey { iteration, pos, .. }) => {
                 hub.is_finished()
                     || iteration > hub.settings.iterations
                     || pos >= hub.anatomies.len()
@@ -175,9 +176,21 @@ impl<S: Storage> Coordinator for CoordinatorService<S> {
         let r = SubmittedResult::try_from(req.into_inner())?;
         // The job id names the iteration, anatomy and design; check the submission against
         // what the run would have asked for (so results survive a coordinator restart).
-        let (iteration, pos, key) = parse_job_id(&r.job_id)
-            .ok_or_else(|| Status::not_found(format!("unknown job '{}'", r.job_id)))?;
+        let short: String = r.job_id.chars().take(120).collect();
+        let JobKey {
+            run_tag,
+            iteration,
+            pos,
+            design_key: key,
+        } = parse_job_id(&r.job_id)
+            .ok_or_else(|| Status::not_found(format!("unknown job '{short}'")))?;
         let hub = &self.hub;
+        if run_tag != hub.run_tag {
+            return Err(Status::not_found(format!(
+                "job '{short}' belongs to another run (this is run '{}', tag {})",
+                hub.run_name, hub.run_tag
+            )));
+        }
         if iteration > hub.settings.iterations || pos >= hub.anatomies.len() {
             return Err(Status::not_found(format!("unknown job '{}'", r.job_id)));
         }
@@ -195,6 +208,7 @@ impl<S: Storage> Coordinator for CoordinatorService<S> {
         if r.seed != evaluation_seed(hub.settings.seed, iteration) {
             return Err(Status::invalid_argument("seed: does not match the job"));
         }
+        let decision = hub.decision.read().await;
         let candidate = hub
             .scheduler
             .lock()
@@ -226,6 +240,7 @@ impl<S: Storage> Coordinator for CoordinatorService<S> {
             .insert_evaluation(&rec)
             .await
             .map_err(|e| Status::unavailable(format!("storage: {e}")))?;
+        drop(decision);
         hub.scheduler.lock().unwrap().complete(&r.job_id);
         match outcome {
             Inserted::New => {
@@ -262,10 +277,21 @@ impl<S: Storage> Coordinator for CoordinatorService<S> {
         let r = req.into_inner();
         self.known_worker(&r.worker_id)?;
         let error: String = r.error.chars().take(2000).collect();
-        let outcome = self.hub.scheduler.lock().unwrap().fail(&r.job_id, &error);
+        let outcome = self
+            .hub
+            .scheduler
+            .lock()
+            .unwrap()
+            .fail(&r.job_id, &r.worker_id, &error);
         match outcome {
             FailureOutcome::Unknown => {
                 return Err(Status::not_found(format!("unknown job '{}'", r.job_id)));
+            }
+            FailureOutcome::Dropped => {
+                debug!(job = %r.job_id, error = %error, "a cancelled job failed; dropped");
+            }
+            FailureOutcome::NotHolder => {
+                debug!(job = %r.job_id, worker = %r.worker_id, "failure report from a worker that no longer holds the job; ignored");
             }
             FailureOutcome::Requeued { failures } => {
                 warn!(job = %r.job_id, failures, error = %error, "job failed; re-queued");

@@ -88,6 +88,19 @@ impl RunSettings {
         if self.anatomies.is_empty() {
             return bad("anatomies", "at least one anatomy is needed");
         }
+        // One job per anatomy and candidate: the same anatomy twice would weigh it double
+        // and give two positions one result (jobs are matched by content hash).
+        for (i, a) in self.anatomies.iter().enumerate() {
+            if let Some(first) = self.anatomies[..i].iter().find(|b| b.hash == a.hash) {
+                return Err(CoordinatorError::InvalidSetting {
+                    field: "anatomies",
+                    reason: format!(
+                        "'{}' and '{}' are the same anatomy (content hash {}); list each once",
+                        first.name, a.name, a.hash
+                    ),
+                });
+            }
+        }
         if self.budget.initial == 0 {
             return bad("initial_budget", "must be at least 1");
         }
@@ -136,5 +149,42 @@ impl RunSettings {
             }
         }
         Some("settings differ".into())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn settings(anatomies: &[(&str, &str)]) -> RunSettings {
+        RunSettings {
+            anatomies: anatomies
+                .iter()
+                .map(|&(name, hash)| RunAnatomy {
+                    name: name.into(),
+                    hash: hash.into(),
+                })
+                .collect(),
+            iterations: 3,
+            seed: 1,
+            budget: BudgetSchedule {
+                initial: 100,
+                step: 0,
+            },
+            planner: PlannerSettings::default(),
+            objective: Objective::Rvdsa,
+            asa: AsaSettings::default(),
+        }
+    }
+
+    /// Two names for one anatomy would make two jobs per candidate that one result fills.
+    #[test]
+    fn the_same_anatomy_twice_is_refused() {
+        assert!(settings(&[("a", "h1"), ("b", "h2")]).validate().is_ok());
+        let err = settings(&[("a", "h1"), ("b", "h2"), ("c", "h1")])
+            .validate()
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("'a' and 'c' are the same anatomy"), "{err}");
     }
 }

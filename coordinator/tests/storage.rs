@@ -77,6 +77,14 @@ async fn suite<S: Storage>(s: S) {
         (r2.status.as_str(), r2.error.as_deref()),
         ("failed", Some("boom"))
     );
+    s.set_run_settings(r.id, "{\"a\":3}").await.unwrap();
+    let r3 = s.get_run("alpha").await.unwrap().unwrap();
+    assert_eq!((r3.id, r3.settings.as_str()), (r.id, "{\"a\":3}"));
+    assert_eq!(
+        s.get_run("beta").await.unwrap().unwrap().settings,
+        "{}",
+        "only that run"
+    );
 
     // Anatomies.
     let blob: Vec<u8> = (0..100_000u32).map(|i| (i * 7 % 251) as u8).collect();

@@ -150,7 +150,7 @@ async fn bad_and_unauthenticated_requests_are_refused() {
     let key = dexopt_coordinator::storage::EvaluationRecord::design_key(&design.to_array());
     let good = pb::SubmitRequest {
         worker_id: worker_id.clone(),
-        job_id: dexopt_coordinator::hub::job_id(0, 0, &key),
+        job_id: hub.job_id(0, 0, &key),
         design: Some(pb::Design {
             d1: design.d1,
             d2: design.d2,
@@ -179,6 +179,9 @@ async fn bad_and_unauthenticated_requests_are_refused() {
         result_json: "{}".into(),
     };
     type Mutation = Box<dyn Fn(&mut pb::SubmitRequest)>;
+    let late_job = hub.job_id(99, 0, &"0".repeat(48));
+    let foreign_job = dexopt_coordinator::hub::job_id("r000000000000", 0, 0, &key);
+    assert_ne!(foreign_job, good.job_id);
     let variants: Vec<(Mutation, Code)> = vec![
         (
             Box::new(|r| r.design.as_mut().unwrap().d1 = f64::NAN),
@@ -219,10 +222,23 @@ async fn bad_and_unauthenticated_requests_are_refused() {
         ),
         (Box::new(|r| r.job_id = "nonsense".into()), Code::NotFound),
         (
-            Box::new(|r| r.job_id = dexopt_coordinator::hub::job_id(99, 0, &"0".repeat(48))),
+            Box::new(move |r| r.job_id = late_job.clone()),
+            Code::NotFound,
+        ),
+        // Another run's job (same iteration, anatomy and design: another run tag).
+        (
+            Box::new(move |r| r.job_id = foreign_job.clone()),
             Code::NotFound,
         ),
         (Box::new(|r| r.worker_id.clear()), Code::InvalidArgument),
+        (
+            Box::new(|r| r.worker_id = "w".repeat(100_000)),
+            Code::InvalidArgument,
+        ),
+        (
+            Box::new(|r| r.job_id = "i".repeat(100_000)),
+            Code::InvalidArgument,
+        ),
     ];
     for (i, (mutate, want)) in variants.iter().enumerate() {
         let mut r = good.clone();

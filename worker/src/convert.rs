@@ -175,14 +175,28 @@ pub struct SubmittedResult {
 /// The largest accepted result document.
 pub const MAX_RESULT_JSON: usize = 1 << 20;
 
+/// The longest accepted worker or job id (ours are far shorter: a job id is ~80 bytes).
+pub const MAX_ID_LEN: usize = 512;
+
 impl TryFrom<pb::SubmitRequest> for SubmittedResult {
     type Error = Status;
     fn try_from(r: pb::SubmitRequest) -> Result<Self, Status> {
         if r.worker_id.is_empty() {
             return Err(invalid("worker_id", "missing"));
         }
+        // Both are stored or echoed: bounded, so a broken client cannot bloat the database
+        // or the logs.
+        if r.worker_id.len() > MAX_ID_LEN {
+            return Err(invalid(
+                "worker_id",
+                format!("longer than {MAX_ID_LEN} bytes"),
+            ));
+        }
         if r.job_id.is_empty() {
             return Err(invalid("job_id", "missing"));
+        }
+        if r.job_id.len() > MAX_ID_LEN {
+            return Err(invalid("job_id", format!("longer than {MAX_ID_LEN} bytes")));
         }
         check_hash("anatomy_hash", &r.anatomy_hash)?;
         let design = design_from("design", r.design.as_ref())?;

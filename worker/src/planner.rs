@@ -115,6 +115,8 @@ struct Accepted {
     /// Deferred edges checked before the apply, and those of them that are free.
     checked: u64,
     passed: u64,
+    /// Bit `i` set: `ids[i]` was checked in phase 3 and leads into the start component.
+    joins: u64,
     edges: EdgeStats,
     /// Time in the neighbour query, and in the whole task.
     neighbour_ns: u64,
@@ -129,6 +131,7 @@ impl Default for Accepted {
             deferred: 0,
             checked: 0,
             passed: 0,
+            joins: 0,
             edges: EdgeStats::default(),
             neighbour_ns: 0,
             total_ns: 0,
@@ -522,6 +525,9 @@ pub fn run_arm(
                                 &sn,
                                 &mut acc.edges,
                             ) {
+                                if root == start_root {
+                                    acc.joins |= 1 << acc.len;
+                                }
                                 acc.ids[acc.len] = nb;
                                 acc.len += 1;
                                 joined[*nj] = root;
@@ -806,11 +812,11 @@ fn precheck_deferred(
         start_root,
         remaining,
     } = *input;
-    // (Phase 3 checks an edge to a batch node only when it is known to be in the start
-    // component, so an accepted one leads there.)
-    let joins_start = |nb: u32| nb & BATCH != 0 || roadmap.find_frozen(nb) == start_root;
     let (kin, grid, rule, edge) = (cx.kin, &cx.env.clearance, cx.rule, cx.edge);
     let mut stats = EdgeStats::default();
+    if accepted[..free_index.len()].iter().all(|a| a.deferred == 0) {
+        return stats;
+    }
     let PrecheckScratch {
         lower,
         todo,
@@ -841,11 +847,16 @@ fn precheck_deferred(
                 debug_assert_eq!(free_index[n], (si as u32, j as u32));
                 let acc = &accepted[n];
                 let mut inside = st.linked && prev_in;
+                if acc.deferred == 0 {
+                    lower[n] = inside || acc.joins != 0;
+                    prev_in = lower[n];
+                    continue;
+                }
                 let mut open = false;
                 for (i, &nb) in acc.ids[..acc.len].iter().enumerate() {
                     let m = (nb & !BATCH) as usize;
                     if acc.deferred >> i & 1 == 0 {
-                        inside |= joins_start(nb);
+                        inside |= acc.joins >> i & 1 == 1;
                     } else if acc.checked >> i & 1 == 1 {
                         inside |= acc.passed >> i & 1 == 1 && lower[m];
                     } else if !(inside && lower[m]) {
@@ -864,41 +875,49 @@ fn precheck_deferred(
             break;
         }
         let (acc_ro, lower_ro) = (&*accepted, &lower[..]);
-        todo.par_iter()
-            .with_max_len(1)
-            .map(|&(n, mut inside)| {
-                let acc = &acc_ro[n as usize];
-                let (sx, jx) = free_index[n as usize];
-                let x = &slots[sx as usize].steps[jx as usize];
-                let (mut checked, mut passed) = (acc.checked, acc.passed);
-                let mut es = EdgeStats::default();
-                for (i, &nb) in acc.ids[..acc.len].iter().enumerate() {
-                    let m = (nb & !BATCH) as usize;
-                    if acc.deferred >> i & 1 == 0 {
-                        inside |= joins_start(nb);
+        let check_node = |&(n, mut inside): &(u32, bool)| {
+            let acc = &acc_ro[n as usize];
+            let (sx, jx) = free_index[n as usize];
+            let x = &slots[sx as usize].steps[jx as usize];
+            let (mut checked, mut passed) = (acc.checked, acc.passed);
+            let mut es = EdgeStats::default();
+            for (i, &nb) in acc.ids[..acc.len].iter().enumerate() {
+                let m = (nb & !BATCH) as usize;
+                if acc.deferred >> i & 1 == 0 {
+                    inside |= acc.joins >> i & 1 == 1;
+                    continue;
+                }
+                if checked >> i & 1 == 0 {
+                    if inside && lower_ro[m] {
                         continue;
                     }
-                    if checked >> i & 1 == 0 {
-                        if inside && lower_ro[m] {
-                            continue;
-                        }
-                        let (sy, jy) = free_index[m];
-                        let y = &slots[sy as usize].steps[jy as usize];
-                        checked |= 1 << i;
-                        if edge.check(kin, grid, rule, &x.q, &x.shape, &y.q, &y.shape, &mut es) {
-                            passed |= 1 << i;
-                        }
-                        if !last {
-                            // One new verdict per node and round: the next pass may prove
-                            // this node's other edges redundant.
-                            break;
-                        }
+                    let (sy, jy) = free_index[m];
+                    let y = &slots[sy as usize].steps[jy as usize];
+                    checked |= 1 << i;
+                    if edge.check(kin, grid, rule, &x.q, &x.shape, &y.q, &y.shape, &mut es) {
+                        passed |= 1 << i;
                     }
-                    inside |= passed >> i & 1 == 1 && lower_ro[m];
+                    if !last {
+                        // One new verdict per node and round: the next pass may prove
+                        // this node's other edges redundant.
+                        break;
+                    }
                 }
-                (checked, passed, es)
-            })
-            .collect_into_vec(verdicts);
+                inside |= passed >> i & 1 == 1 && lower_ro[m];
+            }
+            (checked, passed, es)
+        };
+        // A parallel region costs more than it saves on a few edges (their verdicts do not
+        // depend on where they are checked).
+        if todo.len() < PRECHECK_PARALLEL_MIN {
+            verdicts.clear();
+            verdicts.extend(todo.iter().map(check_node));
+        } else {
+            todo.par_iter()
+                .with_max_len(1)
+                .map(check_node)
+                .collect_into_vec(verdicts);
+        }
         for (&(n, _), &(checked, passed, es)) in todo.iter().zip(verdicts.iter()) {
             let acc = &mut accepted[n as usize];
             acc.checked = checked;
@@ -911,7 +930,10 @@ fn precheck_deferred(
 }
 
 /// Passes of [`precheck_deferred`]; the last checks every edge still open.
-const PRECHECK_ROUNDS: usize = 6;
+const PRECHECK_ROUNDS: usize = 2;
+
+/// Fewer nodes to check than this are checked on the calling thread.
+const PRECHECK_PARALLEL_MIN: usize = 4;
 
 /// Buffers of [`precheck_deferred`], kept across batches.
 #[derive(Default)]

@@ -50,6 +50,9 @@ impl Storage for AnyStore {
     async fn set_run_status(&self, run_id: i64, status: &str, error: Option<&str>) -> Result<()> {
         dispatch!(self, s => s.set_run_status(run_id, status, error).await)
     }
+    async fn set_run_settings(&self, run_id: i64, settings: &str) -> Result<()> {
+        dispatch!(self, s => s.set_run_settings(run_id, settings).await)
+    }
     async fn put_anatomy(&self, hash: &str, name: &str, blob: &[u8]) -> Result<()> {
         dispatch!(self, s => s.put_anatomy(hash, name, blob).await)
     }

@@ -141,6 +141,12 @@ pub trait Storage: Send + Sync + 'static {
         status: &str,
         error: Option<&str>,
     ) -> impl Future<Output = Result<()>> + Send;
+    /// Replaces a run's stored settings (a resume that extends the iteration count).
+    fn set_run_settings(
+        &self,
+        run_id: i64,
+        settings: &str,
+    ) -> impl Future<Output = Result<()>> + Send;
     /// Stores a preprocessed anatomy (idempotent; the hash identifies it).
     fn put_anatomy(
         &self,

@@ -109,6 +109,7 @@ pub const SELECT_RUN: &str =
 pub const LIST_RUNS: &str =
     "SELECT id, name, settings, status, error, created_ms FROM runs ORDER BY id";
 pub const INSERT_RUN: &str = "INSERT INTO runs (name, settings, status, error, created_ms, updated_ms) VALUES (?, ?, 'running', NULL, ?, ?) ON CONFLICT (name) DO NOTHING";
+pub const SET_RUN_SETTINGS: &str = "UPDATE runs SET settings = ?, updated_ms = ? WHERE id = ?";
 pub const SET_RUN_STATUS: &str =
     "UPDATE runs SET status = ?, error = ?, updated_ms = ? WHERE id = ?";
 pub const INSERT_ANATOMY: &str = "INSERT INTO anatomies (hash, name, blob, created_ms) VALUES (?, ?, ?, ?) ON CONFLICT (hash) DO NOTHING";

@@ -61,6 +61,20 @@ macro_rules! impl_sql_storage {
                 Ok(())
             }
 
+            async fn set_run_settings(
+                &self,
+                run_id: i64,
+                settings: &str,
+            ) -> $crate::error::Result<()> {
+                sqlx::query(sqlx::AssertSqlSafe($sql(rows::SET_RUN_SETTINGS)))
+                    .bind(settings)
+                    .bind($crate::storage::now_ms())
+                    .bind(run_id)
+                    .execute(&self.pool)
+                    .await?;
+                Ok(())
+            }
+
             async fn put_anatomy(
                 &self,
                 hash: &str,
