@@ -80,6 +80,7 @@ pub async fn run(cfg: &CoordinatorBench) -> Result<BenchReport> {
         planner: PlannerSettings::default(),
         objective: Objective::Rvdsa,
         asa: AsaSettings::default(),
+        evaluator: dexopt_worker::EVALUATOR_REVISION,
     };
     let run_name = format!("bench-{}", crate::local::random_token());
     let (hub, events) = open_run(&*store, &run_name, settings, blobs, Timing::default()).await?;
@@ -108,7 +109,7 @@ pub async fn run(cfg: &CoordinatorBench) -> Result<BenchReport> {
                     name: format!("bench{i}"),
                     cores: 128,
                     slots: 1,
-                    version: "bench".into(),
+                    version: dexopt_worker::evaluator_version(),
                 })
                 .await
                 .ok()?

@@ -35,6 +35,10 @@ pub enum CoordinatorError {
     Transport(String),
     #[error("cannot read {path}: {reason}")]
     Io { path: String, reason: String },
+    #[error(
+        "iteration {iteration} of run {run_id} is already stored with another decision: a second coordinator is writing this run"
+    )]
+    IterationConflict { run_id: i64, iteration: u64 },
     #[error("job {job} failed {attempts} times: {error}")]
     JobFailed {
         job: String,

@@ -106,6 +106,13 @@ impl<S: Storage> Coordinator for CoordinatorService<S> {
         if r.slots == 0 || r.slots > 1024 {
             return Err(Status::invalid_argument("slots: must be in 1 ..= 1024"));
         }
+        let ours = dexopt_worker::evaluator_version();
+        if r.version != ours {
+            let theirs: String = r.version.chars().take(64).collect();
+            return Err(Status::failed_precondition(format!(
+                "worker version '{theirs}' differs from the coordinator's '{ours}': one run must not mix two evaluators' scores"
+            )));
+        }
         let id = self
             .hub
             .scheduler

@@ -75,6 +75,11 @@ pub struct RunSettings {
     pub planner: PlannerSettings,
     pub objective: Objective,
     pub asa: AsaSettings,
+    /// [`dexopt_worker::EVALUATOR_REVISION`] of the evaluator that scores the run: part of its
+    /// identity, so a run resumed by a coordinator of another revision is refused instead of
+    /// mixing two evaluators' scores (runs stored before the field existed read as 0).
+    #[serde(default)]
+    pub evaluator: u32,
 }
 
 impl RunSettings {
@@ -87,6 +92,16 @@ impl RunSettings {
         };
         if self.anatomies.is_empty() {
             return bad("anatomies", "at least one anatomy is needed");
+        }
+        if self.evaluator != dexopt_worker::EVALUATOR_REVISION {
+            return Err(CoordinatorError::InvalidSetting {
+                field: "evaluator",
+                reason: format!(
+                    "revision {} is not this build's ({})",
+                    self.evaluator,
+                    dexopt_worker::EVALUATOR_REVISION
+                ),
+            });
         }
         // One job per anatomy and candidate: the same anatomy twice would weigh it double
         // and give two positions one result (jobs are matched by content hash).
@@ -174,6 +189,7 @@ mod tests {
             planner: PlannerSettings::default(),
             objective: Objective::Rvdsa,
             asa: AsaSettings::default(),
+            evaluator: dexopt_worker::EVALUATOR_REVISION,
         }
     }
 

@@ -55,6 +55,7 @@ fn settings_with(iterations: u64, initial_budget: u64, seed: u64) -> (RunSetting
                 anneal_iterations: 40,
                 ..AsaSettings::default()
             },
+            evaluator: dexopt_worker::EVALUATOR_REVISION,
         },
         blobs,
     )

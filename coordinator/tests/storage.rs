@@ -154,6 +154,22 @@ async fn suite<S: Storage>(s: S) {
         its.iter().map(|i| i.iteration).collect::<Vec<_>>(),
         vec![0, 1]
     );
+    // The same decision again (a restarted coordinator) is accepted; another is refused.
+    let mut again = iteration(r.id, 1, d);
+    again.created_ms = 99;
+    s.insert_iteration(&again).await.unwrap();
+    let err = s
+        .insert_iteration(&iteration(r.id, 1, d2))
+        .await
+        .unwrap_err();
+    assert!(
+        matches!(
+            err,
+            dexopt_coordinator::error::CoordinatorError::IterationConflict { iteration: 1, .. }
+        ),
+        "{err}"
+    );
+    assert_eq!(s.iterations(r.id).await.unwrap()[1].candidate, d);
     assert_eq!(its[1], iteration(r.id, 1, d));
     assert!(s.iterations(b.id).await.unwrap().is_empty());
 }

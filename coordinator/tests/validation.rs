@@ -34,6 +34,7 @@ async fn bad_and_unauthenticated_requests_are_refused() {
         planner: PlannerSettings::default(),
         objective: Objective::Rvdsa,
         asa: AsaSettings::default(),
+        evaluator: dexopt_worker::EVALUATOR_REVISION,
     };
     let (hub, _events) = open_run(&*store, "v", settings, blobs, Timing::default())
         .await
@@ -54,7 +55,7 @@ async fn bad_and_unauthenticated_requests_are_refused() {
         name: "v".into(),
         cores: 2,
         slots: 1,
-        version: "x".into(),
+        version: dexopt_worker::evaluator_version(),
     };
 
     // No token, wrong token.
@@ -90,6 +91,13 @@ async fn bad_and_unauthenticated_requests_are_refused() {
     assert_eq!(
         c.register(r).await.unwrap_err().code(),
         Code::InvalidArgument
+    );
+    // Another evaluator revision would mix two evaluators' scores in one run.
+    let mut r = reg();
+    r.version = "0.1.0+eval1".into();
+    assert_eq!(
+        c.register(r).await.unwrap_err().code(),
+        Code::FailedPrecondition
     );
     let worker_id = c.register(reg()).await.unwrap().into_inner().worker_id;
 

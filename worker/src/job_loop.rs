@@ -288,7 +288,7 @@ async fn register(
             name: cfg.name.clone(),
             cores: cfg.threads as u32,
             slots: cfg.slots.max(1) as u32,
-            version: env!("CARGO_PKG_VERSION").to_string(),
+            version: crate::evaluator_version(),
         };
         match shared.client.clone().register(req).await {
             Ok(r) => {

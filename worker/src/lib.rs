@@ -26,3 +26,14 @@ pub mod settings;
 pub use error::{Result, WorkerError};
 pub use evaluate::{EvalOptions, EvalRequest, Evaluation, evaluate, thread_pool};
 pub use settings::{Objective, PlannerSettings, Strategy};
+
+/// The evaluator's revision: raised with every change that moves a score (the golden test
+/// pins it next to the golden scores, so changing those forces a look here). A coordinator
+/// registers only workers of its own revision, so a cluster never mixes two evaluators'
+/// numbers in one run.
+pub const EVALUATOR_REVISION: u32 = 14;
+
+/// What a worker sends at registration: crate version and [`EVALUATOR_REVISION`].
+pub fn evaluator_version() -> String {
+    format!("{}+eval{EVALUATOR_REVISION}", env!("CARGO_PKG_VERSION"))
+}

@@ -360,6 +360,8 @@ fn golden_scores() {
     println!("golden: {got:?} {bits:?}");
     assert_eq!(got, GOLDEN_CELLS_NODES, "golden scores changed");
     assert_eq!(bits, [4593343825443924137, 4595113935421065167]);
+    // Raise it with the goldens: coordinators refuse workers of another revision.
+    assert_eq!(dexopt_worker::EVALUATOR_REVISION, 14);
 }
 // Updated when the defaults moved to the sweep's choice (alpha_null 0.1 -> 1) and edge
 // checks got per-edge displacement bounds; then when walks gained the origin refresh and

@@ -109,6 +109,32 @@ pub struct IterationRecord {
     pub created_ms: i64,
 }
 
+impl IterationRecord {
+    /// The same decision, bit for bit (the time it was stored aside).
+    pub fn same_decision(&self, other: &IterationRecord) -> bool {
+        let bits = |r: &IterationRecord| {
+            let mut v: Vec<u64> = r.candidate.iter().map(|x| x.to_bits()).collect();
+            v.push(r.objective.to_bits());
+            v.extend(r.current.iter().map(|x| x.to_bits()));
+            v.extend(r.best.iter().map(|x| x.to_bits()));
+            v
+        };
+        (
+            self.run_id,
+            self.iteration,
+            self.accepted,
+            self.budget,
+            &self.state,
+        ) == (
+            other.run_id,
+            other.iteration,
+            other.accepted,
+            other.budget,
+            &other.state,
+        ) && bits(self) == bits(other)
+    }
+}
+
 /// What inserting an evaluation did.
 #[derive(Clone, Debug, PartialEq)]
 pub enum Inserted {
@@ -165,7 +191,10 @@ pub trait Storage: Send + Sync + 'static {
         run_id: i64,
     ) -> impl Future<Output = Result<Vec<EvaluationRecord>>> + Send;
     /// Stores a decided iteration and, in the same transaction, marks that iteration's other
-    /// evaluations (discarded speculative candidates) as speculative.
+    /// evaluations (discarded speculative candidates) as speculative. If the iteration is
+    /// stored already, the same decision is accepted (decisions are deterministic) and another
+    /// one is refused with [`CoordinatorError::IterationConflict`](crate::error::CoordinatorError::IterationConflict)
+    /// (a second coordinator writing the run).
     fn insert_iteration(&self, rec: &IterationRecord) -> impl Future<Output = Result<()>> + Send;
     fn iterations(&self, run_id: i64) -> impl Future<Output = Result<Vec<IterationRecord>>> + Send;
 }

@@ -103,6 +103,7 @@ pub const SELECT_EVALUATIONS: &str =
 pub const INSERT_ITERATION: &str = "INSERT INTO iterations (run_id, iteration, c1, c2, c3, objective, accepted, x1, x2, x3, current_objective, b1, b2, b3, best_objective, budget, temperature, acceptance_temperature, state, created_ms) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?) ON CONFLICT (run_id, iteration) DO NOTHING";
 pub const MARK_SPECULATIVE: &str =
     "UPDATE evaluations SET speculative = ? WHERE run_id = ? AND iteration = ? AND design_key <> ?";
+pub const SELECT_ITERATION: &str = "SELECT * FROM iterations WHERE run_id = ? AND iteration = ?";
 pub const SELECT_ITERATIONS: &str = "SELECT * FROM iterations WHERE run_id = ? ORDER BY iteration";
 pub const SELECT_RUN: &str =
     "SELECT id, name, settings, status, error, created_ms FROM runs WHERE name = ?";

@@ -162,7 +162,7 @@ macro_rules! impl_sql_storage {
                 it: &$crate::storage::IterationRecord,
             ) -> $crate::error::Result<()> {
                 let mut tx = self.pool.begin().await?;
-                sqlx::query(sqlx::AssertSqlSafe($sql(rows::INSERT_ITERATION)))
+                let done = sqlx::query(sqlx::AssertSqlSafe($sql(rows::INSERT_ITERATION)))
                     .bind(it.run_id)
                     .bind(it.iteration as i64)
                     .bind(it.candidate[0])
@@ -185,6 +185,19 @@ macro_rules! impl_sql_storage {
                     .bind(it.created_ms)
                     .execute(&mut *tx)
                     .await?;
+                if done.rows_affected() == 0 {
+                    let r = sqlx::query(sqlx::AssertSqlSafe($sql(rows::SELECT_ITERATION)))
+                        .bind(it.run_id)
+                        .bind(it.iteration as i64)
+                        .fetch_one(&mut *tx)
+                        .await?;
+                    if !rows::iteration(&r)?.same_decision(it) {
+                        return Err($crate::error::CoordinatorError::IterationConflict {
+                            run_id: it.run_id,
+                            iteration: it.iteration,
+                        });
+                    }
+                }
                 sqlx::query(sqlx::AssertSqlSafe($sql(rows::MARK_SPECULATIVE)))
                     .bind(true)
                     .bind(it.run_id)

@@ -78,6 +78,7 @@ impl RunArgs {
                 reanneal_interval: self.reanneal,
                 ..AsaSettings::default()
             },
+            evaluator: dexopt_worker::EVALUATOR_REVISION,
         };
         s.validate()?;
         Ok((s, blobs))
