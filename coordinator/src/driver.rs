@@ -52,19 +52,13 @@ pub async fn drive<S: Storage>(
     // Resume: the last decided state, and every stored evaluation.
     let iterations = store.iterations(hub.run_id).await?;
     let mut known: HashMap<(u64, String, String), f64> = HashMap::new();
-    let mut generated: HashMap<u64, u64> = HashMap::new();
-    // The candidate number each stored (iteration, design) was given: a resumed run gives a
-    // design it generates again the same number.
-    let mut numbered: HashMap<(u64, String), u64> = HashMap::new();
     for e in store.evaluations(hub.run_id).await? {
         let key = EvaluationRecord::design_key(&e.design);
-        if let std::collections::hash_map::Entry::Vacant(v) =
-            numbered.entry((e.iteration, key.clone()))
-        {
-            v.insert(e.candidate);
-            let g = generated.entry(e.iteration).or_default();
-            *g = (*g).max(e.candidate + 1);
-        }
+        // A resumed run gives a design it generates again its stored number.
+        hub.candidates
+            .lock()
+            .unwrap()
+            .record(e.iteration, &key, e.candidate);
         known.insert(
             (e.iteration, key, e.anatomy_hash.clone()),
             objective_of(objective, &e),
@@ -114,16 +108,7 @@ pub async fn drive<S: Storage>(
                 Some(s) => asa.candidate(s, i),
             };
             let key = EvaluationRecord::design_key(&design.to_array());
-            let candidate = match numbered.get(&(i, key.clone())) {
-                Some(&n) => n,
-                None => {
-                    let c = generated.entry(i).or_default();
-                    let n = *c;
-                    *c += 1;
-                    numbered.insert((i, key.clone()), n);
-                    n
-                }
-            };
+            let candidate = hub.candidates.lock().unwrap().number(i, &key);
             let mut values = vec![None; n_anat];
             for (pos, (hash, _)) in hub.anatomies.iter().enumerate() {
                 match known.get(&(i, key.clone(), hash.clone())) {

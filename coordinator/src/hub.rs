@@ -42,6 +42,39 @@ pub struct Progress {
     pub accepted: u64,
 }
 
+/// The candidate number of every (iteration, design key): the order in which designs of an
+/// iteration were first generated (or, for a result of a job this coordinator does not hold,
+/// first seen), loaded from the store on resume, so one design keeps one number.
+#[derive(Debug, Default)]
+pub struct CandidateNumbers {
+    by_design: HashMap<(u64, String), u64>,
+    next: HashMap<u64, u64>,
+}
+
+impl CandidateNumbers {
+    /// A stored number (resume).
+    pub fn record(&mut self, iteration: u64, design_key: &str, n: u64) {
+        self.by_design
+            .entry((iteration, design_key.to_string()))
+            .or_insert(n);
+        let next = self.next.entry(iteration).or_default();
+        *next = (*next).max(n + 1);
+    }
+
+    /// The design's number, assigning the next one if it has none.
+    pub fn number(&mut self, iteration: u64, design_key: &str) -> u64 {
+        if let Some(&n) = self.by_design.get(&(iteration, design_key.to_string())) {
+            return n;
+        }
+        let next = self.next.entry(iteration).or_default();
+        let n = *next;
+        *next += 1;
+        self.by_design
+            .insert((iteration, design_key.to_string()), n);
+        n
+    }
+}
+
 /// Called after every decided iteration.
 pub type ProgressFn = Box<dyn Fn(&Progress) + Send>;
 
@@ -65,6 +98,7 @@ pub struct Hub {
     /// result is either stored before the decision's transaction (which marks it
     /// speculative) or tested after `decided` has the decision.
     pub decision: tokio::sync::RwLock<()>,
+    pub candidates: Mutex<CandidateNumbers>,
     pub progress: Mutex<Progress>,
     pub heartbeat_ms: u64,
 }
@@ -190,4 +224,52 @@ pub fn parse_job_id(id: &str) -> Option<JobKey> {
         pos: pos.parse().ok()?,
         design_key: key.to_string(),
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_design_keeps_its_candidate_number() {
+        let mut c = CandidateNumbers::default();
+        // Loaded from the store: iteration 3 had designs numbered 0 and 2.
+        c.record(3, "a", 0);
+        c.record(3, "c", 2);
+        c.record(3, "a", 5);
+        assert_eq!(c.number(3, "a"), 0, "the first stored number stands");
+        assert_eq!(c.number(3, "c"), 2);
+        // After every stored number, even one a design no longer goes by.
+        assert_eq!(
+            c.number(3, "d"),
+            6,
+            "new designs come after the stored ones"
+        );
+        assert_eq!(c.number(3, "d"), 6);
+        assert_eq!(c.number(4, "a"), 0, "numbers are per iteration");
+    }
+
+    #[test]
+    fn job_ids_round_trip_and_carry_the_run() {
+        let key = "0123456789abcdef".repeat(3);
+        let id = job_id("r0123456789ab", 7, 2, &key);
+        let k = parse_job_id(&id).unwrap();
+        assert_eq!(
+            (
+                k.run_tag.as_str(),
+                k.iteration,
+                k.pos,
+                k.design_key.as_str()
+            ),
+            ("r0123456789ab", 7, 2, key.as_str())
+        );
+        for bad in [
+            format!("i7-a2-{key}"),
+            format!("r0123-i7-a2-{key}"),
+            format!("x0123456789ab-i7-a2-{key}"),
+            format!("r0123456789ab-i7-a2-{}", &key[1..]),
+        ] {
+            assert!(parse_job_id(&bad).is_none(), "{bad}");
+        }
+    }
 }

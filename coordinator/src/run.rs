@@ -102,6 +102,7 @@ pub async fn open_run<S: Storage>(
         finished: AtomicBool::new(false),
         decided: Mutex::new(HashMap::new()),
         decision: tokio::sync::RwLock::new(()),
+        candidates: Mutex::new(Default::default()),
         progress: Mutex::new(Progress::default()),
         heartbeat_ms: timing.heartbeat_ms,
     };

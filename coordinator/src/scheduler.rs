@@ -233,6 +233,15 @@ impl Scheduler {
 
     pub fn lease(&mut self, worker: &str, max: usize) -> Vec<JobSpec> {
         self.touch(worker);
+        // A worker asking for all its slots runs nothing (and sends no heartbeats): the
+        // cancelled jobs it held are dropped.
+        if self
+            .workers
+            .get(worker)
+            .is_some_and(|w| max >= w.slots as usize)
+        {
+            self.release_cancelled(worker, &[]);
+        }
         let deadline = Instant::now() + self.lease_timeout;
         let mut out = Vec::new();
         while out.len() < max {
@@ -258,6 +267,7 @@ impl Scheduler {
         self.touch(worker);
         let deadline = Instant::now() + self.lease_timeout;
         let mut out = Heartbeat::default();
+        self.release_cancelled(worker, jobs);
         for id in jobs {
             match self.jobs.get_mut(id) {
                 Some(j) => {
@@ -285,6 +295,25 @@ impl Scheduler {
         }
         self.adopted += out.adopted;
         out
+    }
+
+    /// Ends the leases of `worker`'s cancelled jobs that it no longer runs (not in `running`:
+    /// it was told at an earlier heartbeat and dropped them), so the same job enqueued again
+    /// (a candidate regenerated identically) is leased at once instead of at lease expiry.
+    fn release_cancelled(&mut self, worker: &str, running: &[String]) {
+        let released: Vec<String> = self
+            .jobs
+            .iter()
+            .filter(|(id, j)| {
+                j.cancelled
+                    && matches!(&j.state, JobState::Leased { worker: w, .. } if w == worker)
+                    && !running.contains(id)
+            })
+            .map(|(id, _)| id.clone())
+            .collect();
+        for id in &released {
+            self.jobs.remove(id);
+        }
     }
 
     /// Marks a job done; `true` if this is its first result.
@@ -463,6 +492,20 @@ mod tests {
             s.heartbeat(&w, &["y".to_string()]).cancelled,
             vec!["y".to_string()]
         );
+        // Told, the worker dropped it: its next heartbeat no longer lists it, which ends the
+        // lease, and enqueued again the job is leasable at once.
+        assert!(s.heartbeat(&w, &[]).cancelled.is_empty());
+        s.enqueue(job("y"), (2, 0));
+        assert_eq!(s.counts().queued, 1);
+        assert_eq!(s.lease(&w, 1).len(), 1);
+        s.complete("y");
+        // An idle worker (asking for all its slots) sends no heartbeats: its lease request
+        // ends its cancelled leases.
+        s.enqueue(job("v"), (4, 0));
+        assert_eq!(s.lease(&w, 1).len(), 1);
+        s.cancel("v");
+        assert!(s.lease(&w, 1).is_empty());
+        assert!(s.spec("v").is_none());
         s.enqueue(job("z"), (3, 0));
         s.cancel("z");
         assert_eq!(s.counts().queued, 0);

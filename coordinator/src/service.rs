@@ -199,7 +199,7 @@ impl<S: Storage> Coordinator for CoordinatorService<S> {
             )));
         }
         if iteration > hub.settings.iterations || pos >= hub.anatomies.len() {
-            return Err(Status::not_found(format!("unknown job '{}'", r.job_id)));
+            return Err(Status::not_found(format!("unknown job '{short}'")));
         }
         if hub.anatomies[pos].0 != r.anatomy_hash {
             return Err(Status::invalid_argument(
@@ -216,12 +216,16 @@ impl<S: Storage> Coordinator for CoordinatorService<S> {
             return Err(Status::invalid_argument("seed: does not match the job"));
         }
         let decision = hub.decision.read().await;
-        let candidate = hub
+        // A job this coordinator does not hold (a restart has not re-created it yet, or it was
+        // forgotten) takes its design's number, or the iteration's next one.
+        let held = hub
             .scheduler
             .lock()
             .unwrap()
             .spec(&r.job_id)
-            .map_or(0, |s| s.candidate);
+            .map(|s| s.candidate);
+        let candidate =
+            held.unwrap_or_else(|| hub.candidates.lock().unwrap().number(iteration, &key));
         let rec = EvaluationRecord {
             run_id: hub.run_id,
             iteration,
@@ -284,6 +288,9 @@ impl<S: Storage> Coordinator for CoordinatorService<S> {
         let r = req.into_inner();
         self.known_worker(&r.worker_id)?;
         let error: String = r.error.chars().take(2000).collect();
+        if r.job_id.len() > dexopt_worker::convert::MAX_ID_LEN {
+            return Err(Status::invalid_argument("job_id: too long"));
+        }
         let outcome = self
             .hub
             .scheduler
