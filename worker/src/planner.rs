@@ -12,8 +12,10 @@
 //!    then edges to them, skipping neighbours whose component is already joined (once the
 //!    node is in the start component, only the few nodes outside it are sought among the k
 //!    nearest, by a rank count instead of the full search: the same neighbours, in order);
-//!    an edge to an earlier batch node whose component is unknown is deferred, and 3b.
-//!    (parallel) checks only the deferred edges that the apply may need (`precheck_deferred`);
+//!    an edge to an earlier batch node whose component is unknown is deferred;
+//!
+//!    3b. *precheck* (parallel): of the deferred edges, those the apply may need are checked
+//!    (`precheck_deferred`);
 //! 4. *apply* (sequential, in sample order): nodes and unions, stopping at exactly the budget;
 //! 5. *index*: the new nodes enter the goal table (during phase 3, on a task of its own: the
 //!    apply's ids are known in advance) and the configuration forest (during the next batch's
