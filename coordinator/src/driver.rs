@@ -148,7 +148,9 @@ pub async fn drive<S: Storage>(
                 best: new_state.best,
                 best_objective: new_state.best_value,
                 budget: settings.budget.at(i),
-                temperature: asa.generating_temperature(&new_state, 0, i),
+                // The temperature the candidate was drawn at, before any re-anneal of this
+                // decision (iteration 0's design is not drawn: its own state).
+                temperature: asa.generating_temperature(state.as_ref().unwrap_or(&new_state), 0, i),
                 acceptance_temperature: asa.acceptance_temperature(i),
                 state: serde_json::to_string(&new_state).expect("state serialises"),
                 created_ms: now_ms(),

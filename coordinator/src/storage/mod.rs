@@ -102,6 +102,8 @@ pub struct IterationRecord {
     pub best: [f64; 3],
     pub best_objective: f64,
     pub budget: u64,
+    /// The generating temperature (first dimension) this iteration's candidate was drawn at:
+    /// from the state before the decision (a re-anneal in the decision changes it after).
     pub temperature: f64,
     pub acceptance_temperature: f64,
     /// The optimiser state after this iteration, JSON.
