@@ -44,6 +44,8 @@ pub async fn drive<S: Storage>(
     mut events: mpsc::UnboundedReceiver<DriverEvent>,
     on_progress: Option<crate::hub::ProgressFn>,
 ) -> Result<AsaState> {
+    // The run's lock lives as long as this driver (dropped when it returns or is aborted).
+    let _lock = hub.lock.lock().unwrap().take();
     let settings = hub.settings.clone();
     let asa = Asa::new(settings.asa, settings.seed);
     let n_anat = hub.anatomies.len();

@@ -39,6 +39,10 @@ pub enum CoordinatorError {
         "iteration {iteration} of run {run_id} is already stored with another decision: a second coordinator is writing this run"
     )]
     IterationConflict { run_id: i64, iteration: u64 },
+    #[error(
+        "run '{run}' is being driven by another coordinator (it holds the run's lock in the database); stop that one first: a run has one coordinator at a time"
+    )]
+    RunLocked { run: String },
     #[error("job {job} failed {attempts} times: {error}")]
     JobFailed {
         job: String,

@@ -13,7 +13,7 @@ use crate::error::{CoordinatorError, Result};
 use crate::hub::{DriverEvent, Hub, Progress};
 use crate::scheduler::Scheduler;
 use crate::settings::{RunAnatomy, RunSettings};
-use crate::storage::Storage;
+use crate::storage::{RunLock, Storage};
 
 /// Service timing: heartbeats, and leases that expire after this many missed heartbeats.
 #[derive(Clone, Copy, Debug)]
@@ -21,6 +21,9 @@ pub struct Timing {
     pub heartbeat_ms: u64,
     pub missed_heartbeats: u32,
     pub max_failures: u32,
+    /// How long a starting coordinator waits for the run's lock before giving up: a resume
+    /// right after a crash may find the database not yet done releasing it.
+    pub lock_wait_ms: u64,
 }
 
 impl Default for Timing {
@@ -29,6 +32,7 @@ impl Default for Timing {
             heartbeat_ms: 2_000,
             missed_heartbeats: 3,
             max_failures: 3,
+            lock_wait_ms: 5_000,
         }
     }
 }
@@ -50,6 +54,22 @@ pub fn resolve_anatomies(names: &[String]) -> Result<Vec<(RunAnatomy, Vec<u8>)>>
         .collect()
 }
 
+/// Takes run `run_id`'s lock, polling for up to `wait_ms`.
+async fn lock_run<S: Storage>(store: &S, run_id: i64, name: &str, wait_ms: u64) -> Result<RunLock> {
+    let deadline = tokio::time::Instant::now() + Duration::from_millis(wait_ms);
+    loop {
+        if let Some(lock) = store.lock_run(run_id).await? {
+            return Ok(lock);
+        }
+        if tokio::time::Instant::now() >= deadline {
+            return Err(CoordinatorError::RunLocked {
+                run: name.to_string(),
+            });
+        }
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    }
+}
+
 /// Creates or resumes the run `name`; returns its hub and the driver's event receiver.
 pub async fn open_run<S: Storage>(
     store: &S,
@@ -67,6 +87,8 @@ pub async fn open_run<S: Storage>(
     }
     let json = serde_json::to_string(&settings).expect("settings serialise");
     let rec = store.get_or_create_run(name, &json).await?;
+    // Before anything is written: a second coordinator must not touch a live run.
+    let lock = lock_run(store, rec.id, name, timing.lock_wait_ms).await?;
     let stored: RunSettings = serde_json::from_str(&rec.settings)
         .map_err(|e| CoordinatorError::Corrupt(format!("run '{name}' settings: {e}")))?;
     if let Some(detail) = stored.conflict(&settings) {
@@ -105,6 +127,7 @@ pub async fn open_run<S: Storage>(
         candidates: Mutex::new(Default::default()),
         progress: Mutex::new(Progress::default()),
         heartbeat_ms: timing.heartbeat_ms,
+        lock: Mutex::new(Some(lock)),
     };
     Ok((Arc::new(hub), rx))
 }

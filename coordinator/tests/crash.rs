@@ -212,3 +212,55 @@ fn sigkilled_coordinator_resumes_the_same_trajectory() {
     keys.dedup();
     assert_eq!(keys.len(), n);
 }
+
+#[test]
+fn a_second_coordinator_on_a_live_run_is_refused_and_a_killed_ones_run_resumes_at_once() {
+    let dir = std::env::temp_dir().join(format!("dexopt-lock-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let db = dir.join("live.db").display().to_string();
+    // No workers: the first coordinator holds the run without deciding anything.
+    let mut first = KillOnDrop(start_coordinator(&db, free_port()));
+    let mut second = dexopt()
+        .arg("coordinator")
+        .args(run_flags(&db))
+        .args(["--listen", &format!("127.0.0.1:{}", free_port())])
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let (mut stdout, mut stderr) = (second.stdout.take().unwrap(), second.stderr.take().unwrap());
+    // (`wait` kills it and fails if it serves the run instead of exiting.)
+    let status = wait(second, Duration::from_secs(60));
+    let (mut out, mut err) = (String::new(), String::new());
+    std::io::Read::read_to_string(&mut stdout, &mut out).unwrap();
+    std::io::Read::read_to_string(&mut stderr, &mut err).unwrap();
+    assert!(!status.success(), "a second coordinator ran: {err}");
+    assert!(
+        err.contains("is being driven by another coordinator"),
+        "unclear refusal: {err}"
+    );
+    assert!(out.is_empty(), "the refused one must not listen: {out}");
+    // SIGKILL frees the run for the next coordinator at once: no lease to wait out.
+    first.0.kill().unwrap();
+    first.0.wait().unwrap();
+    let t = Instant::now();
+    let mut next = KillOnDrop(start_coordinator(&db, free_port()));
+    assert!(
+        t.elapsed() < Duration::from_secs(30),
+        "the resume waited {:?}",
+        t.elapsed()
+    );
+    next.0.kill().unwrap();
+    next.0.wait().unwrap();
+}
+
+/// A child process that a failing test does not leave running (it would hold the test
+/// harness's output pipe open).
+struct KillOnDrop(Child);
+
+impl Drop for KillOnDrop {
+    fn drop(&mut self) {
+        let _ = self.0.kill();
+        let _ = self.0.wait();
+    }
+}

@@ -236,3 +236,63 @@ async fn sqlite_survives_reopening() {
         .unwrap();
     assert_eq!(s.evaluations(r.id).await.unwrap().len(), 1);
 }
+
+/// Run locks: `a` and `b` are two handles on one database, as two coordinators would hold.
+async fn locks<S: Storage>(a: S, b: S) {
+    let r1 = a.get_or_create_run("locked", "{}").await.unwrap();
+    let r2 = a.get_or_create_run("other", "{}").await.unwrap();
+    let l1 = a.lock_run(r1.id).await.unwrap().expect("a free run locks");
+    assert_eq!(l1.run_id(), r1.id);
+    assert!(
+        b.lock_run(r1.id).await.unwrap().is_none(),
+        "a second holder"
+    );
+    assert!(
+        a.lock_run(r1.id).await.unwrap().is_none(),
+        "the same handle again"
+    );
+    // Another run of the same database is independent.
+    let l2 = b.lock_run(r2.id).await.unwrap().expect("another run locks");
+    drop(l1);
+    // Postgres releases a closed connection's locks as the server notices it: poll.
+    let t0 = std::time::Instant::now();
+    let again = loop {
+        if let Some(l) = b.lock_run(r1.id).await.unwrap() {
+            break l;
+        }
+        assert!(
+            t0.elapsed() < std::time::Duration::from_secs(10),
+            "a dropped lock was never released"
+        );
+        tokio::time::sleep(std::time::Duration::from_millis(20)).await;
+    };
+    assert!(a.lock_run(r1.id).await.unwrap().is_none());
+    drop((again, l2));
+}
+
+#[tokio::test]
+async fn sqlite_run_locks() {
+    let (a, url) = common::sqlite().await;
+    let b = dexopt_coordinator::storage::SqliteStore::connect(&url)
+        .await
+        .unwrap();
+    locks(a, b).await;
+}
+
+#[tokio::test]
+async fn sqlite_in_memory_run_locks() {
+    let a = dexopt_coordinator::storage::SqliteStore::connect("sqlite::memory:")
+        .await
+        .unwrap();
+    locks(a.clone(), a).await;
+}
+
+#[tokio::test]
+async fn postgres_run_locks() {
+    if let Some((a, url)) = common::postgres().await {
+        let b = dexopt_coordinator::storage::PgStore::connect(&url)
+            .await
+            .unwrap();
+        locks(a, b).await;
+    }
+}

@@ -1,7 +1,7 @@
 //! A store chosen at run time from the database URL.
 
 use super::{
-    EvaluationRecord, Inserted, IterationRecord, PgStore, RunRecord, SqliteStore, Storage,
+    EvaluationRecord, Inserted, IterationRecord, PgStore, RunLock, RunRecord, SqliteStore, Storage,
 };
 use crate::error::{CoordinatorError, Result};
 
@@ -70,5 +70,8 @@ impl Storage for AnyStore {
     }
     async fn iterations(&self, run_id: i64) -> Result<Vec<IterationRecord>> {
         dispatch!(self, s => s.iterations(run_id).await)
+    }
+    async fn lock_run(&self, run_id: i64) -> Result<Option<RunLock>> {
+        dispatch!(self, s => s.lock_run(run_id).await)
     }
 }

@@ -4,6 +4,7 @@
 //! one generic test suite. The coordinator is the only writer.
 
 mod any;
+mod lock;
 mod postgres;
 mod rows;
 mod sql;
@@ -14,6 +15,7 @@ use std::future::Future;
 use serde::{Deserialize, Serialize};
 
 pub use any::AnyStore;
+pub use lock::RunLock;
 pub use postgres::{PgStore, redact};
 pub use sqlite::SqliteStore;
 
@@ -199,4 +201,8 @@ pub trait Storage: Send + Sync + 'static {
     /// (a second coordinator writing the run).
     fn insert_iteration(&self, rec: &IterationRecord) -> impl Future<Output = Result<()>> + Send;
     fn iterations(&self, run_id: i64) -> impl Future<Output = Result<Vec<IterationRecord>>> + Send;
+    /// Takes the exclusive right to drive run `run_id` (decide its iterations) for as long as
+    /// the returned lock lives; `None` while another holder has it. The lock dies with its
+    /// holder's process, so a crashed coordinator's run can be resumed at once (`lock.rs`).
+    fn lock_run(&self, run_id: i64) -> impl Future<Output = Result<Option<RunLock>>> + Send;
 }

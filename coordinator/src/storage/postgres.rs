@@ -4,6 +4,7 @@ use std::time::Duration;
 
 use sqlx::postgres::{PgPool, PgPoolOptions};
 
+use super::lock::{RunLock, pg_key};
 use super::rows;
 use super::sql::impl_sql_storage;
 use crate::error::{CoordinatorError, Result};
@@ -27,6 +28,17 @@ impl PgStore {
             })?;
         sqlx::migrate!("../migrations/postgres").run(&pool).await?;
         Ok(Self { pool })
+    }
+
+    /// A session advisory lock on a connection of its own, out of the pool: the server
+    /// releases it when that connection closes (the lock dropped, or the process gone).
+    async fn take_run_lock(&self, run_id: i64) -> Result<Option<RunLock>> {
+        let mut conn = self.pool.acquire().await?.detach();
+        let got: bool = sqlx::query_scalar(rows::TRY_ADVISORY_LOCK)
+            .bind(pg_key(run_id))
+            .fetch_one(&mut conn)
+            .await?;
+        Ok(got.then(|| RunLock::postgres(run_id, conn)))
     }
 }
 

@@ -115,3 +115,6 @@ pub const SET_RUN_STATUS: &str =
     "UPDATE runs SET status = ?, error = ?, updated_ms = ? WHERE id = ?";
 pub const INSERT_ANATOMY: &str = "INSERT INTO anatomies (hash, name, blob, created_ms) VALUES (?, ?, ?, ?) ON CONFLICT (hash) DO NOTHING";
 pub const SELECT_ANATOMY: &str = "SELECT blob FROM anatomies WHERE hash = ?";
+
+/// Postgres only: a session advisory lock on one key (`lock.rs`).
+pub const TRY_ADVISORY_LOCK: &str = "SELECT pg_try_advisory_lock($1)";

@@ -219,6 +219,14 @@ macro_rules! impl_sql_storage {
                     .await?;
                 rs.iter().map(rows::iteration).collect()
             }
+
+            async fn lock_run(
+                &self,
+                run_id: i64,
+            ) -> $crate::error::Result<Option<$crate::storage::RunLock>> {
+                // Each database locks its own way (`lock.rs`).
+                self.take_run_lock(run_id).await
+            }
         }
     };
 }

@@ -2,13 +2,17 @@
 //! coordinator is the only writer, so writes never contend and never see "database is
 //! locked").
 
+use std::collections::HashSet;
+use std::path::PathBuf;
 use std::str::FromStr;
+use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
 use sqlx::sqlite::{
     SqliteConnectOptions, SqliteJournalMode, SqlitePool, SqlitePoolOptions, SqliteSynchronous,
 };
 
+use super::lock::RunLock;
 use super::rows;
 use super::sql::impl_sql_storage;
 use crate::error::{CoordinatorError, Result};
@@ -16,6 +20,10 @@ use crate::error::{CoordinatorError, Result};
 #[derive(Clone, Debug)]
 pub struct SqliteStore {
     pool: SqlitePool,
+    /// The database file, for the run locks beside it; `None` in memory.
+    file: Option<PathBuf>,
+    /// Runs locked in an in-memory database (shared by clones).
+    memory_locks: Arc<Mutex<HashSet<i64>>>,
 }
 
 impl SqliteStore {
@@ -33,6 +41,8 @@ impl SqliteStore {
             .synchronous(SqliteSynchronous::Full)
             .busy_timeout(Duration::from_secs(60))
             .foreign_keys(true);
+        let in_memory = url.contains(":memory:") || url.contains("mode=memory");
+        let file = (!in_memory).then(|| opts.get_filename().to_path_buf());
         let pool = SqlitePoolOptions::new()
             .max_connections(1)
             .acquire_timeout(Duration::from_secs(120))
@@ -40,7 +50,19 @@ impl SqliteStore {
             .await
             .map_err(err)?;
         sqlx::migrate!("../migrations/sqlite").run(&pool).await?;
-        Ok(Self { pool })
+        Ok(Self {
+            pool,
+            file,
+            memory_locks: Arc::default(),
+        })
+    }
+
+    /// A file lock beside the database, or an in-process lock in memory (`lock.rs`).
+    async fn take_run_lock(&self, run_id: i64) -> Result<Option<RunLock>> {
+        match &self.file {
+            Some(db) => RunLock::file(db, run_id),
+            None => Ok(RunLock::memory(&self.memory_locks, run_id)),
+        }
     }
 }
 
