@@ -44,8 +44,25 @@ fn ns_per(start: Instant, n: usize) -> f64 {
     start.elapsed().as_secs_f64() * 1e9 / n as f64
 }
 
+/// The machine a table was measured on: throughput figures from different CPUs differ by
+/// up to 2x for the same binary (docs/bench-evaluate.txt), so every table names its CPU.
+pub fn machine() -> String {
+    let cpu = std::fs::read_to_string("/proc/cpuinfo")
+        .ok()
+        .and_then(|s| {
+            s.lines()
+                .find(|l| l.starts_with("model name"))
+                .and_then(|l| l.split_once(':'))
+                .map(|(_, v)| v.trim().to_string())
+        })
+        .unwrap_or_else(|| std::env::consts::ARCH.to_string());
+    let cpus = std::thread::available_parallelism().map_or(1, |n| n.get());
+    format!("machine: {cpu}, {cpus} logical CPUs available")
+}
+
 /// `dexopt bench model`: ns per call of tip FK, centerline sampling and collision checks.
 pub fn model_table(samples: usize, out: &mut dyn Write) -> std::io::Result<()> {
+    writeln!(out, "{}", machine())?;
     let samples = samples.max(1000);
     let work = workload(samples, 0xbe4c);
     let start = Instant::now();
@@ -241,6 +258,7 @@ pub fn evaluate_table(cfg: &EvaluateBench, out: &mut dyn Write) -> std::io::Resu
         evaluate(env, &model, &req, &opts, pool, None).map_err(std::io::Error::other)
     };
     let d = cfg.design;
+    writeln!(out, "{}", machine())?;
     writeln!(
         out,
         "design ({}, {}, {}), seed {}, synthetic anatomies {:?}\n",
