@@ -7,6 +7,7 @@
 //! * [`scheduler`], [`hub`], [`service`], [`server`]: job leasing and the gRPC service.
 //! * [`driver`]: the optimiser loop with speculative parallel evaluation and resume.
 //! * [`run`], [`local`]: opening a run; coordinator and local workers in one process.
+//! * [`export`], [`report`]: a run's data as JSON and CSV; plots of evaluations and runs.
 
 pub mod asa;
 pub mod bench;
@@ -16,6 +17,7 @@ pub mod export;
 pub mod hub;
 pub mod local;
 pub mod metrics;
+pub mod report;
 pub mod run;
 pub mod scheduler;
 pub mod server;

@@ -261,3 +261,69 @@ fn evaluate_prints_json_and_witnesses_and_refuses_bad_input() {
         assert_eq!(err.trim().lines().count(), 1, "{args:?}: {err}");
     }
 }
+
+#[test]
+fn report_writes_plots_and_tables_of_an_evaluation_and_refuses_bad_input() {
+    let d = tmp("report");
+    let (code, out, err) = dexopt(&[
+        "evaluate",
+        "--design",
+        "20,20,30",
+        "--anatomy",
+        "synthetic-1",
+        "--budget",
+        "600",
+        "--json",
+        "--quiet",
+    ]);
+    assert_eq!(code, 0, "{err}");
+    let file = d.join("ev.json");
+    std::fs::write(&file, &out).unwrap();
+    let dir = d.join("out");
+    let (code, listed, err) = dexopt(&[
+        "report",
+        "evaluation",
+        file.to_str().unwrap(),
+        "--out",
+        dir.to_str().unwrap(),
+    ]);
+    assert_eq!(code, 0, "{err}");
+    for name in [
+        "convergence.svg",
+        "voxel-coverage.svg",
+        "coverage-left.svg",
+        "coverage-right.svg",
+        "convergence.csv",
+        "triangles.csv",
+    ] {
+        assert!(listed.contains(name), "{name} not listed: {listed}");
+        let text = std::fs::read_to_string(dir.join(name)).unwrap();
+        assert!(!text.is_empty(), "{name}");
+        if name.ends_with(".svg") {
+            assert!(text.starts_with("<svg") && text.trim_end().ends_with("</svg>"));
+        }
+    }
+    // The tables hold the evaluation's own numbers: 20 checkpoints and 320 triangles per arm.
+    let v: serde_json::Value = serde_json::from_str(&out).unwrap();
+    let conv = std::fs::read_to_string(dir.join("convergence.csv")).unwrap();
+    assert_eq!(conv.lines().count(), 1 + 2 * 20);
+    let last = v["arms"][0]["convergence"][19]["rvdsa_sr"]
+        .as_f64()
+        .unwrap();
+    let row: Vec<&str> = conv.lines().nth(20).unwrap().split(',').collect();
+    assert_eq!((row[0], row[1]), ("left", "600"));
+    assert_eq!(row[2].parse::<f64>().unwrap(), last);
+    let tri = std::fs::read_to_string(dir.join("triangles.csv")).unwrap();
+    assert_eq!(tri.lines().count(), 1 + 2 * 320);
+    // Bad input: one line, non-zero.
+    std::fs::write(d.join("bad.json"), "{\"design\": 3}").unwrap();
+    for bad in [d.join("bad.json"), d.join("missing.json")] {
+        let (code, _, err) = dexopt(&["report", "evaluation", bad.to_str().unwrap()]);
+        assert_ne!(code, 0);
+        assert_eq!(err.trim().lines().count(), 1, "{err}");
+    }
+    let db = d.join("none.db");
+    let (code, _, err) = dexopt(&["report", "run", "nope", "--db", db.to_str().unwrap()]);
+    assert_ne!(code, 0);
+    assert!(err.contains("no run named 'nope'"), "{err}");
+}

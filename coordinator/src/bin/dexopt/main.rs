@@ -6,6 +6,7 @@ mod bench_cmd;
 mod evaluate_cmd;
 mod fk_cmd;
 mod optimize_cmd;
+mod report_cmd;
 
 use clap::{Parser, Subcommand};
 
@@ -43,6 +44,9 @@ enum Command {
     /// Inspect stored runs.
     #[command(subcommand)]
     Runs(optimize_cmd::RunsCmd),
+    /// Plots (SVG) and CSV tables of an evaluation or of a stored run.
+    #[command(subcommand)]
+    Report(report_cmd::ReportCmd),
     /// Anatomies: info, generate, render, list.
     #[command(subcommand)]
     Anatomy(anatomy_cmd::AnatomyCmd),
@@ -100,6 +104,7 @@ fn main() {
         Command::Coordinator(a) => optimize_cmd::run_coordinator(a),
         Command::Worker(a) => optimize_cmd::run_worker_cmd(a),
         Command::Runs(c) => optimize_cmd::run_runs(c),
+        Command::Report(c) => report_cmd::run(c),
         Command::Health(a) => optimize_cmd::run_health(a),
         Command::Anatomy(a) => anatomy_cmd::run(a),
         Command::Bench(b) => bench_cmd::run(b),
