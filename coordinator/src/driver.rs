@@ -37,15 +37,38 @@ fn objective_of(objective: Objective, e: &EvaluationRecord) -> f64 {
     }
 }
 
-/// Drives the run to its last iteration; returns the final optimiser state.
+/// Drives the run to its last iteration; returns the final optimiser state. The run's status
+/// ends as "finished", or as "failed" with the error; both are written while this driver still
+/// holds the run's lock (taken from the hub, released when it returns or is aborted), so a
+/// coordinator that takes the run over next never has its status overwritten.
 pub async fn drive<S: Storage>(
     hub: Arc<Hub>,
     store: Arc<S>,
+    events: mpsc::UnboundedReceiver<DriverEvent>,
+    on_progress: Option<crate::hub::ProgressFn>,
+) -> Result<AsaState> {
+    let lock = hub.lock.lock().unwrap().take();
+    if lock.is_none() {
+        return Err(CoordinatorError::RunLocked {
+            run: hub.run_name.clone(),
+        });
+    }
+    let result = drive_locked(&hub, &store, events, on_progress).await;
+    if let Err(e) = &result {
+        let _ = store
+            .set_run_status(hub.run_id, "failed", Some(&e.to_string()))
+            .await;
+    }
+    drop(lock);
+    result
+}
+
+async fn drive_locked<S: Storage>(
+    hub: &Arc<Hub>,
+    store: &Arc<S>,
     mut events: mpsc::UnboundedReceiver<DriverEvent>,
     on_progress: Option<crate::hub::ProgressFn>,
 ) -> Result<AsaState> {
-    // The run's lock lives as long as this driver (dropped when it returns or is aborted).
-    let _lock = hub.lock.lock().unwrap().take();
     let settings = hub.settings.clone();
     let asa = Asa::new(settings.asa, settings.seed);
     let n_anat = hub.anatomies.len();

@@ -40,7 +40,7 @@ pub enum CoordinatorError {
     )]
     IterationConflict { run_id: i64, iteration: u64 },
     #[error(
-        "run '{run}' is being driven by another coordinator (it holds the run's lock in the database); stop that one first: a run has one coordinator at a time"
+        "run '{run}' is being driven by another coordinator (it holds the run's lock: a Postgres advisory lock, or a file lock beside a SQLite database); stop that one first: a run has one coordinator at a time"
     )]
     RunLocked { run: String },
     #[error("job {job} failed {attempts} times: {error}")]

@@ -79,12 +79,8 @@ pub async fn optimize<S: Storage>(
         let rx = stop_rx.clone();
         workers.push(tokio::spawn(async move { run_worker(cfg, rx).await }));
     }
+    // (A failed run's status is written by the driver, under the run's lock.)
     let result = drive(hub.clone(), store.clone(), events, on_progress).await;
-    if let Err(e) = &result {
-        let _ = store
-            .set_run_status(hub.run_id, "failed", Some(&e.to_string()))
-            .await;
-    }
     let _ = stop_tx.send(true);
     for w in workers {
         match w.await {

@@ -40,30 +40,45 @@ fn esc(s: &str) -> String {
         .replace('"', "&quot;")
 }
 
-/// About five round tick values covering `[lo, hi]`.
-pub fn ticks(lo: f64, hi: f64) -> Vec<f64> {
-    if !(lo.is_finite() && hi.is_finite()) || hi <= lo {
-        return vec![lo];
-    }
+/// About five round tick values covering `[lo, hi]`, and their spacing.
+pub fn ticks(lo: f64, hi: f64) -> (Vec<f64>, f64) {
     let raw = (hi - lo) / 5.0;
+    if !(lo.is_finite() && hi.is_finite() && raw.is_finite() && raw > f64::MIN_POSITIVE) {
+        return (vec![lo], 1.0);
+    }
     let mag = 10f64.powf(raw.log10().floor());
     let step = [1.0, 2.0, 2.5, 5.0, 10.0]
         .iter()
         .map(|m| m * mag)
         .find(|s| *s >= raw)
         .unwrap_or(10.0 * mag);
+    if !(step.is_finite() && step > 0.0) {
+        return (vec![lo], 1.0);
+    }
     let first = (lo / step).ceil() as i64;
-    let last = (hi / step).floor() as i64;
-    (first..=last).map(|i| i as f64 * step).collect()
+    let last = ((hi / step).floor() as i64).min(first + 20);
+    ((first..=last).map(|i| i as f64 * step).collect(), step)
 }
 
-fn fmt_tick(v: f64) -> String {
-    if v != 0.0 && (v.abs() >= 1e5 || v.abs() < 1e-3) {
-        format!("{v:.0e}")
+/// A tick label with as many decimals as the spacing needs (integers plainly, however large).
+fn fmt_tick(v: f64, step: f64) -> String {
+    let decimals = if step >= 1.0 {
+        0
     } else {
-        let s = format!("{v:.4}");
-        let s = s.trim_end_matches('0').trim_end_matches('.');
-        if s == "-0" { "0".into() } else { s.into() }
+        // 0.25 -> 2, 0.2 -> 1, 0.00025 -> 5.
+        let mut d = (-step.log10().floor()) as usize;
+        while d < 12
+            && ((step * 10f64.powi(d as i32)).round() - step * 10f64.powi(d as i32)).abs() > 1e-6
+        {
+            d += 1;
+        }
+        d
+    };
+    let s = format!("{v:.decimals$}");
+    if s.starts_with('-') && s[1..].chars().all(|c| c == '0' || c == '.') {
+        s[1..].to_string()
+    } else {
+        s
     }
 }
 
@@ -108,17 +123,19 @@ pub fn line_chart(title: &str, x_label: &str, y_label: &str, series: &[Series]) 
         W / 2.0,
         esc(title)
     );
-    for t in ticks(x0, x1) {
+    let (xt, xstep) = ticks(x0, x1);
+    for t in xt {
         let x = sx(t);
         let _ = writeln!(
             o,
             r##"<line x1="{x:.1}" y1="{TOP}" x2="{x:.1}" y2="{:.1}" stroke="#e4e4e4"/><text x="{x:.1}" y="{:.1}" text-anchor="middle">{}</text>"##,
             TOP + ph,
             TOP + ph + 18.0,
-            fmt_tick(t)
+            fmt_tick(t, xstep)
         );
     }
-    for t in ticks(y0, y1) {
+    let (yt, ystep) = ticks(y0, y1);
+    for t in yt {
         let y = sy(t);
         let _ = writeln!(
             o,
@@ -126,7 +143,7 @@ pub fn line_chart(title: &str, x_label: &str, y_label: &str, series: &[Series]) 
             LEFT + pw,
             LEFT - 6.0,
             y + 4.0,
-            fmt_tick(t)
+            fmt_tick(t, ystep)
         );
     }
     let _ = writeln!(
@@ -153,7 +170,8 @@ pub fn line_chart(title: &str, x_label: &str, y_label: &str, series: &[Series]) 
             .filter(|(x, y)| finite(*x) && finite(*y))
             .map(|&(x, y)| (sx(x), sy(y)))
             .collect();
-        if s.dots {
+        // (A single point draws no line: it is drawn as a dot.)
+        if s.dots || pts.len() < 2 {
             let _ = write!(o, r#"<g fill="{}" class="series">"#, s.color);
             for (x, y) in &pts {
                 let _ = write!(o, r#"<circle cx="{x:.1}" cy="{y:.1}" r="2.5"/>"#);
@@ -314,7 +332,7 @@ pub fn coverage_map(title: &str, subtitle: &str, coverage: &[f64]) -> String {
     let _ = writeln!(
         o,
         r#"<text x="546" y="470">0</text><text x="546" y="127">{}</text><text x="530" y="105" text-anchor="middle">fraction of goal voxels</text>"#,
-        fmt_tick(scale)
+        fmt_tick(scale, scale / 1000.0)
     );
     o.push_str("</svg>\n");
     o
@@ -376,7 +394,12 @@ pub fn evaluation_report(e: &Evaluation) -> Files {
                 p.budget, p.rvdsa_sr, p.voxel_coverage, p.roadmap_nodes
             );
         }
-        for (t, c) in a.triangle_coverage.iter().enumerate() {
+        for (t, c) in a
+            .triangle_coverage
+            .iter()
+            .enumerate()
+            .take(ico.centres.len())
+        {
             let (d, area) = (ico.centres[t], ico.areas[t]);
             let _ = writeln!(tri, "{arm},{t},{},{},{},{area},{c}", d[0], d[1], d[2]);
         }
@@ -516,17 +539,29 @@ mod tests {
 
     #[test]
     fn ticks_are_round_and_cover_the_range() {
-        assert_eq!(
-            ticks(0.0, 1.0),
-            vec![0.0, 0.2, 0.4, 0.6000000000000001, 0.8, 1.0]
-        );
-        let t = ticks(1000.0, 100_000.0);
+        let (t, step) = ticks(0.0, 1.0);
+        assert_eq!(step, 0.2);
+        let labels: Vec<String> = t.iter().map(|v| fmt_tick(*v, step)).collect();
+        assert_eq!(labels, ["0.0", "0.2", "0.4", "0.6", "0.8", "1.0"]);
+        let (t, step) = ticks(1000.0, 100_000.0);
         assert!(t.len() >= 4 && t.len() <= 11, "{t:?}");
         assert!(t.windows(2).all(|w| w[1] > w[0]));
         assert!(t[0] >= 1000.0 && *t.last().unwrap() <= 100_000.0);
-        assert_eq!(ticks(3.0, 3.0), vec![3.0]);
-        assert_eq!(fmt_tick(0.6000000000000001), "0.6");
-        assert_eq!(fmt_tick(20000.0), "20000");
+        assert_eq!(fmt_tick(20000.0, step), "20000");
+        // Budgets past 1e5 keep their digits.
+        let (t, step) = ticks(100_000.0, 200_000.0);
+        let labels: Vec<String> = t.iter().map(|v| fmt_tick(*v, step)).collect();
+        assert_eq!(
+            labels,
+            ["100000", "120000", "140000", "160000", "180000", "200000"]
+        );
+        assert_eq!(fmt_tick(0.00125, 0.00025), "0.00125");
+        assert_eq!(fmt_tick(-0.0, 0.5), "0.0");
+        // Degenerate ranges give one tick, never a runaway list.
+        assert_eq!(ticks(3.0, 3.0).0, vec![3.0]);
+        assert_eq!(ticks(0.0, 1e-310).0.len(), 1);
+        assert_eq!(ticks(-f64::MAX, f64::MAX).0.len(), 1);
+        assert!(ticks(0.0, 1e300).0.len() <= 21);
     }
 
     #[test]

@@ -86,9 +86,15 @@ pub async fn open_run<S: Storage>(
         });
     }
     let json = serde_json::to_string(&settings).expect("settings serialise");
-    let rec = store.get_or_create_run(name, &json).await?;
+    let created = store.get_or_create_run(name, &json).await?;
     // Before anything is written: a second coordinator must not touch a live run.
-    let lock = lock_run(store, rec.id, name, timing.lock_wait_ms).await?;
+    let lock = lock_run(store, created.id, name, timing.lock_wait_ms).await?;
+    // Read again under the lock: the previous holder may have changed the status or the
+    // settings while this one waited.
+    let rec = store
+        .get_run(name)
+        .await?
+        .ok_or_else(|| CoordinatorError::UnknownRun(name.to_string()))?;
     let stored: RunSettings = serde_json::from_str(&rec.settings)
         .map_err(|e| CoordinatorError::Corrupt(format!("run '{name}' settings: {e}")))?;
     if let Some(detail) = stored.conflict(&settings) {

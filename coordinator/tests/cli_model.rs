@@ -317,7 +317,17 @@ fn report_writes_plots_and_tables_of_an_evaluation_and_refuses_bad_input() {
     assert_eq!(tri.lines().count(), 1 + 2 * 320);
     // Bad input: one line, non-zero.
     std::fs::write(d.join("bad.json"), "{\"design\": 3}").unwrap();
-    for bad in [d.join("bad.json"), d.join("missing.json")] {
+    let mut v2 = v.clone();
+    v2["arms"][1]["triangle_coverage"]
+        .as_array_mut()
+        .unwrap()
+        .push(serde_json::json!(0.5));
+    std::fs::write(d.join("extra.json"), v2.to_string()).unwrap();
+    for bad in [
+        d.join("bad.json"),
+        d.join("missing.json"),
+        d.join("extra.json"),
+    ] {
         let (code, _, err) = dexopt(&["report", "evaluation", bad.to_str().unwrap()]);
         assert_ne!(code, 0);
         assert_eq!(err.trim().lines().count(), 1, "{err}");

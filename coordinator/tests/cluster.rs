@@ -452,3 +452,40 @@ async fn a_restarted_coordinator_adopts_the_jobs_in_flight() {
     driver.abort();
     server.stop().await;
 }
+
+/// The library face of the run lock: a second `open_run` on a live run is refused after the
+/// lock wait, and one that starts while the lock is being given up gets it.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn open_run_refuses_a_live_run_and_waits_for_a_released_one() {
+    let (store, _) = common::sqlite().await;
+    let (s, blobs) = settings(1);
+    let timing = Timing {
+        lock_wait_ms: 300,
+        ..Timing::default()
+    };
+    let (hub, _events) = open_run(&store, "t", s.clone(), blobs.clone(), timing)
+        .await
+        .unwrap();
+    let err = open_run(&store, "t", s.clone(), blobs.clone(), timing)
+        .await
+        .err()
+        .expect("a second coordinator on a live run");
+    assert!(
+        matches!(err, dexopt_coordinator::CoordinatorError::RunLocked { .. }),
+        "{err}"
+    );
+    // Released while the next one waits: it gets the run.
+    let waiting = Timing {
+        lock_wait_ms: 30_000,
+        ..Timing::default()
+    };
+    let next = tokio::spawn({
+        let store = store.clone();
+        async move { open_run(&store, "t", s, blobs, waiting).await.map(|_| ()) }
+    });
+    // (Only so that the release likely falls inside the wait; the outcome does not depend on it.)
+    tokio::time::sleep(Duration::from_millis(300)).await;
+    assert!(!next.is_finished(), "the run was taken while still locked");
+    drop(hub);
+    next.await.unwrap().unwrap();
+}

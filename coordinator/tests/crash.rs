@@ -216,6 +216,8 @@ fn sigkilled_coordinator_resumes_the_same_trajectory() {
 #[test]
 fn a_second_coordinator_on_a_live_run_is_refused_and_a_killed_ones_run_resumes_at_once() {
     let dir = std::env::temp_dir().join(format!("dexopt-lock-{}", std::process::id()));
+    // (A reused pid must not find an old run here.)
+    let _ = std::fs::remove_dir_all(&dir);
     std::fs::create_dir_all(&dir).unwrap();
     let db = dir.join("live.db").display().to_string();
     // No workers: the first coordinator holds the run without deciding anything.

@@ -33,12 +33,13 @@ impl PgStore {
     /// A session advisory lock on a connection of its own, out of the pool: the server
     /// releases it when that connection closes (the lock dropped, or the process gone).
     async fn take_run_lock(&self, run_id: i64) -> Result<Option<RunLock>> {
-        let mut conn = self.pool.acquire().await?.detach();
+        let mut conn = self.pool.acquire().await?;
         let got: bool = sqlx::query_scalar(rows::TRY_ADVISORY_LOCK)
             .bind(pg_key(run_id))
-            .fetch_one(&mut conn)
+            .fetch_one(&mut *conn)
             .await?;
-        Ok(got.then(|| RunLock::postgres(run_id, conn)))
+        // Only a connection that holds the lock leaves the pool (a refused one goes back).
+        Ok(got.then(|| RunLock::postgres(run_id, conn.detach())))
     }
 }
 

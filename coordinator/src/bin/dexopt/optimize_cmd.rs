@@ -267,11 +267,9 @@ pub fn run_coordinator(a: CoordinatorArgs) -> Result<()> {
         // Announce the address on stdout (tests and scripts read it).
         println!("listening on {}", server.addr);
         tracing::info!(run = %a.run.run, addr = %server.addr, "coordinator serving");
+        // (A failed run's status is written by the driver, under the run's lock.)
         let result = drive(hub.clone(), store.clone(), events, None).await;
-        if let Err(e) = &result {
-            let _ = store
-                .set_run_status(hub.run_id, "failed", Some(&e.to_string()))
-                .await;
+        if result.is_err() {
             // A failed run is over too: workers should stop, not wait for a retry.
             hub.finished
                 .store(true, std::sync::atomic::Ordering::SeqCst);

@@ -42,6 +42,16 @@ pub fn run(cmd: ReportCmd) -> Result<()> {
                     file.display()
                 )
             })?;
+            for a in &e.arms {
+                let n = a.triangle_coverage.len();
+                anyhow::ensure!(
+                    n == dexopt_common::icosphere::TRIANGLES,
+                    "{}: the {:?} arm has {n} triangle coverages, not {}",
+                    file.display(),
+                    a.arm,
+                    dexopt_common::icosphere::TRIANGLES
+                );
+            }
             (evaluation_report(&e), out)
         }
         ReportCmd::Run { name, db, out } => {
