@@ -20,6 +20,9 @@ const RIGHT: f64 = 24.0;
 const TOP: f64 = 40.0;
 const BOTTOM: f64 = 56.0;
 
+/// Series colours (left arm / d1, right arm / d2, d3).
+const COLOURS: [&str; 3] = ["#1f77b4", "#d62728", "#2ca02c"];
+
 /// One plotted series: a polyline, or dots.
 #[derive(Clone, Debug)]
 pub struct Series {
@@ -341,7 +344,6 @@ pub fn coverage_map(title: &str, subtitle: &str, coverage: &[f64]) -> String {
 /// The report of one evaluation (`dexopt evaluate --json` output): convergence curves of both
 /// arms (RVDSA and voxel coverage versus nodes), a coverage map per arm, and CSV tables.
 pub fn evaluation_report(e: &Evaluation) -> Files {
-    let colours = ["#1f77b4", "#d62728", "#2ca02c"];
     let name = |a: &dexopt_worker::result::ArmResult| format!("{:?}", a.arm).to_lowercase();
     let mut files = Files::new();
     let series = |f: fn(&dexopt_worker::result::ConvergencePoint) -> f64| -> Vec<Series> {
@@ -355,7 +357,7 @@ pub fn evaluation_report(e: &Evaluation) -> Files {
                     .iter()
                     .map(|p| (p.budget as f64, f(p)))
                     .collect(),
-                color: colours[i % colours.len()],
+                color: COLOURS[i % COLOURS.len()],
                 dots: false,
             })
             .collect()
@@ -467,23 +469,20 @@ pub fn run_report(r: &RunExport) -> Files {
             ],
         ),
     ));
-    let colours = ["#1f77b4", "#d62728", "#2ca02c"];
+    // Dots for the designs tried, lines for the best so far; one colour per segment.
     let mut design_series = Vec::new();
-    for k in 0..3 {
-        design_series.push(Series {
-            label: format!("d{} tried", k + 1),
-            points: it.iter().map(|i| (x(i), i.design[k])).collect(),
-            color: colours[k],
-            dots: true,
-        });
-    }
-    for k in 0..3 {
-        design_series.push(Series {
-            label: format!("d{} best", k + 1),
-            points: it.iter().map(|i| (x(i), i.best_design[k])).collect(),
-            color: colours[k],
-            dots: false,
-        });
+    for (kind, dots) in [("tried", true), ("best", false)] {
+        for k in 0..3 {
+            design_series.push(Series {
+                label: format!("d{} {kind}", k + 1),
+                points: it
+                    .iter()
+                    .map(|i| (x(i), if dots { i.design[k] } else { i.best_design[k] }))
+                    .collect(),
+                color: COLOURS[k],
+                dots,
+            });
+        }
     }
     files.push((
         "designs.svg".into(),
