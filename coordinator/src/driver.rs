@@ -22,7 +22,7 @@ use tracing::{debug, info, warn};
 use crate::asa::{Asa, AsaState};
 use crate::error::{CoordinatorError, Result};
 use crate::hub::{DriverEvent, Hub};
-use crate::storage::{EvaluationRecord, IterationRecord, Storage, now_ms};
+use crate::storage::{EvaluationRecord, IterationRecord, RunLock, Storage, now_ms};
 
 struct Pending {
     iteration: u64,
@@ -47,14 +47,16 @@ pub async fn drive<S: Storage>(
     events: mpsc::UnboundedReceiver<DriverEvent>,
     on_progress: Option<crate::hub::ProgressFn>,
 ) -> Result<AsaState> {
-    let lock = hub.lock.lock().unwrap().take();
-    if lock.is_none() {
+    let Some(lock) = hub.lock.lock().unwrap().take() else {
         return Err(CoordinatorError::RunLocked {
             run: hub.run_name.clone(),
         });
-    }
-    let result = drive_locked(&hub, &store, events, on_progress).await;
-    if let Err(e) = &result {
+    };
+    let result = drive_locked(&hub, &store, &lock, events, on_progress).await;
+    // A lost lock's status is the next holder's to write.
+    if let Err(e) = &result
+        && !matches!(e, CoordinatorError::RunLockLost { .. })
+    {
         let _ = store
             .set_run_status(hub.run_id, "failed", Some(&e.to_string()))
             .await;
@@ -66,6 +68,7 @@ pub async fn drive<S: Storage>(
 async fn drive_locked<S: Storage>(
     hub: &Arc<Hub>,
     store: &Arc<S>,
+    lock: &RunLock,
     mut events: mpsc::UnboundedReceiver<DriverEvent>,
     on_progress: Option<crate::hub::ProgressFn>,
 ) -> Result<AsaState> {
@@ -108,6 +111,7 @@ async fn drive_locked<S: Storage>(
     let mut window: Vec<Pending> = Vec::new();
     let started = Instant::now();
     let mut evaluated_here: u64 = 0;
+    let mut lock_checked = Instant::now();
 
     loop {
         if next > settings.iterations && window.is_empty() {
@@ -185,6 +189,7 @@ async fn drive_locked<S: Storage>(
                 // late result of a discarded candidate is either marked by this transaction
                 // or sees the decision.
                 let _decision = hub.decision.write().await;
+                lock.ensure_held().await?;
                 store.insert_iteration(&rec).await?;
                 hub.decided
                     .lock()
@@ -232,6 +237,12 @@ async fn drive_locked<S: Storage>(
         }
         if next > settings.iterations && window.is_empty() {
             break;
+        }
+        // Between decisions too, so that a coordinator that lost its run says so within a
+        // minute even while one iteration's evaluations take hours.
+        if lock_checked.elapsed() >= Duration::from_millis(hub.lock_check_ms) {
+            lock.ensure_held().await?;
+            lock_checked = Instant::now();
         }
         // Wait for results.
         let ev = tokio::select! {
@@ -290,6 +301,7 @@ async fn drive_locked<S: Storage>(
     hub.finished.store(true, Ordering::SeqCst);
     // What is still queued or running is speculation on iterations that will never come.
     hub.scheduler.lock().unwrap().cancel_all();
+    lock.ensure_held().await?;
     store.set_run_status(hub.run_id, "finished", None).await?;
     state.ok_or_else(|| CoordinatorError::Corrupt("no iteration was decided".into()))
 }

@@ -43,6 +43,14 @@ pub enum CoordinatorError {
         "run '{run}' is being driven by another coordinator (it holds the run's lock: a Postgres advisory lock, or a file lock beside a SQLite database); stop that one first: a run has one coordinator at a time"
     )]
     RunLocked { run: String },
+    #[error(
+        "this coordinator lost the lock of run {run_id} ({reason}); it stops so that it cannot write beside another coordinator: start it again to resume the run"
+    )]
+    RunLockLost { run_id: i64, reason: String },
+    #[error(
+        "no database at {path} (a run's database is made by `dexopt optimize` or `dexopt coordinator`; give it with --db)"
+    )]
+    NoDatabase { path: String },
     #[error("job {job} failed {attempts} times: {error}")]
     JobFailed {
         job: String,

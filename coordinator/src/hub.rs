@@ -101,6 +101,8 @@ pub struct Hub {
     pub candidates: Mutex<CandidateNumbers>,
     pub progress: Mutex<Progress>,
     pub heartbeat_ms: u64,
+    /// [`crate::run::Timing::lock_check_ms`].
+    pub lock_check_ms: u64,
     /// This coordinator's exclusive right to the run, taken by `open_run`: the driver holds
     /// it while it runs (so a driver that ends or is aborted releases the run), the hub
     /// until then.

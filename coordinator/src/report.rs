@@ -16,7 +16,8 @@ use crate::export::RunExport;
 const W: f64 = 720.0;
 const H: f64 = 440.0;
 const LEFT: f64 = 72.0;
-const RIGHT: f64 = 24.0;
+/// Wide enough for the legend, which stands right of the plot so that it never hides data.
+const RIGHT: f64 = 176.0;
 const TOP: f64 = 40.0;
 const BOTTOM: f64 = 56.0;
 
@@ -189,14 +190,14 @@ pub fn line_chart(title: &str, x_label: &str, y_label: &str, series: &[Series]) 
                 path.join(" ")
             );
         }
-        let ly = TOP + 16.0 + 16.0 * i as f64;
+        let ly = TOP + 12.0 + 18.0 * i as f64;
+        let lx = LEFT + pw + 12.0;
         let _ = writeln!(
             o,
-            r#"<rect x="{:.1}" y="{:.1}" width="12" height="12" fill="{}"/><text x="{:.1}" y="{:.1}">{}</text>"#,
-            LEFT + 10.0,
+            r#"<rect x="{lx:.1}" y="{:.1}" width="12" height="12" fill="{}"/><text x="{:.1}" y="{:.1}">{}</text>"#,
             ly - 10.0,
             s.color,
-            LEFT + 28.0,
+            lx + 18.0,
             ly,
             esc(&s.label)
         );
@@ -599,6 +600,18 @@ mod tests {
         assert!((pts[0].0 - LEFT).abs() < 0.1 && (pts[0].1 - (TOP + ph)).abs() < 0.1);
         assert!((pts[1].0 - (W - RIGHT)).abs() < 0.1);
         assert!((pts[1].1 - (TOP + ph - ph / 1.05)).abs() < 0.1, "{pts:?}");
+        // The legend stands outside the plot, so it hides no data.
+        let key = svg.lines().find(|l| l.contains(r#"width="12""#)).unwrap();
+        let x: f64 = key
+            .split("x=\"")
+            .nth(1)
+            .unwrap()
+            .split('"')
+            .next()
+            .unwrap()
+            .parse()
+            .unwrap();
+        assert!(x > W - RIGHT && x + 140.0 < W, "legend at x = {x}");
     }
 
     /// One polygon per triangle, coloured by its coverage.

@@ -24,6 +24,9 @@ pub struct Timing {
     /// How long a starting coordinator waits for the run's lock before giving up: a resume
     /// right after a crash may find the database not yet done releasing it.
     pub lock_wait_ms: u64,
+    /// How often the driver makes sure it still holds the run's lock while it waits for
+    /// results (it also does before every decision it writes).
+    pub lock_check_ms: u64,
 }
 
 impl Default for Timing {
@@ -33,6 +36,7 @@ impl Default for Timing {
             missed_heartbeats: 3,
             max_failures: 3,
             lock_wait_ms: 5_000,
+            lock_check_ms: 30_000,
         }
     }
 }
@@ -133,6 +137,7 @@ pub async fn open_run<S: Storage>(
         candidates: Mutex::new(Default::default()),
         progress: Mutex::new(Progress::default()),
         heartbeat_ms: timing.heartbeat_ms,
+        lock_check_ms: timing.lock_check_ms,
         lock: Mutex::new(Some(lock)),
     };
     Ok((Arc::new(hub), rx))

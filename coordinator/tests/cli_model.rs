@@ -332,7 +332,24 @@ fn report_writes_plots_and_tables_of_an_evaluation_and_refuses_bad_input() {
         assert_ne!(code, 0);
         assert_eq!(err.trim().lines().count(), 1, "{err}");
     }
+    // A database that does not exist is reported, not created empty by a command that reads.
     let db = d.join("none.db");
+    for args in [
+        &["report", "run", "nope", "--db"][..],
+        &["runs", "list", "--db"][..],
+        &["runs", "show", "nope", "--db"][..],
+    ] {
+        let args: Vec<&str> = args.iter().copied().chain([db.to_str().unwrap()]).collect();
+        let (code, _, err) = dexopt(&args);
+        assert_ne!(code, 0, "{args:?}");
+        assert!(err.contains("no database at"), "{args:?}: {err}");
+        assert!(!db.exists(), "{args:?} created the database");
+    }
+    let url = format!("sqlite://{}", db.display());
+    tokio::runtime::Runtime::new()
+        .unwrap()
+        .block_on(dexopt_coordinator::storage::SqliteStore::connect(&url))
+        .unwrap();
     let (code, _, err) = dexopt(&["report", "run", "nope", "--db", db.to_str().unwrap()]);
     assert_ne!(code, 0);
     assert!(err.contains("no run named 'nope'"), "{err}");

@@ -489,3 +489,40 @@ async fn open_run_refuses_a_live_run_and_waits_for_a_released_one() {
     drop(hub);
     next.await.unwrap().unwrap();
 }
+
+/// A coordinator whose run lock is taken from under it (here: the SQLite lock directory
+/// deleted, so that a second coordinator could lock a new file) stops driving instead of
+/// writing beside the next holder, and leaves the run's status to that holder.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_driver_that_lost_its_run_lock_stops() {
+    let (store, url) = common::sqlite().await;
+    let store = Arc::new(store);
+    let (s, blobs) = settings(3);
+    let timing = Timing {
+        lock_check_ms: 20,
+        ..Timing::default()
+    };
+    let (hub, events) = open_run(&*store, "t", s, blobs, timing).await.unwrap();
+    // No worker: the driver only waits for the first results.
+    let driver = tokio::spawn(drive(hub.clone(), store.clone(), events, None));
+    let db = url.strip_prefix("sqlite://").unwrap();
+    std::fs::remove_dir_all(format!("{db}.locks")).unwrap();
+    let err = tokio::time::timeout(Duration::from_secs(60), driver)
+        .await
+        .expect("the driver stops")
+        .unwrap()
+        .expect_err("a lost lock ends the driver");
+    assert!(
+        matches!(
+            err,
+            dexopt_coordinator::CoordinatorError::RunLockLost { .. }
+        ),
+        "{err}"
+    );
+    let run = store.get_run("t").await.unwrap().unwrap();
+    assert_eq!(
+        run.status, "running",
+        "the status is the next holder's to write"
+    );
+    assert!(store.iterations(run.id).await.unwrap().is_empty());
+}

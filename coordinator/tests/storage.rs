@@ -5,6 +5,7 @@ mod common;
 
 use std::sync::Arc;
 
+use dexopt_coordinator::error::CoordinatorError;
 use dexopt_coordinator::storage::{EvaluationRecord, Inserted, IterationRecord, Storage};
 
 fn eval(
@@ -285,6 +286,71 @@ async fn sqlite_in_memory_run_locks() {
         .await
         .unwrap();
     locks(a.clone(), a).await;
+}
+
+/// A lock file removed under a live holder: a second coordinator could now lock a new file,
+/// so the first must learn that its lock is gone.
+#[tokio::test]
+async fn sqlite_lost_run_lock_is_detected() {
+    let (a, url) = common::sqlite().await;
+    let run = a.get_or_create_run("lost", "{}").await.unwrap();
+    let lock = a.lock_run(run.id).await.unwrap().expect("a free run locks");
+    lock.ensure_held().await.expect("a fresh lock is held");
+    let db = url.strip_prefix("sqlite://").unwrap();
+    std::fs::remove_dir_all(format!("{db}.locks")).unwrap();
+    let err = lock.ensure_held().await.expect_err("the lock file is gone");
+    assert!(
+        matches!(err, CoordinatorError::RunLockLost { run_id, .. } if run_id == run.id),
+        "{err}"
+    );
+    let b = dexopt_coordinator::storage::SqliteStore::connect(&url)
+        .await
+        .unwrap();
+    let other = b.lock_run(run.id).await.unwrap().expect("a new file locks");
+    other.ensure_held().await.unwrap();
+    assert!(
+        lock.ensure_held().await.is_err(),
+        "replaced by another file"
+    );
+}
+
+/// A Postgres lock whose connection the server ended (a restart, `pg_terminate_backend`).
+#[tokio::test]
+async fn postgres_lost_run_lock_is_detected() {
+    let Some((a, url)) = common::postgres().await else {
+        return;
+    };
+    let run = a.get_or_create_run("lost", "{}").await.unwrap();
+    let lock = a.lock_run(run.id).await.unwrap().expect("a free run locks");
+    lock.ensure_held().await.expect("a fresh lock is held");
+    let admin = sqlx::PgPool::connect(&url).await.unwrap();
+    let ended: Vec<bool> = sqlx::query_scalar(
+        "SELECT pg_terminate_backend(pid) FROM pg_locks WHERE locktype = 'advisory' \
+         AND classid = 1684371568 AND objid::bigint = $1",
+    )
+    .bind(run.id)
+    .fetch_all(&admin)
+    .await
+    .unwrap();
+    assert_eq!(ended, vec![true], "one lock connection ended");
+    let err = lock
+        .ensure_held()
+        .await
+        .expect_err("its connection is gone");
+    assert!(
+        matches!(err, CoordinatorError::RunLockLost { run_id, .. } if run_id == run.id),
+        "{err}"
+    );
+    // The run is free for the next coordinator.
+    let b = dexopt_coordinator::storage::PgStore::connect(&url)
+        .await
+        .unwrap();
+    let t0 = std::time::Instant::now();
+    while b.lock_run(run.id).await.unwrap().is_none() {
+        assert!(t0.elapsed() < std::time::Duration::from_secs(10));
+        tokio::time::sleep(std::time::Duration::from_millis(20)).await;
+    }
+    admin.close().await;
 }
 
 #[tokio::test]

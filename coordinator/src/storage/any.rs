@@ -14,14 +14,30 @@ pub enum AnyStore {
 impl AnyStore {
     /// `sqlite://PATH` (or a bare path) or `postgres://...`.
     pub async fn connect(url: &str) -> Result<Self> {
+        Self::open(url, true).await
+    }
+
+    /// [`Self::connect`] for commands that only read (`runs`, `report run`): a SQLite file
+    /// that does not exist is an error instead of a new empty database. (A Postgres database
+    /// is never created by connecting.)
+    pub async fn connect_existing(url: &str) -> Result<Self> {
+        Self::open(url, false).await
+    }
+
+    async fn open(url: &str, create: bool) -> Result<Self> {
+        let sqlite = |url: String| async move {
+            if create {
+                SqliteStore::connect(&url).await
+            } else {
+                SqliteStore::connect_existing(&url).await
+            }
+        };
         if url.starts_with("postgres://") || url.starts_with("postgresql://") {
             Ok(Self::Postgres(PgStore::connect(url).await?))
         } else if url.starts_with("sqlite:") {
-            Ok(Self::Sqlite(SqliteStore::connect(url).await?))
+            Ok(Self::Sqlite(sqlite(url.to_string()).await?))
         } else if !url.contains("://") {
-            Ok(Self::Sqlite(
-                SqliteStore::connect(&format!("sqlite://{url}")).await?,
-            ))
+            Ok(Self::Sqlite(sqlite(format!("sqlite://{url}")).await?))
         } else {
             Err(CoordinatorError::DatabaseUrl(url.to_string()))
         }

@@ -14,12 +14,16 @@
 //! - **SQLite in memory**: only this process can see the database; a set of locked run ids
 //!   shared by the store's clones.
 //!
-//! The iteration-conflict check of `insert_iteration` stays as the second line of defence
-//! (a Postgres connection lost to the network drops its lock silently).
+//! A lock can be lost while its holder lives: a Postgres server restarted, the lock's
+//! connection cut or terminated (`pg_terminate_backend`), or a SQLite lock directory deleted
+//! (a second opener would then lock a new file). [`RunLock::ensure_held`] tells, and the
+//! driver asks it before every decision it writes, so a coordinator that has lost its run
+//! stops instead of writing beside the next holder. The iteration-conflict check of
+//! `insert_iteration` stays as the second line of defence (for a loss between the two).
 
 use std::collections::HashSet;
 use std::fs::{File, OpenOptions, TryLockError};
-use std::path::Path;
+use std::path::{Path, PathBuf};
 use std::sync::{Arc, Mutex};
 
 use crate::error::{CoordinatorError, Result};
@@ -43,11 +47,20 @@ pub struct RunLock {
 #[derive(Debug)]
 enum Held {
     /// The advisory lock lives as long as this connection (closed on drop).
-    Postgres(#[allow(dead_code)] Mutex<sqlx::PgConnection>),
-    /// The OS lock lives as long as this open file.
-    File(#[allow(dead_code)] File),
+    Postgres(tokio::sync::Mutex<sqlx::PgConnection>),
+    /// The OS lock lives as long as this open file, found at `path` while nobody removes it.
+    File {
+        file: File,
+        path: PathBuf,
+    },
     Memory(Arc<Mutex<HashSet<i64>>>),
 }
+
+/// The advisory lock of `$1` (a `bigint` key: its high and low halves as `classid` and
+/// `objid`, `objsubid` 1) held by this very connection.
+const PG_HOLDS_LOCK: &str = "SELECT EXISTS (SELECT 1 FROM pg_locks WHERE locktype = 'advisory' \
+     AND granted AND pid = pg_backend_pid() AND objsubid = 1 \
+     AND classid::bigint = ($1::bigint >> 32) AND objid::bigint = ($1::bigint & 4294967295))";
 
 impl RunLock {
     pub fn run_id(&self) -> i64 {
@@ -57,7 +70,7 @@ impl RunLock {
     pub(super) fn postgres(run_id: i64, conn: sqlx::PgConnection) -> Self {
         Self {
             run_id,
-            held: Held::Postgres(Mutex::new(conn)),
+            held: Held::Postgres(tokio::sync::Mutex::new(conn)),
         }
     }
 
@@ -83,7 +96,7 @@ impl RunLock {
         match file.try_lock() {
             Ok(()) => Ok(Some(Self {
                 run_id,
-                held: Held::File(file),
+                held: Held::File { file, path },
             })),
             Err(TryLockError::WouldBlock) => Ok(None),
             Err(TryLockError::Error(e)) => Err(io(&path, e)),
@@ -97,6 +110,55 @@ impl RunLock {
             run_id,
             held: Held::Memory(set.clone()),
         })
+    }
+}
+
+impl RunLock {
+    /// Whether the lock is still held; [`CoordinatorError::RunLockLost`] if not (or if that
+    /// cannot be told: a Postgres lock whose connection fails is as good as gone).
+    pub async fn ensure_held(&self) -> Result<()> {
+        let lost = |reason: String| CoordinatorError::RunLockLost {
+            run_id: self.run_id,
+            reason,
+        };
+        match &self.held {
+            Held::Postgres(conn) => {
+                let mut conn = conn.lock().await;
+                let held: bool = sqlx::query_scalar(PG_HOLDS_LOCK)
+                    .bind(pg_key(self.run_id))
+                    .fetch_one(&mut *conn)
+                    .await
+                    .map_err(|e| lost(format!("its Postgres connection failed: {e}")))?;
+                if held {
+                    Ok(())
+                } else {
+                    Err(lost("its Postgres connection no longer holds it".into()))
+                }
+            }
+            Held::File { file, path } => same_file(file, path).map_err(lost),
+            Held::Memory(_) => Ok(()),
+        }
+    }
+}
+
+/// Whether `path` still names the open `file` (else a new opener could lock another file).
+#[cfg(unix)]
+fn same_file(file: &File, path: &Path) -> std::result::Result<(), String> {
+    use std::os::unix::fs::MetadataExt;
+    let open = file.metadata().map_err(|e| e.to_string())?;
+    match std::fs::metadata(path) {
+        Ok(m) if m.dev() == open.dev() && m.ino() == open.ino() => Ok(()),
+        Ok(_) => Err(format!("{} was replaced by another file", path.display())),
+        Err(e) => Err(format!("{} is gone: {e}", path.display())),
+    }
+}
+
+#[cfg(not(unix))]
+fn same_file(_file: &File, path: &Path) -> std::result::Result<(), String> {
+    if path.exists() {
+        Ok(())
+    } else {
+        Err(format!("{} is gone", path.display()))
     }
 }
 

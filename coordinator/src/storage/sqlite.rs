@@ -30,19 +30,37 @@ impl SqliteStore {
     /// Opens (creating if needed) and migrates a SQLite database: `sqlite://PATH`,
     /// `sqlite:PATH` or `sqlite::memory:`.
     pub async fn connect(url: &str) -> Result<Self> {
+        Self::open(url, true).await
+    }
+
+    /// Opens and migrates an existing SQLite database, for commands that only read: a path
+    /// where there is none is [`CoordinatorError::NoDatabase`], not a new empty database.
+    pub async fn connect_existing(url: &str) -> Result<Self> {
+        Self::open(url, false).await
+    }
+
+    async fn open(url: &str, create: bool) -> Result<Self> {
         let err = |source| CoordinatorError::Database {
             url: url.to_string(),
             source,
         };
         let opts = SqliteConnectOptions::from_str(url)
             .map_err(err)?
-            .create_if_missing(true)
+            .create_if_missing(create)
             .journal_mode(SqliteJournalMode::Wal)
             .synchronous(SqliteSynchronous::Full)
             .busy_timeout(Duration::from_secs(60))
             .foreign_keys(true);
         let in_memory = url.contains(":memory:") || url.contains("mode=memory");
         let file = (!in_memory).then(|| opts.get_filename().to_path_buf());
+        if let Some(path) = &file
+            && !create
+            && !path.is_file()
+        {
+            return Err(CoordinatorError::NoDatabase {
+                path: path.display().to_string(),
+            });
+        }
         let pool = SqlitePoolOptions::new()
             .max_connections(1)
             .acquire_timeout(Duration::from_secs(120))

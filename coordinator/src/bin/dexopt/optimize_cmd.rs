@@ -389,7 +389,7 @@ pub fn run_runs(cmd: RunsCmd) -> Result<()> {
     runtime()?.block_on(async move {
         match cmd {
             RunsCmd::List { db, json } => {
-                let store = AnyStore::connect(&db).await?;
+                let store = AnyStore::connect_existing(&db).await?;
                 let runs = store.list_runs().await?;
                 if json {
                     println!("{}", serde_json::to_string(&runs)?);
@@ -402,7 +402,7 @@ pub fn run_runs(cmd: RunsCmd) -> Result<()> {
                 }
             }
             RunsCmd::Show { name, db, json } => {
-                let store = AnyStore::connect(&db).await?;
+                let store = AnyStore::connect_existing(&db).await?;
                 let export = dexopt_coordinator::export::export(&store, &name).await?;
                 if json {
                     println!("{}", serde_json::to_string(&export.summary)?);
@@ -426,7 +426,7 @@ pub fn run_runs(cmd: RunsCmd) -> Result<()> {
                 }
             }
             RunsCmd::Export { name, db, json } => {
-                let store = AnyStore::connect(&db).await?;
+                let store = AnyStore::connect_existing(&db).await?;
                 let export = dexopt_coordinator::export::export(&store, &name).await?;
                 if json {
                     println!("{}", serde_json::to_string(&export)?);

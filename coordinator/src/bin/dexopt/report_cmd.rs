@@ -56,7 +56,7 @@ pub fn run(cmd: ReportCmd) -> Result<()> {
         }
         ReportCmd::Run { name, db, out } => {
             let export = runtime()?.block_on(async {
-                let store = AnyStore::connect(&db).await?;
+                let store = AnyStore::connect_existing(&db).await?;
                 dexopt_coordinator::export::export(&store, &name).await
             })?;
             (run_report(&export), out)
