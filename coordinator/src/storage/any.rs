@@ -25,19 +25,14 @@ impl AnyStore {
     }
 
     async fn open(url: &str, create: bool) -> Result<Self> {
-        let sqlite = |url: String| async move {
-            if create {
-                SqliteStore::connect(&url).await
-            } else {
-                SqliteStore::connect_existing(&url).await
-            }
-        };
         if url.starts_with("postgres://") || url.starts_with("postgresql://") {
             Ok(Self::Postgres(PgStore::connect(url).await?))
         } else if url.starts_with("sqlite:") {
-            Ok(Self::Sqlite(sqlite(url.to_string()).await?))
+            Ok(Self::Sqlite(SqliteStore::open(url, create).await?))
         } else if !url.contains("://") {
-            Ok(Self::Sqlite(sqlite(format!("sqlite://{url}")).await?))
+            Ok(Self::Sqlite(
+                SqliteStore::open(&format!("sqlite://{url}"), create).await?,
+            ))
         } else {
             Err(CoordinatorError::DatabaseUrl(url.to_string()))
         }

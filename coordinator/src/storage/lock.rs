@@ -111,9 +111,7 @@ impl RunLock {
             held: Held::Memory(set.clone()),
         })
     }
-}
 
-impl RunLock {
     /// Whether the lock is still held; [`CoordinatorError::RunLockLost`] if not (or if that
     /// cannot be told: a Postgres lock whose connection fails is as good as gone).
     pub async fn ensure_held(&self) -> Result<()> {

@@ -39,7 +39,8 @@ impl SqliteStore {
         Self::open(url, false).await
     }
 
-    async fn open(url: &str, create: bool) -> Result<Self> {
+    /// [`Self::connect`] (`create`) or [`Self::connect_existing`].
+    pub(super) async fn open(url: &str, create: bool) -> Result<Self> {
         let err = |source| CoordinatorError::Database {
             url: url.to_string(),
             source,
