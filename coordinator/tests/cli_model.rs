@@ -236,13 +236,26 @@ fn evaluate_prints_json_and_witnesses_and_refuses_bad_input() {
     assert_eq!(code, 0);
     assert!(out.contains("RVDSA"));
     // (design, anatomy, budget, extra flags): each one bad input.
-    let bad: [(&str, &str, &str, &[&str]); 6] = [
+    let bad: [(&str, &str, &str, &[&str]); 9] = [
         ("20,20,30", "nowhere", "10", &[]),
         ("20,NaN,30", "synthetic-0", "10", &[]),
         ("20,20,60", "synthetic-0", "10", &[]),
         ("20,20,30", "synthetic-0", "0", &[]),
         ("20,20,30", "synthetic-0", "10", &["--threads", "0"]),
         ("20,20,30", "synthetic-0", "10", &["--strategy", "magic"]),
+        ("20,20,30", "synthetic-0", "10", &["--edge-resolution", "0"]),
+        (
+            "20,20,30",
+            "synthetic-0",
+            "10",
+            &["--edge-resolution", "NaN"],
+        ),
+        (
+            "20,20,30",
+            "synthetic-0",
+            "10",
+            &["--edge-resolution", "50"],
+        ),
     ];
     for (design, anatomy, budget, extra) in bad {
         let mut args = vec![

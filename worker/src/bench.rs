@@ -163,6 +163,9 @@ pub struct EvaluateBench {
     pub anatomies: Vec<u64>,
     pub seed: u64,
     pub out_dir: std::path::PathBuf,
+    /// Random short edges per arm and anatomy that section E checks at each resolution and
+    /// against [`AUDIT_RESOLUTION`].
+    pub edge_audit: usize,
     /// Run section A (throughput and scaling) only.
     pub throughput_only: bool,
 }
@@ -191,6 +194,7 @@ impl EvaluateBench {
             batch_seeds: 8,
             anatomies: (0..5).collect(),
             seed: 1,
+            edge_audit: 2000,
             out_dir,
             throughput_only: false,
         }
@@ -204,9 +208,84 @@ impl EvaluateBench {
             sweep_seeds: 1,
             batch_budget: 30_000,
             batch_seeds: 2,
+            edge_audit: 400,
             ..Self::full(out_dir)
         }
     }
+}
+
+/// The fine resolution (mm) that section E checks each resolution's verdicts against.
+pub const AUDIT_RESOLUTION: f64 = 0.1;
+
+/// Section E's audit of one resolution on one anatomy: `edges` random short edges per arm
+/// between collision-free configurations (ends up to 2% or 10% of each joint's range apart,
+/// like roadmap neighbours and walk steps), checked at `res` and at [`AUDIT_RESOLUTION`].
+/// Returns (accepted at `res`, of those rejected at the fine resolution). The same edges for
+/// every `res`: the stream depends on `key` (seed, anatomy number) only.
+fn audit_edges(
+    env: &dexopt_common::environment::Environment,
+    model: &RobotModel,
+    design: Design,
+    res: f64,
+    edges: usize,
+    key: [u64; 2],
+) -> (u64, u64) {
+    use crate::edge::{EdgeChecker, EdgeStats};
+    use dexopt_common::collision::CollisionRule;
+    use dexopt_common::rng::Stream;
+    let grid = &env.clearance;
+    let rule = CollisionRule::default();
+    let (mut accepted, mut missed) = (0, 0);
+    for (ai, arm) in [Arm::Left, Arm::Right].into_iter().enumerate() {
+        let kin = ArmKinematics::new(model, arm, design);
+        let (coarse, fine) = (
+            EdgeChecker::new(&kin, grid, res),
+            EdgeChecker::new(&kin, grid, AUDIT_RESOLUTION),
+        );
+        let mut rng = Stream::new(&[0xed6e_a0d1, key[0], key[1], ai as u64]);
+        let mut stats = EdgeStats::default();
+        let mut done = 0;
+        // Random configurations are free ~10% of the time; the cap only guards a closed lumen.
+        for attempt in 0..edges * 1000 {
+            if done == edges {
+                break;
+            }
+            let qa = kin.limits.sample(&mut rng);
+            let mut qb = qa;
+            let scale = [0.02, 0.1][attempt % 2];
+            for i in 0..6 {
+                qb[i] += scale * rng.range(-1.0, 1.0) * (kin.limits.hi[i] - kin.limits.lo[i]);
+            }
+            kin.limits.clamp(&mut qb);
+            let (sa, sb) = (kin.shape(&qa), kin.shape(&qb));
+            if grid.collides(&sa, &rule) || grid.collides(&sb, &rule) {
+                continue;
+            }
+            done += 1;
+            if coarse.check(&kin, grid, &rule, &qa, &sa, &qb, &sb, &mut stats) {
+                accepted += 1;
+                missed += u64::from(!fine.check(&kin, grid, &rule, &qa, &sa, &qb, &sb, &mut stats));
+            }
+        }
+    }
+    (accepted, missed)
+}
+
+/// Mean and standard error of the relative changes `run / base - 1`, paired by position.
+fn paired_change(runs: &[f64], base: &[f64]) -> (f64, f64) {
+    let changes: Vec<f64> = runs
+        .iter()
+        .zip(base)
+        .map(|(r, d)| r / d.max(1e-12) - 1.0)
+        .collect();
+    let n = changes.len() as f64;
+    let mean = changes.iter().sum::<f64>() / n;
+    let se = if changes.len() > 1 {
+        (changes.iter().map(|c| (c - mean) * (c - mean)).sum::<f64>() / (n - 1.0) / n).sqrt()
+    } else {
+        f64::NAN
+    };
+    (mean, se)
 }
 
 fn peak_rss_mb() -> Option<f64> {
@@ -217,8 +296,8 @@ fn peak_rss_mb() -> Option<f64> {
 }
 
 /// `dexopt bench evaluate`: throughput and scaling, score versus budget for the three
-/// strategies, the step-size and walk-length sweep, and batch versus sequential. Tables go to
-/// `out`, CSV files to `cfg.out_dir`.
+/// strategies, the step-size and walk-length sweep, batch versus sequential, and the edge
+/// resolution. Tables go to `out`, CSV files to `cfg.out_dir`.
 pub fn evaluate_table(cfg: &EvaluateBench, out: &mut dyn Write) -> std::io::Result<()> {
     use crate::planner::{RunOptions, run_arm};
     use crate::settings::{Objective, PlannerSettings, Strategy};
@@ -458,7 +537,7 @@ pub fn evaluate_table(cfg: &EvaluateBench, out: &mut dyn Write) -> std::io::Resu
     let mut variants: Vec<(String, PlannerSettings)> = vec![
         ("defaults".into(), def),
         (
-            "paper (alpha 0.01, walk 1)".into(),
+            "paper (alpha 0.01; walk 1)".into(),
             PlannerSettings {
                 batch_size: def.batch_size,
                 ..PlannerSettings::paper()
@@ -538,17 +617,7 @@ pub fn evaluate_table(cfg: &EvaluateBench, out: &mut dyn Write) -> std::io::Resu
             default_score = s;
             default_runs = runs.clone();
         }
-        let changes: Vec<f64> = runs
-            .iter()
-            .zip(&default_runs)
-            .map(|(r, d)| r / d.max(1e-12) - 1.0)
-            .collect();
-        let mean = changes.iter().sum::<f64>() / n;
-        let se = if changes.len() > 1 {
-            (changes.iter().map(|c| (c - mean) * (c - mean)).sum::<f64>() / (n - 1.0) / n).sqrt()
-        } else {
-            f64::NAN
-        };
+        let (mean, se) = paired_change(&runs, &default_runs);
         writeln!(
             out,
             "{:<28} {:>9.4} {:>9.3} {:>9.2}x {:>7.1}% {:>7.1}% {:>8.1}",
@@ -604,23 +673,16 @@ pub fn evaluate_table(cfg: &EvaluateBench, out: &mut dyn Write) -> std::io::Resu
         let seq: Vec<f64> = seeds.iter().map(|&s| at(s, 1)).collect::<Result<_, _>>()?;
         let seq_sum: f64 = seq.iter().sum();
         for (w, &size) in worst.iter_mut().zip(&sizes) {
-            let mut bat_sum = 0.0;
-            let mut changes = Vec::new();
+            let mut bats = Vec::new();
             for (&seed, &sq) in seeds.iter().zip(&seq) {
                 let bat = at(seed, size)?;
                 let change = bat / sq.max(1e-12) - 1.0;
-                bat_sum += bat;
-                changes.push(change);
+                bats.push(bat);
                 csv += &format!("{},{size},{seed},{sq:.6},{bat:.6},{change:.6}\n", env.name);
             }
-            let n = changes.len() as f64;
-            let mean = changes.iter().sum::<f64>() / n;
-            let se = if changes.len() > 1 {
-                (changes.iter().map(|c| (c - mean) * (c - mean)).sum::<f64>() / (n - 1.0) / n)
-                    .sqrt()
-            } else {
-                f64::NAN
-            };
+            let n = bats.len() as f64;
+            let bat_sum: f64 = bats.iter().sum();
+            let (mean, se) = paired_change(&bats, &seq);
             // The change of the means, the figure the target is about.
             let ratio = bat_sum / seq_sum.max(1e-12) - 1.0;
             *w = w.min(ratio);
@@ -646,6 +708,167 @@ pub fn evaluate_table(cfg: &EvaluateBench, out: &mut dyn Write) -> std::io::Resu
         )?;
     }
     std::fs::write(cfg.out_dir.join("batch.csv"), csv)?;
+
+    // E. Edge resolution: what a coarser local-path check buys in speed and costs in
+    // strictness (a coarser check accepts edges a finer one rejects, so the score rises).
+    writeln!(
+        out,
+        "\nE. edge resolution at budget {} per arm, seeds {}..={}, {cores} threads: mean RVDSA, \
+         paired change against the default ({} mm), edge configurations checked per node",
+        cfg.sweep_budget,
+        sweep_seeds[0],
+        sweep_seeds[sweep_seeds.len() - 1],
+        def.edge_resolution
+    )?;
+    writeln!(
+        out,
+        "{:<10} {:>9} {:>8} {:>8} {:>13} {:>14} {:>8} {:>9}",
+        "res. mm",
+        "RVDSA sr",
+        "paired",
+        "+- s.e.",
+        "edge cfg/node",
+        "nodes/s/thread",
+        "seconds",
+        "unsafe"
+    )?;
+    let mut audit_csv = String::from("edge_resolution,anatomy,accepted,rejected_at_fine\n");
+    let mut csv = String::from(
+        "edge_resolution,anatomy,seed,rvdsa_sr,voxel_coverage,edge_configurations,nodes,seconds\n",
+    );
+    let mut base_runs: Vec<f64> = Vec::new();
+    for res in [def.edge_resolution, 0.5, 2.0, 4.0] {
+        let p = PlannerSettings {
+            edge_resolution: res,
+            ..def
+        };
+        let (mut score, mut secs, mut nodes, mut configs) = (0.0, 0.0, 0u64, 0u64);
+        let mut runs = Vec::new();
+        for env in &envs {
+            for &seed in &sweep_seeds {
+                let req = EvalRequest {
+                    design: cfg.design,
+                    budget: cfg.sweep_budget,
+                    seed,
+                    planner: p,
+                    objective: Objective::Rvdsa,
+                };
+                let e = evaluate(env, &model, &req, &EvalOptions::default(), &big_pool, None)
+                    .map_err(std::io::Error::other)?;
+                let n: u64 = e.arms.iter().map(|a| a.nodes_evaluated).sum();
+                let c: u64 = e.arms.iter().map(|a| a.edge_configurations_checked).sum();
+                score += e.rvdsa_sr;
+                secs += e.elapsed_s;
+                nodes += n;
+                configs += c;
+                runs.push(e.rvdsa_sr);
+                csv += &format!(
+                    "{res},{},{seed},{:.6},{:.6},{c},{n},{:.3}\n",
+                    env.name, e.rvdsa_sr, e.voxel_coverage, e.elapsed_s
+                );
+            }
+        }
+        if base_runs.is_empty() {
+            base_runs = runs.clone();
+        }
+        let (mean, se) = paired_change(&runs, &base_runs);
+        let (mut accepted, mut missed) = (0, 0);
+        for (env, &n) in envs.iter().zip(&cfg.anatomies) {
+            let (a, m) = audit_edges(env, &model, cfg.design, res, cfg.edge_audit, [cfg.seed, n]);
+            accepted += a;
+            missed += m;
+            audit_csv += &format!("{res},{},{a},{m}\n", env.name);
+        }
+        writeln!(
+            out,
+            "{:<10} {:>9.4} {:>7.1}% {:>7.1}% {:>13.2} {:>14.0} {:>8.1} {:>8.2}%",
+            res,
+            score / runs.len() as f64,
+            100.0 * mean,
+            100.0 * se,
+            configs as f64 / nodes.max(1) as f64,
+            nodes as f64 / secs.max(1e-9) / cores as f64,
+            secs,
+            100.0 * missed as f64 / accepted.max(1) as f64
+        )?;
+    }
+    writeln!(
+        out,
+        "(an accepted edge's configurations are each within the resolution, in arm motion, of \
+         a checked free one; \"unsafe\": of {} random short edges per arm and anatomy between \
+         free configurations, the share of those accepted that a {AUDIT_RESOLUTION} mm check \
+         rejects)",
+        cfg.edge_audit
+    )?;
+    std::fs::write(cfg.out_dir.join("edge_resolution.csv"), csv)?;
+    std::fs::write(cfg.out_dir.join("edge_audit.csv"), audit_csv)?;
     writeln!(out, "\nCSV files in {}", cfg.out_dir.display())?;
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Every section runs and writes its table and CSV file (tiny budgets: a smoke test of
+    /// the plumbing, not a measurement).
+    #[test]
+    fn evaluate_bench_writes_every_section() {
+        let dir = std::env::temp_dir().join(format!("dexopt-bench-{}", std::process::id()));
+        let cfg = EvaluateBench {
+            throughput_budget: 300,
+            threads: vec![1, 2],
+            throughput_repeats: 1,
+            max_budget: 1000,
+            sweep_budget: 300,
+            sweep_seeds: 1,
+            batch_budget: 300,
+            batch_seeds: 2,
+            edge_audit: 30,
+            anatomies: vec![1],
+            ..EvaluateBench::full(dir.clone())
+        };
+        let mut out = Vec::new();
+        evaluate_table(&cfg, &mut out).unwrap();
+        let text = String::from_utf8(out).unwrap();
+        for head in [
+            "A. throughput",
+            "B. RVDSA",
+            "C. sweep",
+            "D. batching",
+            "E. edge",
+        ] {
+            assert!(text.contains(head), "no section {head:?} in\n{text}");
+        }
+        for f in [
+            "throughput.csv",
+            "score_vs_budget.csv",
+            "sweep.csv",
+            "batch.csv",
+            "edge_resolution.csv",
+            "edge_audit.csv",
+        ] {
+            let csv = std::fs::read_to_string(dir.join(f)).unwrap();
+            assert!(csv.lines().count() > 1, "{f} is empty");
+            let cols = csv.lines().next().unwrap().split(',').count();
+            assert!(
+                csv.lines().all(|l| l.split(',').count() == cols),
+                "{f}: ragged rows"
+            );
+        }
+        // Section E's default row is the default itself: no change against it.
+        let e = text.split("E. edge").nth(1).unwrap();
+        let row = e.lines().find(|l| l.starts_with("1 ")).unwrap();
+        assert!(row.contains(" 0.0%"), "{row}");
+        std::fs::remove_dir_all(&dir).ok();
+    }
+
+    #[test]
+    fn paired_change_is_the_mean_relative_change() {
+        let (m, se) = paired_change(&[1.1, 0.9, 1.0], &[1.0, 1.0, 1.0]);
+        assert!(m.abs() < 1e-12);
+        assert!((se - (0.01f64 / 3.0).sqrt()).abs() < 1e-12, "{se}");
+        let (m, se) = paired_change(&[2.0], &[1.0]);
+        assert!((m - 1.0).abs() < 1e-12 && se.is_nan());
+    }
 }

@@ -93,6 +93,9 @@ impl FromStr for Objective {
     }
 }
 
+/// The range of [`PlannerSettings::edge_resolution`] (mm) that validation accepts.
+pub const EDGE_RESOLUTION_MM: (f64, f64) = (0.01, 10.0);
+
 /// The planner's settings (SPEC section 5).
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -184,11 +187,15 @@ impl PlannerSettings {
             ("alpha_null", self.alpha_null),
             ("w_rot", self.w_rot),
             ("w_k", self.w_k),
-            ("edge_resolution", self.edge_resolution),
         ] {
             if !pos(v) {
                 return bad(f, "must be a positive number");
             }
+        }
+        // Finer than 0.01 mm an edge would take millions of checks; coarser than 10 mm (20
+        // voxels, wider than the colon's folds) it would no longer be a collision check.
+        if !(EDGE_RESOLUTION_MM.0..=EDGE_RESOLUTION_MM.1).contains(&self.edge_resolution) {
+            return bad("edge_resolution", "must be in 0.01 ..= 10 mm");
         }
         if !(self.damping.is_finite() && self.damping >= 0.0) {
             return bad("damping", "must be a non-negative number");

@@ -336,6 +336,20 @@ fn bad_requests_are_refused() {
     let mut r = ok.clone();
     r.planner.alpha_ik = f64::NAN;
     assert!(eval(&r).is_err());
+    for res in [0.0, 1e-9, f64::NAN, f64::INFINITY, 10.5, -1.0] {
+        let mut r = ok.clone();
+        r.planner.edge_resolution = res;
+        assert!(
+            eval(&r)
+                .unwrap_err()
+                .to_string()
+                .contains("edge_resolution"),
+            "{res}"
+        );
+    }
+    let mut r = ok.clone();
+    r.planner.edge_resolution = 10.0;
+    assert!(eval(&r).is_ok());
     assert!(thread_pool(0).is_err());
 }
 

@@ -18,7 +18,8 @@ pub enum BenchCmd {
         db: Option<String>,
     },
     /// The evaluator: throughput and scaling, score versus budget for the three strategies,
-    /// the step-size and walk-length sweep, batch versus sequential; tables and CSV files.
+    /// the step-size and walk-length sweep, batch versus sequential, the edge resolution;
+    /// tables and CSV files.
     Evaluate {
         /// Small budgets (about two minutes on two cores).
         #[arg(long)]

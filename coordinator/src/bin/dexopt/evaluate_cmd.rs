@@ -29,6 +29,10 @@ pub struct PlannerArgs {
     /// Self-motion step size.
     #[arg(long, env = "DEXOPT_ALPHA_NULL")]
     pub alpha_null: Option<f64>,
+    /// Largest arm-point motion (mm) between two checked configurations of an edge (default
+    /// 1; coarser is faster and less strict, see `dexopt bench evaluate`, section E).
+    #[arg(long, env = "DEXOPT_EDGE_RESOLUTION")]
+    pub edge_resolution: Option<f64>,
     /// Query neighbours for every new node, walk steps joined to the start component included.
     #[arg(long, env = "DEXOPT_CONNECT_LINKED_WALKS")]
     pub connect_linked_walks: bool,
@@ -56,6 +60,9 @@ impl PlannerArgs {
         }
         if let Some(v) = self.alpha_null {
             s.alpha_null = v;
+        }
+        if let Some(v) = self.edge_resolution {
+            s.edge_resolution = v;
         }
         s.connect_linked_walks |= self.connect_linked_walks;
         s
