@@ -230,7 +230,7 @@ fn audit_edges(
     edges: usize,
     key: [u64; 2],
 ) -> (u64, u64) {
-    use crate::edge::{EdgeChecker, EdgeStats};
+    use crate::edge::{EdgeChecker, EdgeStats, random_short_edge};
     use dexopt_common::collision::CollisionRule;
     use dexopt_common::rng::Stream;
     let grid = &env.clearance;
@@ -250,17 +250,11 @@ fn audit_edges(
             if done == edges {
                 break;
             }
-            let qa = kin.limits.sample(&mut rng);
-            let mut qb = qa;
             let scale = [0.02, 0.1][attempt % 2];
-            for i in 0..6 {
-                qb[i] += scale * rng.range(-1.0, 1.0) * (kin.limits.hi[i] - kin.limits.lo[i]);
-            }
-            kin.limits.clamp(&mut qb);
-            let (sa, sb) = (kin.shape(&qa), kin.shape(&qb));
-            if grid.collides(&sa, &rule) || grid.collides(&sb, &rule) {
+            let Some((qa, sa, qb, sb)) = random_short_edge(&kin, grid, &rule, &mut rng, scale)
+            else {
                 continue;
-            }
+            };
             done += 1;
             if coarse.check(&kin, grid, &rule, &qa, &sa, &qb, &sb, &mut stats) {
                 accepted += 1;
@@ -534,6 +528,18 @@ pub fn evaluate_table(cfg: &EvaluateBench, out: &mut dyn Write) -> std::io::Resu
         sweep_seeds[sweep_seeds.len() - 1]
     )?;
     let def = PlannerSettings::default();
+    // One run of sections C and E: the sweep budget, one seed, a variant's settings.
+    let sweep_run = |env: &Environment, seed: u64, planner: PlannerSettings| {
+        let req = EvalRequest {
+            design: cfg.design,
+            budget: cfg.sweep_budget,
+            seed,
+            planner,
+            objective: Objective::Rvdsa,
+        };
+        evaluate(env, &model, &req, &EvalOptions::default(), &big_pool, None)
+            .map_err(std::io::Error::other)
+    };
     let mut variants: Vec<(String, PlannerSettings)> = vec![
         ("defaults".into(), def),
         (
@@ -585,15 +591,7 @@ pub fn evaluate_table(cfg: &EvaluateBench, out: &mut dyn Write) -> std::io::Resu
         let mut runs = Vec::new();
         for env in &envs {
             for &seed in &sweep_seeds {
-                let req = EvalRequest {
-                    design: cfg.design,
-                    budget: cfg.sweep_budget,
-                    seed,
-                    planner: *p,
-                    objective: Objective::Rvdsa,
-                };
-                let e = evaluate(env, &model, &req, &EvalOptions::default(), &big_pool, None)
-                    .map_err(std::io::Error::other)?;
+                let e = sweep_run(env, seed, *p)?;
                 s += e.rvdsa_sr;
                 v += e.voxel_coverage;
                 secs += e.elapsed_s;
@@ -746,15 +744,7 @@ pub fn evaluate_table(cfg: &EvaluateBench, out: &mut dyn Write) -> std::io::Resu
         let mut runs = Vec::new();
         for env in &envs {
             for &seed in &sweep_seeds {
-                let req = EvalRequest {
-                    design: cfg.design,
-                    budget: cfg.sweep_budget,
-                    seed,
-                    planner: p,
-                    objective: Objective::Rvdsa,
-                };
-                let e = evaluate(env, &model, &req, &EvalOptions::default(), &big_pool, None)
-                    .map_err(std::io::Error::other)?;
+                let e = sweep_run(env, seed, p)?;
                 let n: u64 = e.arms.iter().map(|a| a.nodes_evaluated).sum();
                 let c: u64 = e.arms.iter().map(|a| a.edge_configurations_checked).sum();
                 score += e.rvdsa_sr;

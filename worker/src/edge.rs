@@ -562,6 +562,26 @@ struct Path<'a> {
     from: f64,
 }
 
+/// A random edge like a roadmap neighbour or a walk step, for the oracles and the bench: a
+/// uniform configuration and one displaced by up to `scale` of each joint's range (clamped).
+/// `None` unless both ends are collision-free.
+pub fn random_short_edge(
+    kin: &ArmKinematics,
+    grid: &ClearanceGrid,
+    rule: &CollisionRule,
+    rng: &mut dexopt_common::rng::Stream,
+    scale: f64,
+) -> Option<(Config, ArmShape, Config, ArmShape)> {
+    let qa = kin.limits.sample(rng);
+    let mut qb = qa;
+    for i in 0..6 {
+        qb[i] += scale * rng.range(-1.0, 1.0) * (kin.limits.hi[i] - kin.limits.lo[i]);
+    }
+    kin.limits.clamp(&mut qb);
+    let (sa, sb) = (kin.shape(&qa), kin.shape(&qb));
+    (!grid.collides(&sa, rule) && !grid.collides(&sb, rule)).then_some((qa, sa, qb, sb))
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -740,17 +760,11 @@ mod tests {
                     d,
                 );
                 let ec = EdgeChecker::new(&kin, &grid, 1.0);
-                let qa = kin.limits.sample(&mut rng);
-                let mut qb = qa;
                 let scale = [0.02, 0.1, 0.5][trials % 3];
-                for i in 0..6 {
-                    qb[i] += scale * rng.range(-1.0, 1.0) * (kin.limits.hi[i] - kin.limits.lo[i]);
-                }
-                kin.limits.clamp(&mut qb);
-                let (sa, sb) = (kin.shape(&qa), kin.shape(&qb));
-                if grid.collides(&sa, &rule) || grid.collides(&sb, &rule) {
+                let Some((qa, sa, qb, sb)) = random_short_edge(&kin, &grid, &rule, &mut rng, scale)
+                else {
                     continue;
-                }
+                };
                 trials += 1;
                 let plan = ec.plan(&kin, &qa, &sa, &qb, &sb);
                 let delta = EdgeChecker::delta(&qa, &qb);
