@@ -194,8 +194,9 @@ impl PlannerSettings {
         }
         // Finer than 0.01 mm an edge would take millions of checks; coarser than 10 mm (20
         // voxels, wider than the colon's folds) it would no longer be a collision check.
-        if !(EDGE_RESOLUTION_MM.0..=EDGE_RESOLUTION_MM.1).contains(&self.edge_resolution) {
-            return bad("edge_resolution", "must be in 0.01 ..= 10 mm");
+        let (lo, hi) = EDGE_RESOLUTION_MM;
+        if !(lo..=hi).contains(&self.edge_resolution) {
+            return bad("edge_resolution", &format!("must be in {lo} ..= {hi} mm"));
         }
         if !(self.damping.is_finite() && self.damping >= 0.0) {
             return bad("damping", "must be a non-negative number");
