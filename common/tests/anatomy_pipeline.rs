@@ -52,6 +52,16 @@ fn the_five_synthetic_anatomies_are_varied_and_sane() {
             );
         }
     }
+    // The anatomies' identities, which stored runs and jobs refer to: any change to the
+    // generator or the preprocessing that moves one must be intended, and update them here.
+    let golden = [
+        "b9e8383c4732a8ab74951e93c55002b8da600fe93ff7e69073d206170f27f63f",
+        "dcd8af6a7991f58e6f77f87abdc64bb29b0c1370c338fd9bb6a956f9be9bbf72",
+        "403efff35f494e226c3544d3e24d40e5321a2c01daca0479d1632b6b1a7c191a",
+        "140959c9ce022379cf72c9e2aba61a76c762acbedd99bd66979cb5630c18abc8",
+        "c4b7337bd80d2b3be1b82a79e78c91188ff32b79a77fb06430fbc38b0251c3d6",
+    ];
+    assert_eq!(hashes, golden, "synthetic-0 .. synthetic-4 hashes");
     hashes.sort();
     hashes.dedup();
     assert_eq!(hashes.len(), 5);

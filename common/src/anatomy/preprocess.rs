@@ -5,6 +5,7 @@ use std::cmp::Reverse;
 use std::collections::BinaryHeap;
 
 use nalgebra::{Matrix4, Vector3, Vector4};
+use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
 use super::Anatomy;
@@ -75,7 +76,9 @@ pub fn preprocess(
                 .is_some_and(|j| set[j])
         })
     };
+    // (rayon's `collect` keeps the index order.)
     let goal_idx: Vec<usize> = (0..n)
+        .into_par_iter()
         .filter(|&i| cls[i] == LUMEN && adjacent_to(i, &target))
         .collect();
     if goal_idx.is_empty() {
@@ -232,7 +235,20 @@ fn centerline(
         .map(|(d, _)| *d)
         .fold(0.0f64, f64::max)
         .sqrt();
-    let weight = |i: usize| libm::pow(edt_max / d2[i].sqrt(), power);
+    // Each voxel's weight once (a `pow` per neighbour visit was most of the preprocessing:
+    // every settled voxel looks at 26 neighbours); the values are the same function of the
+    // voxel, so the path is too.
+    let weights: Vec<f64> = (0..n)
+        .into_par_iter()
+        .map(|i| {
+            if cls[i] == LUMEN {
+                libm::pow(edt_max / d2[i].sqrt(), power)
+            } else {
+                0.0
+            }
+        })
+        .collect();
+    let weight = |i: usize| weights[i];
     let offsets: Vec<([i64; 3], f64)> = neighbours26()
         .map(|d| {
             let l = ((d[0] as f64 * grid.spacing[0]).powi(2)

@@ -12,6 +12,7 @@ use std::f64::consts::{PI, TAU};
 use std::sync::{Arc, Mutex, OnceLock};
 
 use nalgebra::{Matrix4, Vector3};
+use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
 use super::manifest::Manifest;
@@ -326,28 +327,33 @@ impl SyntheticParams {
         // A slice's xy distance bounds the true distance from below by cos(slope).
         let reject = (self.radius + self.wall + 1.0) * (1.0 + max_slope * max_slope).sqrt();
         let mut labels = vec![LABEL_BACKGROUND; grid.len()];
-        for k in 0..dims[2] {
-            let z = k as f64;
-            let (cz, _, _) = self.curve(z);
-            for j in 0..dims[1] {
-                let y = origin[1] + j as f64;
-                for i in 0..dims[0] {
-                    let x = origin[0] + i as f64;
-                    if ((x - cz.x) * (x - cz.x) + (y - cz.y) * (y - cz.y)).sqrt() > reject + 2.0 {
-                        continue;
-                    }
-                    let p = Vector3::new(x, y, z);
-                    let (dist, t, theta) = self.locate(&p);
-                    let rl = self.lumen_radius(t, theta);
-                    let idx = grid.index(i, j, k);
-                    if dist < rl + 0.5 * self.wall && in_polyp(&p) {
-                        labels[idx] = LABEL_POLYP;
-                    } else if dist >= rl && dist < rl + self.wall {
-                        labels[idx] = LABEL_WALL;
+        // Slices are independent (each voxel's label is a function of its centre alone).
+        labels
+            .par_chunks_mut(dims[0] * dims[1])
+            .enumerate()
+            .for_each(|(k, slice)| {
+                let z = k as f64;
+                let (cz, _, _) = self.curve(z);
+                for j in 0..dims[1] {
+                    let y = origin[1] + j as f64;
+                    for i in 0..dims[0] {
+                        let x = origin[0] + i as f64;
+                        if ((x - cz.x) * (x - cz.x) + (y - cz.y) * (y - cz.y)).sqrt() > reject + 2.0
+                        {
+                            continue;
+                        }
+                        let p = Vector3::new(x, y, z);
+                        let (dist, t, theta) = self.locate(&p);
+                        let rl = self.lumen_radius(t, theta);
+                        let idx = i + dims[0] * j;
+                        if dist < rl + 0.5 * self.wall && in_polyp(&p) {
+                            slice[idx] = LABEL_POLYP;
+                        } else if dist >= rl && dist < rl + self.wall {
+                            slice[idx] = LABEL_WALL;
+                        }
                     }
                 }
-            }
-        }
+            });
         let (ce, _, _) = self.curve(self.entry_t);
         let entry = [
             libm::round(ce.x - origin[0]) as i64,
