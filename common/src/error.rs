@@ -16,7 +16,7 @@ pub enum ModelError {
     },
     #[error("{what}: '{text}' is not a number")]
     NotANumber { what: &'static str, text: String },
-    #[error("{what}: value {index} is not finite ({value})")]
+    #[error("{what}: value #{index} is not finite ({value})")]
     NotFinite {
         what: &'static str,
         index: usize,
@@ -38,11 +38,12 @@ pub enum ModelError {
     },
     #[error("unknown arm '{0}' (expected 'left' or 'right')")]
     UnknownArm(String),
-    #[error("cannot read {path}: {source}")]
+    /// (The I/O error is part of the message, not a `source`: reporters that print the
+    /// chain would repeat it.)
+    #[error("cannot read {path}: {error}")]
     Io {
         path: PathBuf,
-        #[source]
-        source: std::io::Error,
+        error: std::io::Error,
     },
     #[error("malformed {format} file {path}: {reason}")]
     Malformed {
@@ -86,7 +87,7 @@ impl ModelError {
     pub(crate) fn io(path: impl Into<PathBuf>, source: std::io::Error) -> Self {
         Self::Io {
             path: path.into(),
-            source,
+            error: source,
         }
     }
 }

@@ -291,6 +291,22 @@ pub fn read(path: &Path) -> Result<LabelVolume> {
             spacing[0], spacing[1], spacing[2], 1.0,
         ))
     };
+    // The spacing is the world length of each index step, which the distance transforms
+    // work in: with an sform that is its column's norm. A header whose pixdim disagrees with
+    // its sform (beyond f32 rounding) gets the sform's; a consistent one keeps pixdim's
+    // values, so that such files read (and hash) exactly as before this check.
+    let spacing = if sform_code > 0 {
+        let mut sp = spacing;
+        for (a, v) in sp.iter_mut().enumerate() {
+            let norm = affine.fixed_view::<3, 1>(0, a).norm();
+            if (norm - *v).abs() > 1e-5 * norm {
+                *v = norm;
+            }
+        }
+        sp
+    } else {
+        spacing
+    };
     let grid = Grid {
         dims,
         spacing,
@@ -477,6 +493,25 @@ mod tests {
                 .to_string()
                 .contains("cannot read")
         );
+    }
+
+    /// A header whose pixdim disagrees with its sform gets the sform's spacing (the world
+    /// length of each index step, which the distance transforms work in).
+    #[test]
+    fn spacing_follows_the_sform_over_pixdim() {
+        let dir = std::env::temp_dir().join(format!("dexopt-nifti-px-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let p = dir.join("px.nii");
+        write(&p, &sample()).unwrap();
+        let mut bytes = std::fs::read(&p).unwrap();
+        // pixdim[1..=3] := 1, 1, 1 (the sform keeps 0.5, 0.75, 2).
+        for a in 0..3 {
+            bytes[80 + 4 * a..84 + 4 * a].copy_from_slice(&1f32.to_le_bytes());
+        }
+        std::fs::write(&p, &bytes).unwrap();
+        let v = read(&p).unwrap();
+        assert_eq!(v.grid.spacing, [0.5, 0.75, 2.0]);
+        assert_eq!(v.grid.affine, sample().grid.affine);
     }
 
     #[test]

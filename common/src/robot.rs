@@ -44,10 +44,12 @@ impl Design {
                 });
             }
         }
+        // `+ 0.0` turns -0 into 0: the same design must have one identity (its bits are
+        // hashed into evaluation keys and stored).
         Ok(Self {
-            d1: d[0],
-            d2: d[1],
-            d3: d[2],
+            d1: d[0] + 0.0,
+            d2: d[1] + 0.0,
+            d3: d[2] + 0.0,
         })
     }
 
@@ -285,6 +287,9 @@ mod tests {
             Design::new([f64::NAN, 1.0, 1.0]),
             Err(ModelError::NotFinite { index: 1, .. })
         ));
+        // -0 is 0: one design, one identity.
+        let z = Design::new([-0.0, 20.0, 30.0]).unwrap();
+        assert_eq!(z.d1.to_bits(), 0.0f64.to_bits());
         assert!(matches!(
             Design::parse("1,2"),
             Err(ModelError::WrongCount { got: 2, .. })

@@ -13,12 +13,10 @@ pub enum CoordinatorError {
     SettingsConflict { run: String, detail: String },
     #[error("no run named '{0}'")]
     UnknownRun(String),
-    #[error("database {url}: {source}")]
-    Database {
-        url: String,
-        #[source]
-        source: sqlx::Error,
-    },
+    /// (The sqlx error is part of the message, not a `source`, so that a printed chain does
+    /// not repeat it.)
+    #[error("database {url}: {error}")]
+    Database { url: String, error: sqlx::Error },
     #[error("database: {0}")]
     Sql(#[from] sqlx::Error),
     #[error("database migration: {0}")]

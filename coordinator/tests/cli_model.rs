@@ -236,7 +236,7 @@ fn evaluate_prints_json_and_witnesses_and_refuses_bad_input() {
     assert_eq!(code, 0);
     assert!(out.contains("RVDSA"));
     // (design, anatomy, budget, extra flags): each one bad input.
-    let bad: [(&str, &str, &str, &[&str]); 9] = [
+    let bad: [(&str, &str, &str, &[&str]); 14] = [
         ("20,20,30", "nowhere", "10", &[]),
         ("20,NaN,30", "synthetic-0", "10", &[]),
         ("20,20,60", "synthetic-0", "10", &[]),
@@ -256,6 +256,29 @@ fn evaluate_prints_json_and_witnesses_and_refuses_bad_input() {
             "10",
             &["--edge-resolution", "50"],
         ),
+        ("20,20,30", "synthetic-0", "10", &["--threads", "5000"]),
+        (
+            "20,20,30",
+            "synthetic-0",
+            "10",
+            &["--batch-size", "1048576"],
+        ),
+        // A million walk steps per batch would take gigabytes before the first sample.
+        (
+            "20,20,30",
+            "synthetic-0",
+            "10",
+            &["--batch-size", "65536", "--walk-length", "16"],
+        ),
+        // A missing file and an unwritable witness path: one line each, and the latter
+        // before any evaluation.
+        ("20,20,30", "/nonexistent/a.toml", "10", &[]),
+        (
+            "20,20,30",
+            "synthetic-0",
+            "10",
+            &["--witnesses", "/nonexistent/dir/w.jsonl"],
+        ),
     ];
     for (design, anatomy, budget, extra) in bad {
         let mut args = vec![
@@ -272,6 +295,10 @@ fn evaluate_prints_json_and_witnesses_and_refuses_bad_input() {
         assert_ne!(code, 0, "{args:?}");
         assert!(out.is_empty(), "{args:?}: {out}");
         assert_eq!(err.trim().lines().count(), 1, "{args:?}: {err}");
+        // An I/O error is stated once, not once per level of the error chain.
+        if let Some(at) = err.find("(os error") {
+            assert!(!err[at + 1..].contains("(os error"), "{args:?}: {err}");
+        }
     }
 }
 

@@ -3,15 +3,18 @@
 //! certified collision-free by the clearance field, or lies within `edge_resolution` mm of arm
 //! motion of a configuration that was checked and found free.
 //!
-//! `D(qa, qb)` bounds how far any centerline point (at a fixed arc length) moves per unit of
-//! the path parameter, plus how far the arm's end extends: the smaller of the first-order
-//! bound `sum_j B_j |dq_j|` (per-joint constants `B_j`) and, when the path stays on one branch
-//! of the segment-length formula, a second-order bound: the measured largest difference of the
-//! two ends' points plus half a bound on the second derivative of any point along the path
-//! (`docs/MODEL.md`, "Local paths", has both derivations). Where that remainder dominates,
-//! the edge is first halved at its middle configuration (checked), recursively, since a
-//! piece's remainder shrinks with its square (at most [`MAX_SPLIT_DEPTH`] levels). Each piece
-//! is divided into `n = ceil(D / resolution)` equal steps; a long piece first checks eight
+//! `D(qa, qb)` bounds how far any centerline point (at a fixed arc length) moves along the
+//! path, plus how far the arm's end extends: the smaller of the first-order bound
+//! `sum_j B_j |dq_j|` (per-joint constants `B_j`, a speed bound constant along the path) and,
+//! when the path stays on one branch of the segment-length formula, a second-order bound: the
+//! measured largest difference of the two ends' points plus the integral of a bound on the
+//! interpolation remainder's speed, `M2 (t^2 + (1 - t)^2) / 2` at `t` for `M2` a bound on the
+//! second derivative of any point along the path (`docs/MODEL.md`, "Local paths", has the
+//! derivations). Where that remainder dominates, the edge is first halved at its middle
+//! configuration (checked), recursively, since a piece's remainder shrinks with its square
+//! (at most [`MAX_SPLIT_DEPTH`] levels). Each piece is divided into `n = ceil(D /
+//! resolution)` steps of equal bounded motion (equal in `t` under the first-order bound,
+//! denser towards the ends under the second-order one: [`Grade`]); a long piece first checks eight
 //! anchor steps spread along it (a colliding edge is then usually rejected early); then each
 //! gap is bisected: a sub-interval whose two end configurations both have clearance at least
 //! `r_max + 2 half_diagonal + D_sub / 2` at every sample point is certified free (any
@@ -55,8 +58,13 @@ enum Piece {
     Trivial,
     /// Checked at its middle configuration, then as two pieces.
     Split,
-    /// `n` steps of at most `d / n <= resolution` each.
-    Steps { d: f64, n: u32 },
+    /// `n` steps of at most `d / n <= resolution` of motion each: equal steps in `t`, or
+    /// placed by a graded profile.
+    Steps {
+        d: f64,
+        n: u32,
+        grade: Option<Grade>,
+    },
 }
 
 /// Knot spacing (mm) of [`EdgeChecker::end_difference`].
@@ -85,8 +93,71 @@ impl SecondOrder {
     /// most `M2/2`), points beyond the shorter end's length at most `length * rotation` faster,
     /// and the tip moves with the length besides. A relative margin absorbs rounding.
     pub fn total(&self) -> f64 {
-        let d = self.ends + 0.5 * self.remainder + self.length * (1.0 + self.rotation);
+        Self::with_margin(self.ends + 0.5 * self.remainder + self.base_speed_extra())
+    }
+
+    /// The same bound integrated along the path instead of taken at its worst point: the
+    /// interpolation remainder's derivative is at most `M2 (t^2 + (1 - t)^2) / 2` at `t`
+    /// (its Peano kernel), `M2 / 2` only at the ends, so the whole path moves any point at
+    /// most `ends + M2 / 3 + length (1 + rotation)`, and steps of equal *bounded motion*
+    /// ([`Grade`]) need a third fewer for the remainder than equal steps in `t`.
+    pub fn graded_total(&self) -> f64 {
+        Self::with_margin(self.ends + self.remainder / 3.0 + self.base_speed_extra())
+    }
+
+    /// The speed that does not vary along the path: points beyond the shorter end's length
+    /// and the tip, with the length.
+    fn base_speed_extra(&self) -> f64 {
+        self.length * (1.0 + self.rotation)
+    }
+
+    /// A relative and absolute margin for rounding.
+    fn with_margin(d: f64) -> f64 {
         d * (1.0 + 1e-9) + 1e-9
+    }
+
+    /// The speed bound that is constant along the path (`ends` plus the length terms).
+    pub fn base_speed(&self) -> f64 {
+        self.ends + self.base_speed_extra()
+    }
+}
+
+/// Step positions of equal bounded motion on a piece whose points move at most
+/// `phi'(t) = c + M2 (t^2 + (1 - t)^2) / 2` per unit `t` (`c` the base speed, `M2` the
+/// remainder): step `i` of `n` is at the `t` with `phi(t) = (i / n) phi(1)`, where
+/// `phi(t) = (c + M2/2) t - (M2/2) t^2 + (M2/3) t^3`. The motion bound between steps `i` and
+/// `j` is then `(j - i) phi(1) / n`, so the certificates keep their form.
+#[derive(Clone, Copy, Debug, PartialEq)]
+struct Grade {
+    a: f64,
+    b: f64,
+    c: f64,
+    total: f64,
+}
+
+impl Grade {
+    fn new(base: f64, m2: f64) -> Self {
+        let (a, b, c) = (base + 0.5 * m2, -0.5 * m2, m2 / 3.0);
+        Self {
+            a,
+            b,
+            c,
+            total: a + b + c,
+        }
+    }
+
+    /// The `t` of fraction `y` of the motion: Newton's method from `t = y`. `phi'` lies
+    /// within `[c + M2/4, c + M2/2]` and `|phi''| <= M2`, so from a start within 0.05 of the
+    /// root each step at least squares the error (times 2): five steps reach rounding.
+    fn t_of(&self, y: f64) -> f64 {
+        let target = y * self.total;
+        let mut t = y;
+        for _ in 0..5 {
+            let f = t * (self.a + t * (self.b + t * self.c)) - target;
+            let df = self.a + t * (2.0 * self.b + 3.0 * t * self.c);
+            t = (t - f / df).clamp(0.0, 1.0);
+        }
+        t
     }
 }
 
@@ -314,6 +385,18 @@ impl EdgeChecker {
         depth: u32,
     ) -> Piece {
         let (d, so) = self.bound(qa, sa, qb, sb, delta);
+        if (d / self.resolution).ceil() <= 1.0 {
+            return Piece::Trivial;
+        }
+        // The graded profile is never looser than the second-order bound; use it unless the
+        // first-order bound is tighter still.
+        let (d, grade) = match so {
+            Some(b) if b.graded_total() < d => (
+                b.graded_total(),
+                Some(Grade::new(b.base_speed(), b.remainder)),
+            ),
+            _ => (d, None),
+        };
         let n = (d / self.resolution).ceil();
         if n <= 1.0 {
             return Piece::Trivial;
@@ -328,6 +411,7 @@ impl EdgeChecker {
         Piece::Steps {
             d,
             n: n.min(f64::from(u32::MAX / 2)) as u32,
+            grade,
         }
     }
 
@@ -347,7 +431,7 @@ impl EdgeChecker {
         depth: u32,
         stats: &mut EdgeStats,
     ) -> bool {
-        let (d, n) = match self.piece(qa, sa, qb, sb, delta, depth) {
+        let (d, n, grade) = match self.piece(qa, sa, qb, sb, delta, depth) {
             Piece::Trivial => return true,
             Piece::Split => {
                 let qm = Self::at(qa, delta, 0.5);
@@ -381,7 +465,7 @@ impl EdgeChecker {
                     stats,
                 );
             }
-            Piece::Steps { d, n } => (d, n),
+            Piece::Steps { d, n, grade } => (d, n, grade),
         };
         let delta = *delta;
         // The body: samples that are never within tip contact of the tip anywhere on the edge
@@ -430,6 +514,7 @@ impl EdgeChecker {
             n,
             step: d / f64::from(n),
             from,
+            grade,
         };
         if (n as usize) < 2 * ANCHORS {
             return self.bisect(&path, 0, sa, n, sb, stats);
@@ -446,7 +531,7 @@ impl EdgeChecker {
         anchors[ANCHORS] = *sb;
         let step_of = |j: usize| (u64::from(n) * j as u64 / ANCHORS as u64) as u32;
         for &j in &ANCHOR_ORDER {
-            let qj = Self::at(qa, &delta, f64::from(step_of(j)) / f64::from(n));
+            let qj = Self::at(qa, &delta, path.t(step_of(j)));
             anchors[j] = kin.shape(&qj);
             stats.configurations += 1;
             if grid.collides_from(&anchors[j], rule, from) {
@@ -504,8 +589,8 @@ impl EdgeChecker {
                 out.push(qm);
                 self.plan_piece(kin, &qm, &sm, qb, sb, &half, depth + 1, out);
             }
-            Piece::Steps { n, .. } => {
-                out.extend((1..n).map(|i| Self::at(qa, delta, f64::from(i) / f64::from(n))));
+            Piece::Steps { n, grade, .. } => {
+                out.extend((1..n).map(|i| Self::at(qa, delta, step_t(grade.as_ref(), i, n))));
             }
         }
     }
@@ -539,7 +624,7 @@ impl EdgeChecker {
             return true;
         }
         let mid = i0 + (i1 - i0) / 2;
-        let qm = Self::at(p.qa, p.delta, f64::from(mid) / f64::from(p.n));
+        let qm = Self::at(p.qa, p.delta, p.t(mid));
         let sm = p.kin.shape(&qm);
         stats.configurations += 1;
         if p.grid.collides_from(&sm, p.rule, p.from) {
@@ -560,6 +645,23 @@ struct Path<'a> {
     step: f64,
     /// Samples below this arc length are certified for the whole edge.
     from: f64,
+    /// The graded step profile, if the piece uses one.
+    grade: Option<Grade>,
+}
+
+impl Path<'_> {
+    /// The path parameter of step `i`.
+    #[inline]
+    fn t(&self, i: u32) -> f64 {
+        step_t(self.grade.as_ref(), i, self.n)
+    }
+}
+
+/// The path parameter of step `i` of `n`: equal steps in `t`, or equal bounded motion.
+#[inline]
+fn step_t(grade: Option<&Grade>, i: u32, n: u32) -> f64 {
+    let y = f64::from(i) / f64::from(n);
+    grade.map_or(y, |g| g.t_of(y))
 }
 
 /// A random edge like a roadmap neighbour or a walk step, for the oracles and the bench: a
@@ -642,7 +744,7 @@ mod tests {
         let mut rng = Stream::new(&[81]);
         let grid_stub = dexopt_common::anatomy::synthetic::build(0).unwrap();
         let grid = ClearanceGrid::new(&grid_stub);
-        let (mut second, mut tighter) = (0, 0);
+        let (mut second, mut tighter, mut graded_tighter) = (0, 0, 0);
         let trials = 3000;
         for trial in 0..trials {
             let (kin, qa, qb) = random_edge(&model, &mut rng, trial);
@@ -651,9 +753,12 @@ mod tests {
             let (sa, sb) = (kin.shape(&qa), kin.shape(&qb));
             let first = ec.displacement(&qa, &qb, &delta);
             let used = ec.bound(&qa, &sa, &qb, &sb, &delta).0;
-            if let Some(so) = ec.second_order(&qa, &sa, &qb, &sb, &delta) {
+            let so = ec.second_order(&qa, &sa, &qb, &sb, &delta);
+            if let Some(so) = so {
                 second += 1;
                 tighter += usize::from(so.total() < first);
+                assert!(so.graded_total() <= so.total(), "seed 81 trial {trial}");
+                graded_tighter += usize::from(so.graded_total() < so.total());
             }
             let ts: Vec<f64> = (0..=10).map(|k| k as f64 / 10.0).collect();
             let shapes: Vec<ArmShape> = ts
@@ -670,10 +775,67 @@ mod tests {
                     }
                 }
             }
+            // The graded profile: between `t_i` and `t_j` no point moves more than
+            // `phi(t_j) - phi(t_i)` (with the rounding margin), uneven in `t` as it is.
+            if let Some(so) = so {
+                let g = Grade::new(so.base_speed(), so.remainder);
+                let phi = |t: f64| t * (g.a + t * (g.b + t * g.c));
+                for i in 0..ts.len() {
+                    for j in i + 1..ts.len() {
+                        let lim = (phi(ts[j]) - phi(ts[i])) * (1.0 + 1e-9) + 1e-9;
+                        assert_moved_within(&shapes[i], &shapes[j], lim, || {
+                            format!("seed 81 trial {trial} graded {i} {j}")
+                        });
+                    }
+                }
+            }
         }
         // The second-order bound applies to most edges and is usually the tighter one.
         assert!(second > trials * 6 / 10, "{second} of {trials}");
         assert!(tighter > second / 2, "{tighter} of {second}");
+        assert!(
+            graded_tighter > second * 9 / 10,
+            "the graded total is below the flat one on {graded_tighter} of {second}"
+        );
+    }
+
+    /// `Grade::t_of` inverts the motion profile: `phi(t_of(y)) = y phi(1)` to rounding,
+    /// increasing in `y`, exact at both ends, and `t = y` without a remainder; for profiles
+    /// from nearly flat to all remainder.
+    #[test]
+    fn graded_steps_invert_the_motion_profile() {
+        let mut rng = Stream::new(&[85]);
+        for trial in 0..20_000 {
+            let base = if trial % 10 == 0 {
+                0.0
+            } else {
+                rng.range(0.0, 50.0)
+            };
+            let m2 = match trial % 3 {
+                0 => rng.range(0.0, 1e-3),
+                1 => rng.range(0.0, 50.0),
+                _ => rng.range(0.0, 5000.0),
+            } + f64::from(u8::from(base == 0.0)) * 1e-6;
+            let g = Grade::new(base, m2);
+            let phi = |t: f64| t * (g.a + t * (g.b + t * g.c));
+            assert_eq!(g.t_of(0.0), 0.0, "seed 85 trial {trial}");
+            assert!((g.t_of(1.0) - 1.0).abs() < 1e-15, "seed 85 trial {trial}");
+            let mut last = 0.0;
+            for k in 1..=64 {
+                let y = f64::from(k) / 64.0;
+                let t = g.t_of(y);
+                assert!(t > last, "seed 85 trial {trial}: t({y}) = {t} after {last}");
+                assert!(
+                    (phi(t) - y * g.total).abs() <= 1e-12 * g.total,
+                    "seed 85 trial {trial}: phi({t}) = {} for {}",
+                    phi(t),
+                    y * g.total
+                );
+                last = t;
+            }
+        }
+        let flat = Grade::new(3.0, 0.0);
+        assert_eq!(flat.t_of(0.25), 0.25);
     }
 
     /// Oracles for the parts of the second-order bound: `ends` is at least the largest
@@ -796,24 +958,27 @@ mod tests {
         assert!(split > 100, "{split} split edges");
     }
 
-    /// The guarantee of an accepted edge, measured: between consecutive configurations of
-    /// the plan (the ends included), no centerline point, tip or length moves by more than
-    /// the resolution (sampled at 9 configurations of each gap and 41 arc lengths), whether
-    /// the gap lies in a split piece or not.
+    /// The guarantee of an accepted edge, measured: between any two configurations of a gap
+    /// between consecutive configurations of the plan (the ends included), no centerline
+    /// point, tip or length moves by more than the resolution (sampled at 9 configurations
+    /// of each gap and 41 arc lengths), whether the gap lies in a split piece or not, and
+    /// whether its steps are equal or graded.
     #[test]
     fn consecutive_checked_configurations_are_within_resolution() {
         let model = RobotModel::default();
         let mut rng = Stream::new(&[84]);
         let grid_stub = dexopt_common::anatomy::synthetic::build(0).unwrap();
         let grid = ClearanceGrid::new(&grid_stub);
-        let (mut split, mut gaps) = (0usize, 0usize);
+        let (mut split, mut graded, mut gaps) = (0usize, 0usize, 0usize);
         for trial in 0..1500 {
             let (kin, qa, qb) = random_edge(&model, &mut rng, trial);
             let res = [0.5, 1.0, 2.0][trial % 3];
             let ec = EdgeChecker::new(&kin, &grid, res);
             let (sa, sb) = (kin.shape(&qa), kin.shape(&qb));
-            if ec.piece(&qa, &sa, &qb, &sb, &EdgeChecker::delta(&qa, &qb), 0) == Piece::Split {
-                split += 1;
+            match ec.piece(&qa, &sa, &qb, &sb, &EdgeChecker::delta(&qa, &qb), 0) {
+                Piece::Split => split += 1,
+                Piece::Steps { grade: Some(_), .. } => graded += 1,
+                _ => {}
             }
             let mut chain = vec![qa];
             chain.extend(ec.plan(&kin, &qa, &sa, &qb, &sb));
@@ -826,7 +991,7 @@ mod tests {
                     .collect();
                 for i in 0..shapes.len() {
                     for j in i + 1..shapes.len() {
-                        let lim = res * (j - i) as f64 / 8.0 * (1.0 + 1e-9) + 1e-9;
+                        let lim = res * (1.0 + 1e-9) + 1e-9;
                         assert_moved_within(&shapes[i], &shapes[j], lim, || {
                             format!("seed 84 trial {trial}")
                         });
@@ -835,8 +1000,8 @@ mod tests {
             }
         }
         assert!(
-            split > 100 && gaps > 20_000,
-            "{split} split edges, {gaps} gaps"
+            split > 100 && graded > 100 && gaps > 20_000,
+            "{split} split edges, {graded} graded, {gaps} gaps"
         );
     }
 }

@@ -56,9 +56,12 @@ pub struct EvalOptions {
 }
 
 impl EvalOptions {
-    /// `n` evenly spaced checkpoints up to `budget`.
+    /// `n` evenly spaced checkpoints up to `budget` (fewer, without repeats, when the budget
+    /// is below `n`).
     pub fn even_checkpoints(budget: u64, n: u64) -> Vec<u64> {
-        (1..=n).map(|j| (budget * j).div_ceil(n)).collect()
+        let mut v: Vec<u64> = (1..=n).map(|j| (budget * j).div_ceil(n)).collect();
+        v.dedup();
+        v
     }
 }
 
@@ -186,12 +189,16 @@ pub fn evaluate(
     })
 }
 
-/// A rayon pool of `threads` threads (`0` is refused).
+/// The most threads one pool may have: 8 per core of the largest machines this runs on
+/// (thousands of OS threads took minutes to start, and more than the cores never helps).
+pub const MAX_THREADS: usize = 1024;
+
+/// A rayon pool of `threads` threads (`1 ..= MAX_THREADS`).
 pub fn thread_pool(threads: usize) -> Result<rayon::ThreadPool> {
-    if threads == 0 {
+    if threads == 0 || threads > MAX_THREADS {
         return Err(WorkerError::InvalidSetting {
             field: "threads",
-            reason: "must be at least 1".into(),
+            reason: format!("must be in 1 ..= {MAX_THREADS}"),
         });
     }
     rayon::ThreadPoolBuilder::new()
@@ -199,4 +206,22 @@ pub fn thread_pool(threads: usize) -> Result<rayon::ThreadPool> {
         .thread_name(|i| format!("dexopt-eval-{i}"))
         .build()
         .map_err(|e| WorkerError::ThreadPool(e.to_string()))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn even_checkpoints_are_increasing_and_end_at_the_budget() {
+        assert_eq!(EvalOptions::even_checkpoints(100, 4), vec![25, 50, 75, 100]);
+        assert_eq!(EvalOptions::even_checkpoints(3, 20), vec![1, 2, 3]);
+        assert_eq!(EvalOptions::even_checkpoints(1, 20), vec![1]);
+        for budget in 1..200 {
+            let c = EvalOptions::even_checkpoints(budget, 20);
+            assert!(c.windows(2).all(|w| w[0] < w[1]), "{budget}: {c:?}");
+            assert_eq!(*c.last().unwrap(), budget);
+            assert_eq!(c.len() as u64, budget.min(20));
+        }
+    }
 }

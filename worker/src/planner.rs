@@ -224,7 +224,10 @@ pub fn run_arm(
     forest8.insert(&[(START, embed(&q0, settings.w_rot, settings.w_k))]);
     nearest.insert(START, &s0.tip.into());
 
-    let mut slots: Vec<Slot> = (0..batch)
+    // A batch never needs more samples than the budget has candidates left (each sample is
+    // at least one), so a budget below the batch size holds fewer slots.
+    let slot_count = (batch as u64).min(opts.budget) as usize;
+    let mut slot_store: Vec<Slot> = (0..slot_count)
         .map(|_| Slot {
             origin: Origin::None,
             goal: 0,
@@ -242,7 +245,7 @@ pub fn run_arm(
             edges: EdgeStats::default(),
         })
         .collect();
-    let max_new = batch * walk;
+    let max_new = slot_count * walk;
     let mut free_index: Vec<(u32, u32)> = Vec::with_capacity(max_new);
     let mut refresh = RefreshScratch {
         tips: Vec::with_capacity(max_new),
@@ -251,7 +254,7 @@ pub fn run_arm(
     };
     let mut queried: Vec<bool> = Vec::with_capacity(max_new);
     let mut free_base: Vec<u32> = Vec::with_capacity(max_new);
-    let mut slot_base: Vec<u32> = Vec::with_capacity(batch);
+    let mut slot_base: Vec<u32> = Vec::with_capacity(slot_count);
     let mut precheck = PrecheckScratch::default();
     let mut free_emb: Vec<[f64; 8]> = Vec::with_capacity(max_new);
     let mut free_in_start: Vec<bool> = Vec::with_capacity(max_new);
@@ -282,6 +285,12 @@ pub fn run_arm(
         {
             break;
         }
+        // The last batch runs only the samples the budget can still take: sample `i`
+        // depends on the earlier samples of its batch alone (its origin, its batch
+        // neighbours), so the first ones come out as in the full batch, and the work (and
+        // the work counters) of samples the apply would cut off is not spent.
+        let active = (batch as u64).min(opts.budget - evaluated) as usize;
+        let slots = &mut slot_store[..active];
         // Phase 1: samples and walks against the frozen roadmap.
         let t1 = Instant::now();
         let index_ns = {
@@ -320,11 +329,11 @@ pub fn run_arm(
             build_ns
         };
         if settings.refresh_origins && batch > 1 {
-            refresh_origins(&cx, &roadmap, &mut slots, &mut refresh);
+            refresh_origins(&cx, &roadmap, slots, &mut refresh);
         }
         let phase1 = t1.elapsed().as_secs_f64();
         let (mut c_ns, mut e_ns, mut all_ns) = (0u64, 0u64, 0u64);
-        for s in &slots {
+        for s in slots.iter() {
             c_ns += s.collide_ns;
             e_ns += s.edge_ns;
             all_ns += s.total_ns;
@@ -616,7 +625,7 @@ pub fn run_arm(
         let t3b = Instant::now();
         let deferred = DeferredInputs {
             roadmap: &roadmap,
-            slots: &slots,
+            slots,
             slot_base: &slot_base,
             free_index: &free_index,
             start_root,

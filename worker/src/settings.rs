@@ -93,6 +93,14 @@ impl FromStr for Objective {
     }
 }
 
+/// The largest batch validation accepts: 32 times the 2048 that keeps 128 threads busy.
+pub const MAX_BATCH_SIZE: u32 = 1 << 16;
+
+/// The most walk steps a batch may hold (`batch_size x walk_length`): the planner keeps them
+/// all, about 1.5 KB each, so this bounds a batch's memory by ~400 MB (measured: batches of
+/// 65,536 walks of 16, a million steps, took 1.5 GB).
+pub const MAX_BATCH_STEPS: u64 = 1 << 18;
+
 /// The range of [`PlannerSettings::edge_resolution`] (mm) that validation accepts.
 pub const EDGE_RESOLUTION_MM: (f64, f64) = (0.01, 10.0);
 
@@ -176,11 +184,20 @@ impl PlannerSettings {
         if !(0.0..=1.0).contains(&self.random_fraction) {
             return bad("random_fraction", "must be in [0, 1]");
         }
-        if self.batch_size == 0 || self.batch_size > 1 << 20 {
-            return bad("batch_size", "must be in 1 ..= 1048576");
+        if self.batch_size == 0 || self.batch_size > MAX_BATCH_SIZE {
+            return bad("batch_size", &format!("must be in 1 ..= {MAX_BATCH_SIZE}"));
         }
         if self.walk_length == 0 || self.walk_length > 1024 {
             return bad("walk_length", "must be in 1 ..= 1024");
+        }
+        if u64::from(self.batch_size) * u64::from(self.walk_length) > MAX_BATCH_STEPS {
+            return bad(
+                "batch_size",
+                &format!(
+                    "batch_size x walk_length must be at most {MAX_BATCH_STEPS} (a batch holds \
+                     all its walk steps in memory, about 1.5 KB each)"
+                ),
+            );
         }
         for (f, v) in [
             ("alpha_ik", self.alpha_ik),

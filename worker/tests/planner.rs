@@ -373,9 +373,9 @@ fn golden_scores() {
     let bits: Vec<u64> = e.arms.iter().map(|a| a.rvdsa_sr.to_bits()).collect();
     println!("golden: {got:?} {bits:?}");
     assert_eq!(got, GOLDEN_CELLS_NODES, "golden scores changed");
-    assert_eq!(bits, [4593343825443924137, 4595113935421065167]);
+    assert_eq!(bits, [4593592704761733860, 4595139032495130012]);
     // Raise it with the goldens: coordinators refuse workers of another revision.
-    assert_eq!(dexopt_worker::EVALUATOR_REVISION, 14);
+    assert_eq!(dexopt_worker::EVALUATOR_REVISION, 15);
 }
 // Updated when the defaults moved to the sweep's choice (alpha_null 0.1 -> 1) and edge
 // checks got per-edge displacement bounds; then when walks gained the origin refresh and
@@ -390,8 +390,11 @@ fn golden_scores() {
 // the default alpha_ik moved from 1 to 0.7 (the paired multi-seed sweep: +3.5% at 1e5 nodes,
 // +3.2% at 1e6, docs/MODEL.md "Defaults"); then when the origin refresh ran to its fixed point
 // and each sample's PRM* k counted the earlier samples' nodes (batches now reproduce the
-// sequential planner exactly).
-const GOLDEN_CELLS_NODES: &[(u64, u64)] = &[(4150, 14242), (5686, 15649)];
+// sequential planner exactly); then when the second-order edge bound was integrated along
+// each piece and its steps graded to equal bounded motion (12% fewer checked edge
+// configurations, a different set of them, so borderline edges can change verdict; paired
+// mean score change +0.02% +- 0.21% over 20 runs, docs/MODEL.md "Session 18").
+const GOLDEN_CELLS_NODES: &[(u64, u64)] = &[(4269, 14300), (5710, 15671)];
 
 /// Streams are keyed by the global sample number, so a batch draws the same samples as the
 /// sequential planner; the origin refresh, run to its fixed point, starts every walk where the

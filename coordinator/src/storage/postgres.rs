@@ -22,9 +22,9 @@ impl PgStore {
             .acquire_timeout(Duration::from_secs(30))
             .connect(url)
             .await
-            .map_err(|source| CoordinatorError::Database {
+            .map_err(|error| CoordinatorError::Database {
                 url: redact(url),
-                source,
+                error,
             })?;
         sqlx::migrate!("../migrations/postgres").run(&pool).await?;
         Ok(Self { pool })

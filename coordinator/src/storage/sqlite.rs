@@ -41,9 +41,9 @@ impl SqliteStore {
 
     /// [`Self::connect`] (`create`) or [`Self::connect_existing`].
     pub(super) async fn open(url: &str, create: bool) -> Result<Self> {
-        let err = |source| CoordinatorError::Database {
+        let err = |error| CoordinatorError::Database {
             url: url.to_string(),
-            source,
+            error,
         };
         let opts = SqliteConnectOptions::from_str(url)
             .map_err(err)?

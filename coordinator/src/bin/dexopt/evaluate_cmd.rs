@@ -117,6 +117,14 @@ pub fn run(a: EvaluateArgs) -> Result<()> {
         objective: a.objective,
     };
     req.validate()?;
+    // Opened first, so that an unwritable path fails before the evaluation, not after it.
+    let witness_file = a
+        .witnesses
+        .as_ref()
+        .map(|path| {
+            std::fs::File::create(path).with_context(|| format!("cannot write {}", path.display()))
+        })
+        .transpose()?;
     let anat = anatomy::load(&a.anatomy)?;
     let env = Environment::new(&anat);
     let bar = (!a.quiet && a.budget >= 20_000).then(|| {
@@ -150,9 +158,7 @@ pub fn run(a: EvaluateArgs) -> Result<()> {
     if let Some(b) = &bar {
         b.finish_and_clear();
     }
-    if let Some(path) = &a.witnesses {
-        let f = std::fs::File::create(path)
-            .with_context(|| format!("cannot write {}", path.display()))?;
+    if let Some(f) = witness_file {
         let mut w = std::io::BufWriter::new(f);
         for arm in &ev.arms {
             for wit in &arm.witnesses {
@@ -183,7 +189,7 @@ pub fn run(a: EvaluateArgs) -> Result<()> {
         "RVDSA sr",
         "area sr",
         "cone deg",
-        "voxels",
+        "vox cov",
         "cells",
         "nodes",
         "in start",
