@@ -60,7 +60,7 @@ pub enum ModelError {
     #[error("invalid anatomy manifest {path}: {reason}")]
     Manifest { path: PathBuf, reason: String },
     #[error(
-        "unknown anatomy '{name}': expected synthetic-0 .. synthetic-4, synthetic-N, or a path to a manifest (.toml)"
+        "unknown anatomy '{name}': expected synthetic-0 .. synthetic-4, synthetic-N, a path to a manifest (.toml) or to a prepared anatomy (.dxa)"
     )]
     UnknownAnatomy { name: String },
     #[error("invalid label map: {reason}")]
