@@ -958,11 +958,14 @@ mod tests {
         assert!(split > 100, "{split} split edges");
     }
 
-    /// The guarantee of an accepted edge, measured: between any two configurations of a gap
-    /// between consecutive configurations of the plan (the ends included), no centerline
-    /// point, tip or length moves by more than the resolution (sampled at 9 configurations
-    /// of each gap and 41 arc lengths), whether the gap lies in a split piece or not, and
-    /// whether its steps are equal or graded.
+    /// The guarantee of an accepted edge, measured: between consecutive configurations of
+    /// the plan (the ends included), no centerline point, tip or length moves by more than
+    /// the resolution (sampled at 9 configurations of each gap and 41 arc lengths), whether
+    /// the gap lies in a split piece or not, and whether its steps are equal or graded. The
+    /// test is stricter than the guarantee: it bounds the motion between two of a gap's 9
+    /// configurations by their share of the gap in `t`, which a graded gap need not meet
+    /// (its bounded speed varies along it by up to 2x) but these edges do, their true motion
+    /// being well below the bound.
     #[test]
     fn consecutive_checked_configurations_are_within_resolution() {
         let model = RobotModel::default();
@@ -991,7 +994,7 @@ mod tests {
                     .collect();
                 for i in 0..shapes.len() {
                     for j in i + 1..shapes.len() {
-                        let lim = res * (1.0 + 1e-9) + 1e-9;
+                        let lim = res * (j - i) as f64 / 8.0 * (1.0 + 1e-9) + 1e-9;
                         assert_moved_within(&shapes[i], &shapes[j], lim, || {
                             format!("seed 84 trial {trial}")
                         });
