@@ -150,6 +150,10 @@ impl Grade {
     /// within `[c + M2/4, c + M2/2]` and `|phi''| <= M2`, so from a start within 0.05 of the
     /// root each step at least squares the error (times 2): five steps reach rounding.
     fn t_of(&self, y: f64) -> f64 {
+        if self.total.is_nan() || self.total <= 0.0 {
+            // No motion at all (never a stepped piece): any placement is exact.
+            return y;
+        }
         let target = y * self.total;
         let mut t = y;
         for _ in 0..5 {
@@ -385,9 +389,6 @@ impl EdgeChecker {
         depth: u32,
     ) -> Piece {
         let (d, so) = self.bound(qa, sa, qb, sb, delta);
-        if (d / self.resolution).ceil() <= 1.0 {
-            return Piece::Trivial;
-        }
         // The graded profile is never looser than the second-order bound; use it unless the
         // first-order bound is tighter still.
         let (d, grade) = match so {
@@ -815,7 +816,7 @@ mod tests {
                 0 => rng.range(0.0, 1e-3),
                 1 => rng.range(0.0, 50.0),
                 _ => rng.range(0.0, 5000.0),
-            } + f64::from(u8::from(base == 0.0)) * 1e-6;
+            };
             let g = Grade::new(base, m2);
             let phi = |t: f64| t * (g.a + t * (g.b + t * g.c));
             assert_eq!(g.t_of(0.0), 0.0, "seed 85 trial {trial}");
