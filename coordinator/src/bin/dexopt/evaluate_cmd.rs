@@ -125,8 +125,9 @@ pub fn run(a: EvaluateArgs) -> Result<()> {
             std::fs::File::create(path).with_context(|| format!("cannot write {}", path.display()))
         })
         .transpose()?;
-    let anat = anatomy::load(&a.anatomy)?;
-    let env = Environment::new(&anat);
+    // On the evaluation's pool too, so that `--threads` also bounds the preprocessing.
+    let anat = pool.install(|| anatomy::load(&a.anatomy))?;
+    let env = pool.install(|| Environment::new(&anat));
     let bar = (!a.quiet && a.budget >= 20_000).then(|| {
         let b = indicatif::ProgressBar::new(2 * a.budget);
         b.set_style(
