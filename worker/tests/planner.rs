@@ -713,3 +713,45 @@ fn deferred_batch_edges_change_nothing_but_the_edge_count() {
         }
     }
 }
+
+/// The last batch runs only the samples its budget can take: at a budget of one node, a
+/// default batch does exactly the sequential planner's work (one sample, the same stream),
+/// counters included, not a full batch's (before, 92 neighbour queries and 1,219 checked
+/// edges for a one-node roadmap).
+#[test]
+fn a_budget_below_the_batch_size_does_only_its_own_work() {
+    for seed in 1..=6 {
+        let batched = run(
+            synthetic(1),
+            [20.0, 20.0, 30.0],
+            1,
+            seed,
+            PlannerSettings::default(),
+            2,
+        );
+        let sequential = run(
+            synthetic(1),
+            [20.0, 20.0, 30.0],
+            1,
+            seed,
+            PlannerSettings {
+                batch_size: 1,
+                ..PlannerSettings::default()
+            },
+            2,
+        );
+        for (b, s) in batched.arms.iter().zip(&sequential.arms) {
+            let counters = |a: &dexopt_worker::result::ArmResult| {
+                (
+                    a.rvdsa_sr.to_bits(),
+                    a.nodes_evaluated,
+                    a.roadmap_nodes,
+                    a.neighbour_queries,
+                    a.edges_checked,
+                    a.edge_configurations_checked,
+                )
+            };
+            assert_eq!(counters(b), counters(s), "seed {seed} arm {}", b.arm);
+        }
+    }
+}
