@@ -422,6 +422,13 @@ pub(crate) fn write_maybe_gz(path: &Path, bytes: &[u8]) -> Result<()> {
 mod tests {
     use super::*;
 
+    /// A fresh directory for one test's files.
+    fn test_dir(name: &str) -> std::path::PathBuf {
+        let dir = std::env::temp_dir().join(format!("dexopt-nifti-{name}-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        dir
+    }
+
     fn sample() -> LabelVolume {
         let dims = [5, 4, 3];
         let mut affine = Matrix4::identity();
@@ -442,8 +449,7 @@ mod tests {
 
     #[test]
     fn round_trip_plain_and_gzip() {
-        let dir = std::env::temp_dir().join(format!("dexopt-nifti-{}", std::process::id()));
-        std::fs::create_dir_all(&dir).unwrap();
+        let dir = test_dir("rt");
         for name in ["a.nii", "a.nii.gz"] {
             let p = dir.join(name);
             let v = sample();
@@ -459,8 +465,7 @@ mod tests {
 
     #[test]
     fn truncated_and_garbage_files_are_errors() {
-        let dir = std::env::temp_dir().join(format!("dexopt-nifti-bad-{}", std::process::id()));
-        std::fs::create_dir_all(&dir).unwrap();
+        let dir = test_dir("bad");
         let p = dir.join("t.nii");
         write(&p, &sample()).unwrap();
         let full = std::fs::read(&p).unwrap();
@@ -499,8 +504,7 @@ mod tests {
     /// length of each index step, which the distance transforms work in).
     #[test]
     fn spacing_follows_the_sform_over_pixdim() {
-        let dir = std::env::temp_dir().join(format!("dexopt-nifti-px-{}", std::process::id()));
-        std::fs::create_dir_all(&dir).unwrap();
+        let dir = test_dir("px");
         let p = dir.join("px.nii");
         write(&p, &sample()).unwrap();
         let mut bytes = std::fs::read(&p).unwrap();
@@ -516,8 +520,7 @@ mod tests {
 
     #[test]
     fn big_endian_and_qform_are_read() {
-        let dir = std::env::temp_dir().join(format!("dexopt-nifti-be-{}", std::process::id()));
-        std::fs::create_dir_all(&dir).unwrap();
+        let dir = test_dir("be");
         // Build a big-endian int16 header by hand with only a qform (90 degrees about z).
         let mut h = vec![0u8; 352];
         h[0..4].copy_from_slice(&348i32.to_be_bytes());
