@@ -236,11 +236,20 @@ fn evaluate_prints_json_and_witnesses_and_refuses_bad_input() {
     assert_eq!(code, 0);
     assert!(out.contains("RVDSA"));
     // (design, anatomy, budget, extra flags): each one bad input.
-    let bad: [(&str, &str, &str, &[&str]); 14] = [
+    let bad: [(&str, &str, &str, &[&str]); 17] = [
         ("20,20,30", "nowhere", "10", &[]),
         ("20,NaN,30", "synthetic-0", "10", &[]),
         ("20,20,60", "synthetic-0", "10", &[]),
         ("20,20,30", "synthetic-0", "0", &[]),
+        // Negative numbers are values refused with their reason, not unknown flags.
+        ("20,20,30", "synthetic-0", "-5", &[]),
+        ("20,20,30", "synthetic-0", "10", &["--seed", "-1"]),
+        (
+            "20,20,30",
+            "synthetic-0",
+            "10",
+            &["--edge-resolution", "-1"],
+        ),
         ("20,20,30", "synthetic-0", "10", &["--threads", "0"]),
         ("20,20,30", "synthetic-0", "10", &["--strategy", "magic"]),
         ("20,20,30", "synthetic-0", "10", &["--edge-resolution", "0"]),
@@ -295,11 +304,51 @@ fn evaluate_prints_json_and_witnesses_and_refuses_bad_input() {
         assert_ne!(code, 0, "{args:?}");
         assert!(out.is_empty(), "{args:?}: {out}");
         assert_eq!(err.trim().lines().count(), 1, "{args:?}: {err}");
+        assert!(!err.contains("unexpected argument"), "{args:?}: {err}");
         // An I/O error is stated once, not once per level of the error chain.
         if let Some(at) = err.find("(os error") {
             assert!(!err[at + 1..].contains("(os error"), "{args:?}: {err}");
         }
     }
+}
+
+#[test]
+fn boolean_flags_from_the_environment_accept_one_and_zero() {
+    let run = |value: &str| {
+        let out = Command::new(env!("CARGO_BIN_EXE_dexopt"))
+            .args([
+                "evaluate",
+                "--design",
+                "20,20,30",
+                "--anatomy",
+                "synthetic-0",
+                "--budget",
+                "3",
+                "--json",
+            ])
+            .env("DEXOPT_PAPER", value)
+            .output()
+            .expect("run dexopt");
+        (
+            out.status.code().unwrap_or(-1),
+            String::from_utf8_lossy(&out.stdout).into_owned(),
+            String::from_utf8_lossy(&out.stderr).into_owned(),
+        )
+    };
+    let batch = |out: &str| -> u64 {
+        let v: serde_json::Value = serde_json::from_str(out).unwrap();
+        v["planner"]["batch_size"].as_u64().unwrap()
+    };
+    let (code, on, err) = run("1");
+    assert_eq!(code, 0, "{err}");
+    assert_eq!(batch(&on), 1, "DEXOPT_PAPER=1 is the paper's batch of one");
+    let (code, off, err) = run("0");
+    assert_eq!(code, 0, "{err}");
+    assert!(batch(&off) > 1, "DEXOPT_PAPER=0 keeps the defaults");
+    let (code, out, err) = run("maybe");
+    assert_ne!(code, 0);
+    assert!(out.is_empty());
+    assert_eq!(err.trim().lines().count(), 1, "{err}");
 }
 
 #[test]

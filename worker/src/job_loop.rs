@@ -123,6 +123,9 @@ struct Shared {
     anatomies: tokio::sync::Mutex<HashMap<String, Arc<Environment>>>,
     pools: Vec<Arc<rayon::ThreadPool>>,
     free_pools: Mutex<Vec<usize>>,
+    /// Anatomy preprocessing runs here, on the worker's `--threads`, not on rayon's global
+    /// pool (which would take every core of a machine the worker shares).
+    prepare_pool: Arc<rayon::ThreadPool>,
     /// Held while registering, so the job loop and the heartbeats register once between them.
     registering: tokio::sync::Mutex<()>,
 }
@@ -160,6 +163,7 @@ pub async fn run_worker(
     let pools = (0..slots)
         .map(|_| thread_pool(per).map(Arc::new))
         .collect::<Result<Vec<_>>>()?;
+    let prepare_pool = Arc::new(thread_pool(cfg.threads.max(1))?);
     let shared = Arc::new(Shared {
         client: client(&cfg.coordinator, &cfg.token, cfg.tls_ca.as_deref())?,
         worker_id: Mutex::new(String::new()),
@@ -167,6 +171,7 @@ pub async fn run_worker(
         anatomies: tokio::sync::Mutex::new(HashMap::new()),
         pools,
         free_pools: Mutex::new((0..slots).collect()),
+        prepare_pool,
         registering: tokio::sync::Mutex::new(()),
     });
     let heartbeat_ms = register(&shared, &cfg, &mut shutdown).await?;
@@ -429,15 +434,18 @@ async fn environment(
         }
     };
     let want = hash.to_string();
+    let pool = shared.prepare_pool.clone();
     let env = tokio::task::spawn_blocking(move || {
-        let a = Anatomy::from_bytes(&bytes).map_err(|e| e.to_string())?;
-        if a.hash != want {
-            return Err(format!(
-                "anatomy hash {} is not the requested {want}",
-                a.hash
-            ));
-        }
-        Ok(Arc::new(Environment::new(&a)))
+        pool.install(|| {
+            let a = Anatomy::from_bytes(&bytes).map_err(|e| e.to_string())?;
+            if a.hash != want {
+                return Err(format!(
+                    "anatomy hash {} is not the requested {want}",
+                    a.hash
+                ));
+            }
+            Ok(Arc::new(Environment::new(&a)))
+        })
     })
     .await
     .map_err(|e| e.to_string())??;

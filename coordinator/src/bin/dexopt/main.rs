@@ -68,10 +68,33 @@ fn init_tracing(filter: &str, json: bool) {
     }
 }
 
+/// Every option that takes a value accepts a negative number, so that `--budget -5` is
+/// refused by the option's own check with its reason rather than read as an unknown flag;
+/// boolean flags set from the environment accept `1`/`0`, `yes`/`no`, `on`/`off` besides
+/// `true`/`false`.
+fn relax(cmd: clap::Command) -> clap::Command {
+    use clap::ArgAction;
+    use clap::builder::BoolishValueParser;
+    cmd.mut_args(|a| {
+        if a.get_action().takes_values() {
+            a.allow_negative_numbers(true)
+        } else if matches!(a.get_action(), ArgAction::SetTrue) && a.get_env().is_some() {
+            a.value_parser(BoolishValueParser::new())
+        } else {
+            a
+        }
+    })
+    .mut_subcommands(relax)
+}
+
 /// Parses the command line; usage errors become one line on stderr and status 2.
 fn parse() -> Cli {
     use clap::error::ErrorKind;
-    match Cli::try_parse() {
+    use clap::{CommandFactory, FromArgMatches};
+    let parsed = relax(Cli::command())
+        .try_get_matches()
+        .and_then(|m| Cli::from_arg_matches(&m));
+    match parsed {
         Ok(cli) => cli,
         Err(e) => {
             if matches!(
