@@ -3,8 +3,13 @@
 use std::process::Command;
 
 fn dexopt(args: &[&str]) -> (i32, String, String) {
+    dexopt_with_env(args, &[])
+}
+
+fn dexopt_with_env(args: &[&str], env: &[(&str, &str)]) -> (i32, String, String) {
     let out = Command::new(env!("CARGO_BIN_EXE_dexopt"))
         .args(args)
+        .envs(env.iter().copied())
         .output()
         .expect("run dexopt");
     (
@@ -315,8 +320,8 @@ fn evaluate_prints_json_and_witnesses_and_refuses_bad_input() {
 #[test]
 fn boolean_flags_from_the_environment_accept_one_and_zero() {
     let run = |value: &str| {
-        let out = Command::new(env!("CARGO_BIN_EXE_dexopt"))
-            .args([
+        dexopt_with_env(
+            &[
                 "evaluate",
                 "--design",
                 "20,20,30",
@@ -325,14 +330,8 @@ fn boolean_flags_from_the_environment_accept_one_and_zero() {
                 "--budget",
                 "3",
                 "--json",
-            ])
-            .env("DEXOPT_PAPER", value)
-            .output()
-            .expect("run dexopt");
-        (
-            out.status.code().unwrap_or(-1),
-            String::from_utf8_lossy(&out.stdout).into_owned(),
-            String::from_utf8_lossy(&out.stderr).into_owned(),
+            ],
+            &[("DEXOPT_PAPER", value)],
         )
     };
     let batch = |out: &str| -> u64 {
