@@ -149,6 +149,12 @@ impl Grade {
     /// The `t` of fraction `y` of the motion: Newton's method from `t = y`. `phi'` lies
     /// within `[c + M2/4, c + M2/2]` and `|phi''| <= M2`, so from a start within 0.05 of the
     /// root each step at least squares the error (times 2): five steps reach rounding.
+    /// The bounded motion from the start of the piece to `t`.
+    #[inline]
+    fn phi(&self, t: f64) -> f64 {
+        t * (self.a + t * (self.b + t * self.c))
+    }
+
     fn t_of(&self, y: f64) -> f64 {
         if self.total.is_nan() || self.total <= 0.0 {
             // No motion at all (never a stepped piece): any placement is exact.
@@ -157,7 +163,7 @@ impl Grade {
         let target = y * self.total;
         let mut t = y;
         for _ in 0..5 {
-            let f = t * (self.a + t * (self.b + t * self.c)) - target;
+            let f = self.phi(t) - target;
             let df = self.a + t * (2.0 * self.b + 3.0 * t * self.c);
             t = (t - f / df).clamp(0.0, 1.0);
         }
@@ -780,10 +786,9 @@ mod tests {
             // `phi(t_j) - phi(t_i)` (with the rounding margin), uneven in `t` as it is.
             if let Some(so) = so {
                 let g = Grade::new(so.base_speed(), so.remainder);
-                let phi = |t: f64| t * (g.a + t * (g.b + t * g.c));
                 for i in 0..ts.len() {
                     for j in i + 1..ts.len() {
-                        let lim = (phi(ts[j]) - phi(ts[i])) * (1.0 + 1e-9) + 1e-9;
+                        let lim = (g.phi(ts[j]) - g.phi(ts[i])) * (1.0 + 1e-9) + 1e-9;
                         assert_moved_within(&shapes[i], &shapes[j], lim, || {
                             format!("seed 81 trial {trial} graded {i} {j}")
                         });
@@ -818,7 +823,6 @@ mod tests {
                 _ => rng.range(0.0, 5000.0),
             };
             let g = Grade::new(base, m2);
-            let phi = |t: f64| t * (g.a + t * (g.b + t * g.c));
             assert_eq!(g.t_of(0.0), 0.0, "seed 85 trial {trial}");
             assert!((g.t_of(1.0) - 1.0).abs() < 1e-15, "seed 85 trial {trial}");
             let mut last = 0.0;
@@ -827,9 +831,9 @@ mod tests {
                 let t = g.t_of(y);
                 assert!(t > last, "seed 85 trial {trial}: t({y}) = {t} after {last}");
                 assert!(
-                    (phi(t) - y * g.total).abs() <= 1e-12 * g.total,
+                    (g.phi(t) - y * g.total).abs() <= 1e-12 * g.total,
                     "seed 85 trial {trial}: phi({t}) = {} for {}",
-                    phi(t),
+                    g.phi(t),
                     y * g.total
                 );
                 last = t;
