@@ -291,17 +291,22 @@ impl EdgeChecker {
             delta[5].abs(),
         );
         // Bounds on the angular velocity |w| and its derivative |w'| of the centerline frame
-        // at a fixed arc length, per region; |R'' e_z| <= |w'| + |w|^2.
-        let w1 = a2 * ka + a3; // region A: |w| <= sigma w1
+        // at a fixed arc length, per region; |R'' e_z| <= |w'| + |w|^2. Within a bent
+        // segment its rotation rate contributes `dphi (e_z - R e_z)`, which lies in the
+        // bending plane, and its curvature rate (with the shift of a region's local arc
+        // length) a rotation about the bending axis, normal to that plane: the two add as
+        // orthogonal vectors, so their rates combine as `hypot` rather than as a sum.
+        let w1 = orthogonal_sum(a2 * ka, a3); // region A: |w| <= sigma w1
         let wb = ma * w1 + ka * ua;
         let dwb = a2 * wb + 2.0 * a3 * ua + a2 * (a3 * ma + ka * ua);
-        let wc = a5 * kc * mc + a6 * mc + kc * uab;
+        let g = orthogonal_sum(a5 * kc, a6);
+        let wc = g * mc + kc * uab;
         let region_a = a2 * (w1 + a3) * ma * ma / 2.0 + w1 * w1 * ma * ma * ma / 3.0;
         let region_b = mb * (dwb + wb * wb);
         // In region C the local terms grow linearly with the local arc length `sigma`:
         // |w_C| <= c0 + g sigma and |w_C'| <= d0 + h sigma, so the integrand
         // dwb + wb |w_C| + |w_C'| + (wb + |w_C|)^2 is integrated exactly over 0 ..= mc.
-        let (c0, g) = (kc * uab, a5 * kc + a6);
+        let c0 = kc * uab;
         let (d0, h) = (2.0 * uab * (a5 * kc + a6), a5 * (g + a6));
         let w0 = wb + c0;
         let region_c = mc * (dwb + wb * c0 + d0 + w0 * w0)
@@ -641,6 +646,14 @@ impl EdgeChecker {
     }
 }
 
+/// `|u + v|` for orthogonal `u`, `v` of norms at most `a`, `b`: `sqrt(a^2 + b^2)`, rounded up
+/// by a relative 1e-15 (a correctly rounded square root of a sum rounded twice, so the
+/// bound's own margin is not needed for it).
+#[inline]
+fn orthogonal_sum(a: f64, b: f64) -> f64 {
+    (a * a + b * b).sqrt() * (1.0 + 1e-15)
+}
+
 /// One edge being checked.
 struct Path<'a> {
     kin: &'a ArmKinematics,
@@ -893,6 +906,65 @@ mod tests {
             }
         }
         assert!(checked > 1000, "{checked}");
+    }
+
+    /// The remainder where a segment's rotation and curvature rates combine as orthogonal
+    /// vectors (`orthogonal_sum`) is tightest: edges that move only one bent segment's
+    /// rotation and curvature (with or without the insertions), at comparable rates. The
+    /// bound holds against central second differences everywhere, and comes within a few
+    /// tens of percent of them somewhere (so the oracle would see a bound that is too tight).
+    #[test]
+    fn remainder_holds_where_rotation_and_curvature_combine() {
+        let model = RobotModel::default();
+        let mut rng = Stream::new(&[89]);
+        let grid_stub = dexopt_common::anatomy::synthetic::build(0).unwrap();
+        let grid = ClearanceGrid::new(&grid_stub);
+        let mut worst_ratio = 0.0f64;
+        for trial in 0..1200 {
+            let (kin, qa, _) = random_edge(&model, &mut rng, trial);
+            let ec = EdgeChecker::new(&kin, &grid, 0.5);
+            let mut qb = qa;
+            // Segment C's pair (q5, q6) or segment A's (q2, q3).
+            let (rot, curv) = if trial % 2 == 0 { (4, 5) } else { (1, 2) };
+            let scale = [0.02, 0.1, 0.3][trial % 3];
+            qb[rot] = wrap_angle(qa[rot] + rng.range(-1.0, 1.0) * scale * std::f64::consts::PI);
+            let kmax = kin.limits.hi[curv];
+            qb[curv] = (qa[curv] + rng.range(-1.0, 1.0) * scale * kmax).clamp(-kmax, kmax);
+            if trial % 5 == 0 {
+                for i in [0, 3] {
+                    qb[i] =
+                        (qa[i] + rng.range(-1.0, 1.0)).clamp(kin.limits.lo[i], kin.limits.hi[i]);
+                }
+            }
+            let delta = EdgeChecker::delta(&qa, &qb);
+            let (sa, sb) = (kin.shape(&qa), kin.shape(&qb));
+            let Some(so) = ec.second_order(&qa, &sa, &qb, &sb, &delta) else {
+                continue;
+            };
+            let h = 1e-3;
+            for k in 1..20 {
+                let t = k as f64 / 20.0;
+                let sh = |t: f64| kin.shape(&EdgeChecker::at(&qa, &delta, t));
+                let (sm, s0, sp) = (sh(t - h), sh(t), sh(t + h));
+                let end = sm.length().min(s0.length()).min(sp.length());
+                for j in 0..=40 {
+                    let s = end * j as f64 / 40.0;
+                    let acc = (sp.point_tangent_at(s).0 - 2.0 * s0.point_tangent_at(s).0
+                        + sm.point_tangent_at(s).0)
+                        / (h * h);
+                    assert!(
+                        acc.norm() <= so.remainder * (1.0 + 1e-3) + 1e-3,
+                        "seed 89 trial {trial} t {t} s {s}: |p''| {} > {}",
+                        acc.norm(),
+                        so.remainder
+                    );
+                    if so.remainder > 1e-2 {
+                        worst_ratio = worst_ratio.max(acc.norm() / so.remainder);
+                    }
+                }
+            }
+        }
+        assert!(worst_ratio > 0.5, "closest approach {worst_ratio}");
     }
 
     /// Oracle: bisection with certification accepts an edge exactly when every one of its

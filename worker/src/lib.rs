@@ -31,7 +31,7 @@ pub use settings::{Objective, PlannerSettings, Strategy};
 /// pins it next to the golden scores, so changing those forces a look here). A coordinator
 /// registers only workers of its own revision, so a cluster never mixes two evaluators'
 /// numbers in one run.
-pub const EVALUATOR_REVISION: u32 = 15;
+pub const EVALUATOR_REVISION: u32 = 16;
 
 /// What a worker sends at registration: crate version and [`EVALUATOR_REVISION`].
 pub fn evaluator_version() -> String {

@@ -373,9 +373,9 @@ fn golden_scores() {
     let bits: Vec<u64> = e.arms.iter().map(|a| a.rvdsa_sr.to_bits()).collect();
     println!("golden: {got:?} {bits:?}");
     assert_eq!(got, GOLDEN_CELLS_NODES, "golden scores changed");
-    assert_eq!(bits, [4593592704761733860, 4595139032495130012]);
+    assert_eq!(bits, [4593782744784208965, 4595131712515194433]);
     // Raise it with the goldens: coordinators refuse workers of another revision.
-    assert_eq!(dexopt_worker::EVALUATOR_REVISION, 15);
+    assert_eq!(dexopt_worker::EVALUATOR_REVISION, 16);
 }
 // Updated when the defaults moved to the sweep's choice (alpha_null 0.1 -> 1) and edge
 // checks got per-edge displacement bounds; then when walks gained the origin refresh and
@@ -393,8 +393,11 @@ fn golden_scores() {
 // sequential planner exactly); then when the second-order edge bound was integrated along
 // each piece and its steps graded to equal bounded motion (12% fewer checked edge
 // configurations, a different set of them, so borderline edges can change verdict; paired
-// mean score change +0.02% +- 0.21% over 20 runs, docs/MODEL.md "Session 18").
-const GOLDEN_CELLS_NODES: &[(u64, u64)] = &[(4269, 14300), (5710, 15671)];
+// mean score change +0.02% +- 0.21% over 20 runs, docs/MODEL.md "Session 18"); then when the
+// remainder bound combined each bent segment's rotation and curvature rates as orthogonal
+// vectors (a tighter rigorous bound: fewer checked edge configurations, a different set of
+// them, so borderline edges can change verdict; docs/MODEL.md "Session 20").
+const GOLDEN_CELLS_NODES: &[(u64, u64)] = &[(4413, 14317), (5703, 15679)];
 
 /// Streams are keyed by the global sample number, so a batch draws the same samples as the
 /// sequential planner; the origin refresh, run to its fixed point, starts every walk where the
