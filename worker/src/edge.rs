@@ -911,8 +911,9 @@ mod tests {
     /// The remainder where a segment's rotation and curvature rates combine as orthogonal
     /// vectors (`orthogonal_sum`) is tightest: edges that move only one bent segment's
     /// rotation and curvature (with or without the insertions), at comparable rates. The
-    /// bound holds against central second differences everywhere, and comes within a few
-    /// tens of percent of them somewhere (so the oracle would see a bound that is too tight).
+    /// bound holds against central second differences everywhere, and comes within 20% of
+    /// them somewhere (within 3% when written), so the oracle would see a bound that is too
+    /// tight.
     #[test]
     fn remainder_holds_where_rotation_and_curvature_combine() {
         let model = RobotModel::default();
@@ -924,8 +925,9 @@ mod tests {
             let (kin, qa, _) = random_edge(&model, &mut rng, trial);
             let ec = EdgeChecker::new(&kin, &grid, 0.5);
             let mut qb = qa;
-            // Segment C's pair (q5, q6) or segment A's (q2, q3).
-            let (rot, curv) = if trial % 2 == 0 { (4, 5) } else { (1, 2) };
+            // Segment C's pair (q5, q6) or segment A's (q2, q3), on both arms (`random_edge`
+            // alternates them with `trial`).
+            let (rot, curv) = if (trial / 2) % 2 == 0 { (4, 5) } else { (1, 2) };
             let scale = [0.02, 0.1, 0.3][trial % 3];
             qb[rot] = wrap_angle(qa[rot] + rng.range(-1.0, 1.0) * scale * std::f64::consts::PI);
             let kmax = kin.limits.hi[curv];
@@ -964,7 +966,7 @@ mod tests {
                 }
             }
         }
-        assert!(worst_ratio > 0.5, "closest approach {worst_ratio}");
+        assert!(worst_ratio > 0.8, "closest approach {worst_ratio}");
     }
 
     /// Oracle: bisection with certification accepts an edge exactly when every one of its
