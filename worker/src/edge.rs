@@ -885,27 +885,45 @@ mod tests {
                     so.ends
                 );
             }
-            let h = 1e-3;
-            for k in 1..20 {
-                let t = k as f64 / 20.0;
-                let sh = |t: f64| kin.shape(&EdgeChecker::at(&qa, &delta, t));
-                let (sm, s0, sp) = (sh(t - h), sh(t), sh(t + h));
-                let end = sm.length().min(s0.length()).min(sp.length());
-                for j in 0..=40 {
-                    let s = end * j as f64 / 40.0;
-                    let acc = (sp.point_tangent_at(s).0 - 2.0 * s0.point_tangent_at(s).0
-                        + sm.point_tangent_at(s).0)
-                        / (h * h);
-                    assert!(
-                        acc.norm() <= so.remainder * (1.0 + 1e-3) + 1e-3,
-                        "seed 83 trial {trial} t {t} s {s}: |p''| {} > {}",
-                        acc.norm(),
-                        so.remainder
-                    );
-                }
-            }
+            assert_remainder_bounds(&kin, &qa, &delta, so.remainder, || {
+                format!("seed 83 trial {trial}")
+            });
         }
         assert!(checked > 1000, "{checked}");
+    }
+
+    /// Asserts that the remainder bound `m2` holds for the central second difference (in the
+    /// path parameter) of 41 centerline points at 19 positions along the path from `qa` by
+    /// `delta`, and returns the largest ratio of one to the other.
+    fn assert_remainder_bounds(
+        kin: &ArmKinematics,
+        qa: &Config,
+        delta: &Config,
+        m2: f64,
+        ctx: impl Fn() -> String,
+    ) -> f64 {
+        let h = 1e-3;
+        let mut ratio = 0.0f64;
+        for k in 1..20 {
+            let t = k as f64 / 20.0;
+            let sh = |t: f64| kin.shape(&EdgeChecker::at(qa, delta, t));
+            let (sm, s0, sp) = (sh(t - h), sh(t), sh(t + h));
+            let end = sm.length().min(s0.length()).min(sp.length());
+            for j in 0..=40 {
+                let s = end * j as f64 / 40.0;
+                let acc = (sp.point_tangent_at(s).0 - 2.0 * s0.point_tangent_at(s).0
+                    + sm.point_tangent_at(s).0)
+                    / (h * h);
+                assert!(
+                    acc.norm() <= m2 * (1.0 + 1e-3) + 1e-3,
+                    "{} t {t} s {s}: |p''| {} > {m2}",
+                    ctx(),
+                    acc.norm()
+                );
+                ratio = ratio.max(acc.norm() / m2);
+            }
+        }
+        ratio
     }
 
     /// The remainder where a segment's rotation and curvature rates combine as orthogonal
@@ -943,27 +961,11 @@ mod tests {
             let Some(so) = ec.second_order(&qa, &sa, &qb, &sb, &delta) else {
                 continue;
             };
-            let h = 1e-3;
-            for k in 1..20 {
-                let t = k as f64 / 20.0;
-                let sh = |t: f64| kin.shape(&EdgeChecker::at(&qa, &delta, t));
-                let (sm, s0, sp) = (sh(t - h), sh(t), sh(t + h));
-                let end = sm.length().min(s0.length()).min(sp.length());
-                for j in 0..=40 {
-                    let s = end * j as f64 / 40.0;
-                    let acc = (sp.point_tangent_at(s).0 - 2.0 * s0.point_tangent_at(s).0
-                        + sm.point_tangent_at(s).0)
-                        / (h * h);
-                    assert!(
-                        acc.norm() <= so.remainder * (1.0 + 1e-3) + 1e-3,
-                        "seed 89 trial {trial} t {t} s {s}: |p''| {} > {}",
-                        acc.norm(),
-                        so.remainder
-                    );
-                    if so.remainder > 1e-2 {
-                        worst_ratio = worst_ratio.max(acc.norm() / so.remainder);
-                    }
-                }
+            let ratio = assert_remainder_bounds(&kin, &qa, &delta, so.remainder, || {
+                format!("seed 89 trial {trial}")
+            });
+            if so.remainder > 1e-2 {
+                worst_ratio = worst_ratio.max(ratio);
             }
         }
         assert!(worst_ratio > 0.8, "closest approach {worst_ratio}");
