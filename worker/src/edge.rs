@@ -146,15 +146,15 @@ impl Grade {
         }
     }
 
-    /// The `t` of fraction `y` of the motion: Newton's method from `t = y`. `phi'` lies
-    /// within `[c + M2/4, c + M2/2]` and `|phi''| <= M2`, so from a start within 0.05 of the
-    /// root each step at least squares the error (times 2): five steps reach rounding.
     /// The bounded motion from the start of the piece to `t`.
     #[inline]
     fn phi(&self, t: f64) -> f64 {
         t * (self.a + t * (self.b + t * self.c))
     }
 
+    /// The `t` of fraction `y` of the motion: Newton's method from `t = y`. `phi'` lies
+    /// within `[c + M2/4, c + M2/2]` and `|phi''| <= M2`, so from a start within 0.05 of the
+    /// root each step at least squares the error (times 2): five steps reach rounding.
     fn t_of(&self, y: f64) -> f64 {
         if self.total.is_nan() || self.total <= 0.0 {
             // No motion at all (never a stepped piece): any placement is exact.
@@ -307,6 +307,8 @@ impl EdgeChecker {
         // |w_C| <= c0 + g sigma and |w_C'| <= d0 + h sigma, so the integrand
         // dwb + wb |w_C| + |w_C'| + (wb + |w_C|)^2 is integrated exactly over 0 ..= mc.
         let c0 = kc * uab;
+        // (`d0` keeps the plain sum: `2 |dphi| c0` and `2 |dk| |dl|` come from different
+        // terms of the derivative, not from one pair of orthogonal vectors.)
         let (d0, h) = (2.0 * uab * (a5 * kc + a6), a5 * (g + a6));
         let w0 = wb + c0;
         let region_c = mc * (dwb + wb * c0 + d0 + w0 * w0)
