@@ -40,6 +40,9 @@ fn workload(n: usize, seed: u64) -> Vec<(ArmKinematics, Config)> {
 /// the sequential planner in section D alongside the default.
 const MANY_CORE_BATCH: u32 = 2048;
 
+/// Thread counts of the work-span projection (section A2).
+const SPAN_THREADS: [u32; 4] = [2, 8, 32, 128];
+
 fn ns_per(start: Instant, n: usize) -> f64 {
     start.elapsed().as_secs_f64() * 1e9 / n as f64
 }
@@ -375,6 +378,7 @@ pub fn evaluate_table(cfg: &EvaluateBench, out: &mut dyn Write) -> std::io::Resu
             cancel: None,
             exhaustive_neighbours: false,
             eager_batch_edges: false,
+            measure_span: false,
         };
         let a = pool.install(|| run_arm(env, &kin, &settings, &opts));
         Ok((a.nodes_evaluated, a.timings.total_s))
@@ -432,6 +436,100 @@ pub fn evaluate_table(cfg: &EvaluateBench, out: &mut dyn Write) -> std::io::Resu
         "(target: 200000 nodes/s/thread, 90% at 2 threads; \"design\" runs both arms at once on the pool, wall clock)\n"
     )?;
     std::fs::write(cfg.out_dir.join("throughput.csv"), csv)?;
+
+    // A2. Work and span on one thread: what more threads than this machine has could give.
+    let one = thread_pool(1).map_err(std::io::Error::other)?;
+    writeln!(
+        out,
+        "A2. work and span: both arms side by side on one thread, budget {} per arm; projected",
+        cfg.throughput_budget
+    )?;
+    writeln!(
+        out,
+        "    efficiency on P threads lies in [1/(1 + P S/W), min(1, W/(P S))] (Brent's bound for a"
+    )?;
+    writeln!(
+        out,
+        "    greedy scheduler; hand-over between threads at each parallel region not included)"
+    )?;
+    write!(
+        out,
+        "{:<12} {:>6} {:>8} {:>8} {:>8} {:>6} {:>9}",
+        "anatomy", "batch", "W s", "S s", "serial s", "W/S", "regions/b"
+    )?;
+    for p in SPAN_THREADS {
+        write!(out, " {:>12}", format!("eff {p} thr"))?;
+    }
+    writeln!(out)?;
+    let mut csv =
+        String::from("anatomy,batch_size,work_s,span_s,serial_s,parallelism,regions,batches");
+    for p in SPAN_THREADS {
+        csv += &format!(",efficiency_low_{p},efficiency_high_{p}");
+    }
+    csv += "\n";
+    for env in &envs {
+        for batch in [PlannerSettings::default().batch_size, MANY_CORE_BATCH] {
+            let settings = PlannerSettings {
+                batch_size: batch,
+                ..PlannerSettings::default()
+            };
+            let mut span = crate::span::Span::default();
+            for arm in [Arm::Left, Arm::Right] {
+                let kin = ArmKinematics::new(&model, arm, cfg.design);
+                let opts = RunOptions {
+                    budget: cfg.throughput_budget,
+                    seed: cfg.seed,
+                    checkpoints: vec![],
+                    witnesses: false,
+                    progress: None,
+                    cancel: None,
+                    exhaustive_neighbours: false,
+                    eager_batch_edges: false,
+                    measure_span: true,
+                };
+                let a = one.install(|| run_arm(env, &kin, &settings, &opts));
+                span = span.beside(a.timings.span);
+            }
+            write!(
+                out,
+                "{:<12} {:>6} {:>8.3} {:>8.3} {:>8.3} {:>6.0} {:>9.1}",
+                env.name,
+                batch,
+                span.work_s,
+                span.span_s,
+                span.serial_s,
+                span.parallelism(),
+                span.regions as f64 / span.batches.max(1) as f64
+            )?;
+            csv += &format!(
+                "{},{batch},{:.6},{:.6},{:.6},{:.2},{},{}",
+                env.name,
+                span.work_s,
+                span.span_s,
+                span.serial_s,
+                span.parallelism(),
+                span.regions,
+                span.batches
+            );
+            for p in SPAN_THREADS {
+                let (lo, hi) = span.efficiency(p);
+                write!(
+                    out,
+                    " {:>12}",
+                    format!("{:.0}-{:.0}%", 100.0 * lo, 100.0 * hi)
+                )?;
+                csv += &format!(",{lo:.4},{hi:.4}");
+            }
+            writeln!(out)?;
+            csv += "\n";
+        }
+    }
+    writeln!(
+        out,
+        "(W: wall time on one thread; S: its serial steps (\"serial\") plus each parallel region's longest\n task; two arms side by side: S and serial of the longer arm)\n"
+    )?;
+    std::fs::write(cfg.out_dir.join("span.csv"), csv)?;
+
     if cfg.throughput_only {
         writeln!(out, "CSV files in {}", cfg.out_dir.display())?;
         return Ok(());

@@ -151,6 +151,7 @@ pub fn evaluate(
             cancel: opts.cancel.as_deref(),
             exhaustive_neighbours: false,
             eager_batch_edges: false,
+            measure_span: false,
         };
         run_arm(env, &kin, &req.planner, &run)
     };

@@ -7,6 +7,7 @@
 //! * [`edge`]: local-path checks with a displacement bound and clearance certification.
 //! * [`planner`]: the batch-parallel PRM for one arm.
 //! * [`evaluate`]: both arms of a design on an anatomy; [`result`]: what is reported.
+//! * [`span`]: work and span of a run, for projecting its scaling to more threads.
 //! * [`convert`]: gRPC contract to domain; [`job_loop`]: the worker process's job loop.
 
 pub mod bench;
@@ -22,6 +23,7 @@ pub mod planner;
 pub mod result;
 pub mod roadmap;
 pub mod settings;
+pub mod span;
 
 pub use error::{Result, WorkerError};
 pub use evaluate::{EvalOptions, EvalRequest, Evaluation, evaluate, thread_pool};

@@ -24,6 +24,7 @@
 //! Nothing depends on the thread count, and a run with a larger budget applies the same events
 //! in the same order past a smaller one's end, so scores never drop as the budget grows.
 
+use std::sync::atomic::{AtomicU64, Ordering};
 use std::time::Instant;
 
 use dexopt_common::collision::CollisionRule;
@@ -41,6 +42,7 @@ use crate::goals::NearestToGoals;
 use crate::result::{ArmResult, ConvergencePoint, PhaseTimes, Witness};
 use crate::roadmap::{Roadmap, START};
 use crate::settings::{PlannerSettings, Strategy};
+use crate::span::SpanMeter;
 
 const NONE: u32 = u32::MAX;
 
@@ -183,6 +185,10 @@ pub struct RunOptions<'a> {
     /// none deferred to phase 3b: the reference that tests hold the deferral to (the same
     /// results, with more edges checked).
     pub eager_batch_edges: bool,
+    /// Measure the run's work and span ([`crate::span`], reported in
+    /// [`PhaseTimes::span`](crate::result::PhaseTimes)): a few more clock reads per task,
+    /// meaningful on one thread. Changes no result.
+    pub measure_span: bool,
 }
 
 /// Runs the planner for one arm on the current rayon pool.
@@ -273,6 +279,7 @@ pub fn run_arm(
     let mut next_cp = 0usize;
     let mut convergence = Vec::with_capacity(checkpoints.len());
     let mut times = PhaseTimes::default();
+    let mut meter = SpanMeter::new(opts.measure_span);
     let mut edge_stats = EdgeStats::default();
     let mut evaluated: u64 = 0;
     let mut neighbour_queries: u64 = 0;
@@ -293,7 +300,7 @@ pub fn run_arm(
         let slots = &mut slot_store[..active];
         // Phase 1: samples and walks against the frozen roadmap.
         let t1 = Instant::now();
-        let index_ns = {
+        let index_ns = meter.region(|tasks| {
             let cx = &cx;
             let roadmap = &roadmap;
             let nearest = &nearest;
@@ -323,13 +330,15 @@ pub fn run_arm(
                             let key = b * batch as u64 + i as u64;
                             let rng = Stream::new(&[opts.seed, arm.index(), key]);
                             sample(cx, roadmap, nearest, rng, slot);
+                            tasks.report(slot.total_ns);
                         });
                 },
             );
+            tasks.report(build_ns);
             build_ns
-        };
+        });
         if settings.refresh_origins && batch > 1 {
-            refresh_origins(&cx, &roadmap, slots, &mut refresh);
+            refresh_origins(&cx, &roadmap, slots, &mut refresh, &mut meter);
         }
         let phase1 = t1.elapsed().as_secs_f64();
         let (mut c_ns, mut e_ns, mut all_ns) = (0u64, 0u64, 0u64);
@@ -411,6 +420,8 @@ pub fn run_arm(
                 .map(|(m, _)| m as u32),
         );
         neighbour_queries += queried.iter().filter(|&&q| q).count() as u64;
+        let longest_node = AtomicU64::new(0);
+        let measure_span = opts.measure_span;
         let goals_ns = {
             let roadmap = &roadmap;
             let slots = &slots;
@@ -430,6 +441,7 @@ pub fn run_arm(
             // budget end the run, after which the table is not read.
             let base_id = roadmap.len() as u32;
             let nearest = &mut nearest;
+            let longest_node = &longest_node;
             let goal_update = || {
                 let t = Instant::now();
                 for (n, &(si, j)) in free_index.iter().enumerate() {
@@ -604,9 +616,17 @@ pub fn run_arm(
                         }
                         acc.neighbour_ns = nb_ns;
                         acc.total_ns = t.elapsed().as_nanos() as u64;
+                        if measure_span {
+                            longest_node.fetch_max(acc.total_ns, Ordering::Relaxed);
+                        }
                     })
             };
-            rayon::join(goal_update, edges).0
+            meter.region(|tasks| {
+                let goals_ns = rayon::join(goal_update, edges).0;
+                tasks.report(goals_ns);
+                tasks.report(longest_node.load(Ordering::Relaxed));
+                goals_ns
+            })
         };
         let (mut nb_ns, mut all_ns) = (0u64, 0u64);
         for acc in &accepted[..free_index.len()] {
@@ -631,7 +651,7 @@ pub fn run_arm(
             start_root,
             remaining: opts.budget - evaluated,
         };
-        let pre = precheck_deferred(&cx, &deferred, &mut accepted, &mut precheck);
+        let pre = precheck_deferred(&cx, &deferred, &mut accepted, &mut precheck, &mut meter);
         edge_stats.edges += pre.edges;
         edge_stats.configurations += pre.configurations;
         times.edges_s += t3b.elapsed().as_secs_f64();
@@ -736,12 +756,14 @@ pub fn run_arm(
             }
         }
         times.bookkeeping_s += t4.elapsed().as_secs_f64();
+        meter.batch();
         b += 1;
         if let Some(p) = opts.progress {
             p(evaluated, opts.budget);
         }
     }
     times.total_s = t_start.elapsed().as_secs_f64();
+    times.span = meter.finish(times.total_s);
 
     let witnesses = roadmap
         .witnesses()
@@ -814,6 +836,7 @@ fn precheck_deferred(
     input: &DeferredInputs<'_>,
     accepted: &mut [Accepted],
     scratch: &mut PrecheckScratch,
+    meter: &mut SpanMeter,
 ) -> EdgeStats {
     let DeferredInputs {
         roadmap,
@@ -924,10 +947,12 @@ fn precheck_deferred(
             verdicts.clear();
             verdicts.extend(todo.iter().map(check_node));
         } else {
-            todo.par_iter()
-                .with_max_len(1)
-                .map(check_node)
-                .collect_into_vec(verdicts);
+            meter.region(|tasks| {
+                todo.par_iter()
+                    .with_max_len(1)
+                    .map(|x| tasks.time(|| check_node(x)))
+                    .collect_into_vec(verdicts);
+            });
         }
         for (&(n, _), &(checked, passed, es)) in todo.iter().zip(verdicts.iter()) {
             let acc = &mut accepted[n as usize];
@@ -1052,6 +1077,7 @@ fn refresh_origins(
     roadmap: &Roadmap,
     slots: &mut [Slot],
     scratch: &mut RefreshScratch,
+    meter: &mut SpanMeter,
 ) {
     let WalkContext { env, kin, .. } = *cx;
     let stale = |slots: &[Slot], i: usize| match slots[i].origin {
@@ -1086,50 +1112,54 @@ fn refresh_origins(
             // first pass only the walks re-run since the last one have new steps, so a walk
             // whose last best is not among them compares that best with their steps alone;
             // the others scan everything again.
-            decision
-                .par_iter_mut()
-                .zip(best.par_iter_mut())
-                .enumerate()
-                .for_each(|(i, (r, best))| {
-                    *r = None;
-                    let slot = &slots[i];
-                    if matches!(slot.origin, Origin::None) {
-                        return;
-                    }
-                    let g = env.goals[slot.goal as usize];
-                    let from_rerun =
-                        best.1 != FROZEN_POSITION && rerun[(best.1 >> 32) as usize - 1];
-                    let (mut bd, mut bp, scan) = if first || from_rerun {
-                        (slot.frozen.0, FROZEN_POSITION, tips)
-                    } else {
-                        (best.0, best.1, changed_tips)
-                    };
-                    for &(sj, k, t) in scan {
-                        if sj as usize >= i {
-                            break;
-                        }
-                        let d = (t[0] - g.x) * (t[0] - g.x)
-                            + (t[1] - g.y) * (t[1] - g.y)
-                            + (t[2] - g.z) * (t[2] - g.z);
-                        let pos = position(sj, k);
-                        if d < bd || (d == bd && pos < bp) {
-                            bd = d;
-                            bp = pos;
-                        }
-                    }
-                    *best = (bd, bp);
-                    let choice = if bp == FROZEN_POSITION {
-                        Origin::Frozen(slot.frozen.1)
-                    } else {
-                        Origin::Batch {
-                            slot: (bp >> 32) as u32 - 1,
-                            step: bp as u32,
-                        }
-                    };
-                    if choice != slot.origin || stale(slots, i) {
-                        *r = Some(choice);
-                    }
-                });
+            meter.region(|tasks| {
+                decision
+                    .par_iter_mut()
+                    .zip(best.par_iter_mut())
+                    .enumerate()
+                    .for_each(|(i, (r, best))| {
+                        tasks.time(|| {
+                            *r = None;
+                            let slot = &slots[i];
+                            if matches!(slot.origin, Origin::None) {
+                                return;
+                            }
+                            let g = env.goals[slot.goal as usize];
+                            let from_rerun =
+                                best.1 != FROZEN_POSITION && rerun[(best.1 >> 32) as usize - 1];
+                            let (mut bd, mut bp, scan) = if first || from_rerun {
+                                (slot.frozen.0, FROZEN_POSITION, tips)
+                            } else {
+                                (best.0, best.1, changed_tips)
+                            };
+                            for &(sj, k, t) in scan {
+                                if sj as usize >= i {
+                                    break;
+                                }
+                                let d = (t[0] - g.x) * (t[0] - g.x)
+                                    + (t[1] - g.y) * (t[1] - g.y)
+                                    + (t[2] - g.z) * (t[2] - g.z);
+                                let pos = position(sj, k);
+                                if d < bd || (d == bd && pos < bp) {
+                                    bd = d;
+                                    bp = pos;
+                                }
+                            }
+                            *best = (bd, bp);
+                            let choice = if bp == FROZEN_POSITION {
+                                Origin::Frozen(slot.frozen.1)
+                            } else {
+                                Origin::Batch {
+                                    slot: (bp >> 32) as u32 - 1,
+                                    step: bp as u32,
+                                }
+                            };
+                            if choice != slot.origin || stale(slots, i) {
+                                *r = Some(choice);
+                            }
+                        })
+                    });
+            });
         }
         rerun.fill(false);
         let mut changed = 0usize;
@@ -1150,7 +1180,7 @@ fn refresh_origins(
         if changed == 0 {
             return;
         }
-        rerun_walks(cx, slots);
+        rerun_walks(cx, slots, meter);
     }
     // Out of passes: walks whose origin walk changed since restart from their frozen origin
     // (in sample order, so a reset propagates to the walks that started from it).
@@ -1163,7 +1193,7 @@ fn refresh_origins(
         }
     }
     if reset {
-        rerun_walks(cx, slots);
+        rerun_walks(cx, slots, meter);
     }
 }
 
@@ -1212,14 +1242,18 @@ fn restart_from(roadmap: &Roadmap, kin: &ArmKinematics, slots: &mut [Slot], i: u
 }
 
 /// Re-runs, in parallel, the walks given a new origin.
-fn rerun_walks(cx: &WalkContext<'_>, slots: &mut [Slot]) {
-    slots.par_iter_mut().with_max_len(1).for_each(|slot| {
-        if let Some((q, shape)) = slot.restart.take() {
-            let t0 = Instant::now();
-            slot.steps.clear();
-            walk(cx, q, shape, slot);
-            slot.total_ns += t0.elapsed().as_nanos() as u64;
-        }
+fn rerun_walks(cx: &WalkContext<'_>, slots: &mut [Slot], meter: &mut SpanMeter) {
+    meter.region(|tasks| {
+        slots.par_iter_mut().with_max_len(1).for_each(|slot| {
+            if let Some((q, shape)) = slot.restart.take() {
+                let t0 = Instant::now();
+                slot.steps.clear();
+                walk(cx, q, shape, slot);
+                let ns = t0.elapsed().as_nanos() as u64;
+                slot.total_ns += ns;
+                tasks.report(ns);
+            }
+        });
     });
 }
 

@@ -7,6 +7,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::edge::EdgeStats;
 use crate::roadmap::Roadmap;
+use crate::span::Span;
 
 /// Wall-clock seconds per planner phase.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, Deserialize)]
@@ -22,6 +23,9 @@ pub struct PhaseTimes {
     /// Applying the batch, union-find, coverage and index rebuilds.
     pub bookkeeping_s: f64,
     pub total_s: f64,
+    /// Work and span, when the run measured them ([`crate::planner::RunOptions::measure_span`]).
+    #[serde(default, skip_serializing_if = "Span::is_unmeasured")]
+    pub span: Span,
 }
 
 /// The score after a number of evaluated nodes.

@@ -601,6 +601,7 @@ fn the_neighbour_shortcut_changes_nothing() {
                 cancel: None,
                 exhaustive_neighbours: exhaustive,
                 eager_batch_edges: false,
+                measure_span: false,
             };
             let a = pool.install(|| run_arm(synthetic(n), &kin, &settings, &opts));
             let mut v = serde_json::to_value(&a).unwrap();
@@ -693,6 +694,7 @@ fn deferred_batch_edges_change_nothing_but_the_edge_count() {
                     cancel: None,
                     exhaustive_neighbours: false,
                     eager_batch_edges: eager,
+                    measure_span: false,
                 };
                 let a = pool.install(|| run_arm(synthetic(n), &kin, &settings, &opts));
                 let mut v = serde_json::to_value(&a).unwrap();
@@ -756,5 +758,65 @@ fn a_budget_below_the_batch_size_does_only_its_own_work() {
             };
             assert_eq!(counters(b), counters(s), "seed {seed} arm {}", b.arm);
         }
+    }
+}
+
+/// Measuring work and span (`dexopt bench evaluate`, section A2) changes no result, on one
+/// thread and on two, and its figures are consistent: the work is the run's wall time, the
+/// span is positive and at most the work, and every batch enters a parallel region.
+#[test]
+fn measuring_the_span_changes_no_result() {
+    use dexopt_worker::planner::{RunOptions, run_arm};
+    let kin = ArmKinematics::new(
+        &RobotModel::default(),
+        dexopt_common::robot::Arm::Right,
+        Design::new([20.0, 20.0, 30.0]).unwrap(),
+    );
+    for (n, batch, threads) in [(2, 256, 1), (4, 64, 2)] {
+        let settings = PlannerSettings {
+            batch_size: batch,
+            ..PlannerSettings::default()
+        };
+        let pool = thread_pool(threads).unwrap();
+        let result = |measure_span: bool| {
+            let opts = RunOptions {
+                budget: 6_000,
+                seed: 5,
+                checkpoints: vec![1_000, 6_000],
+                witnesses: true,
+                progress: None,
+                cancel: None,
+                exhaustive_neighbours: false,
+                eager_batch_edges: false,
+                measure_span,
+            };
+            pool.install(|| run_arm(synthetic(n), &kin, &settings, &opts))
+        };
+        let print = |a: &dexopt_worker::result::ArmResult| {
+            let mut v = serde_json::to_value(a).unwrap();
+            v["timings"] = 0.into();
+            v["memory_bytes"] = 0.into();
+            format!("{v}{:?}", a.witnesses)
+        };
+        let (plain, measured) = (result(false), result(true));
+        assert_eq!(
+            print(&plain),
+            print(&measured),
+            "synthetic-{n} batch {batch}"
+        );
+        assert!(plain.timings.span.is_unmeasured());
+        assert!(
+            !serde_json::to_string(&plain.timings)
+                .unwrap()
+                .contains("span")
+        );
+        let s = measured.timings.span;
+        // Walks make several nodes per sample, so there are at most this many batches.
+        let batches = 6_000u64.div_ceil(u64::from(batch));
+        assert_eq!(s.work_s, measured.timings.total_s);
+        assert!(s.span_s > 0.0 && s.span_s <= s.work_s, "{s:?}");
+        assert!(s.serial_s > 0.0 && s.serial_s < s.span_s, "{s:?}");
+        assert!(s.batches >= 1 && s.batches <= batches, "{s:?}");
+        assert!(s.regions >= 2 * s.batches, "{s:?}");
     }
 }
