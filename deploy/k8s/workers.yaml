@@ -1,5 +1,6 @@
 # Workers: stateless; `replicas` is the scaling knob (one per 128-core node). Each worker
-# splits its threads between `--jobs` concurrent evaluations.
+# splits its threads between `--jobs` concurrent evaluations (about 8 threads each: one
+# evaluation keeps about 8 busy, docs/DEPLOY.md "Sizing").
 apiVersion: apps/v1
 kind: Deployment
 metadata:
@@ -42,7 +43,7 @@ spec:
             - --coordinator=http://dexopt-coordinator:50051
             - --token-file=/secrets/token
             - --threads=124
-            - --jobs=4
+            - --jobs=16
             - --stay
             - --alive-file=/tmp/alive
           env:

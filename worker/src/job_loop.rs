@@ -37,7 +37,7 @@ pub struct WorkerConfig {
     pub name: String,
     /// Evaluation threads in all.
     pub threads: usize,
-    /// Jobs held at once (each gets `threads / slots` threads).
+    /// Jobs held at once (the threads are split between them: [`pool_sizes`]).
     pub slots: usize,
     /// PEM of the CA that signed the coordinator's certificate (for `https`).
     pub tls_ca: Option<Vec<u8>>,
@@ -153,15 +153,39 @@ fn transient(s: &Status) -> bool {
     )
 }
 
+/// Threads per job that the default `--jobs` aims at. One evaluation's batches have a
+/// critical path (serial steps, each parallel region's longest task) of about 1/14 of their
+/// work at the default batch size (`dexopt bench evaluate`, section A2), which bounds one job's
+/// parallel efficiency to 62-100% at 8 threads but 30-44% at 32 and 10-11% at 128; jobs are
+/// independent, so a many-core worker runs several.
+pub const THREADS_PER_JOB: usize = 8;
+
+/// The default number of jobs held at once on `threads` threads: one per
+/// [`THREADS_PER_JOB`] threads, at least one.
+pub fn default_jobs(threads: usize) -> usize {
+    threads.div_ceil(THREADS_PER_JOB).max(1)
+}
+
+/// Threads of each job's pool: `threads` split as evenly as possible between `slots` jobs
+/// (the first `threads % slots` get one more), at least one each. A job's results do not
+/// depend on its thread count, so uneven pools change only its speed.
+pub fn pool_sizes(threads: usize, slots: usize) -> Vec<usize> {
+    let slots = slots.max(1);
+    let (per, extra) = (threads / slots, threads % slots);
+    (0..slots)
+        .map(|i| (per + usize::from(i < extra)).max(1))
+        .collect()
+}
+
 /// Runs the job loop until `shutdown` turns true (or the run is over, if so configured).
 pub async fn run_worker(
     cfg: WorkerConfig,
     mut shutdown: watch::Receiver<bool>,
 ) -> Result<WorkerSummary> {
     let slots = cfg.slots.max(1);
-    let per = (cfg.threads / slots).max(1);
-    let pools = (0..slots)
-        .map(|_| thread_pool(per).map(Arc::new))
+    let pools = pool_sizes(cfg.threads, slots)
+        .into_iter()
+        .map(|n| thread_pool(n).map(Arc::new))
         .collect::<Result<Vec<_>>>()?;
     let prepare_pool = Arc::new(thread_pool(cfg.threads.max(1))?);
     let shared = Arc::new(Shared {
@@ -546,4 +570,49 @@ async fn failed(shared: &Shared, job_id: &str, error: &str) -> JobOutcome {
     warn!(job = %job_id, error = %error, "evaluation failed");
     report_failure(shared, job_id, error).await;
     JobOutcome::Failed
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn threads_are_split_evenly_between_jobs() {
+        for threads in 1..=300 {
+            for slots in 1..=40 {
+                let p = pool_sizes(threads, slots);
+                assert_eq!(p.len(), slots);
+                let (lo, hi) = (*p.iter().min().unwrap(), *p.iter().max().unwrap());
+                assert!(
+                    lo >= 1 && hi - lo <= 1,
+                    "{threads} threads, {slots} jobs: {p:?}"
+                );
+                // Every thread is used (each job has at least one even when there are fewer).
+                assert_eq!(
+                    p.iter().sum::<usize>(),
+                    threads.max(slots),
+                    "{threads}/{slots}"
+                );
+            }
+        }
+        assert_eq!(
+            pool_sizes(124, 16),
+            [8, 8, 8, 8, 8, 8, 8, 8, 8, 8, 8, 8, 7, 7, 7, 7]
+        );
+    }
+
+    #[test]
+    fn default_jobs_give_each_about_eight_threads() {
+        assert_eq!(default_jobs(0), 1);
+        assert_eq!(default_jobs(1), 1);
+        assert_eq!(default_jobs(2), 1);
+        assert_eq!(default_jobs(8), 1);
+        assert_eq!(default_jobs(9), 2);
+        assert_eq!(default_jobs(124), 16);
+        assert_eq!(default_jobs(128), 16);
+        for t in 1..=512 {
+            let p = pool_sizes(t, default_jobs(t));
+            assert!(p.iter().all(|&n| n <= THREADS_PER_JOB), "{t}: {p:?}");
+        }
+    }
 }

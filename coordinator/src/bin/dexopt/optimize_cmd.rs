@@ -306,9 +306,10 @@ pub struct WorkerArgs {
     /// Evaluation threads (default: all cores).
     #[arg(long, env = "DEXOPT_THREADS")]
     threads: Option<usize>,
-    /// Jobs held at once (threads are split between them).
-    #[arg(long, env = "DEXOPT_JOBS", default_value_t = 1)]
-    jobs: usize,
+    /// Jobs held at once, the threads split evenly between them (default: one per 8
+    /// threads, as one job's batches keep about 8 threads busy: docs/DEPLOY.md).
+    #[arg(long, env = "DEXOPT_JOBS")]
+    jobs: Option<usize>,
     /// Worker name (default: the host name).
     #[arg(long, env = "DEXOPT_WORKER_NAME")]
     name: Option<String>,
@@ -329,7 +330,11 @@ pub fn run_worker_cmd(a: WorkerArgs) -> Result<()> {
         .threads
         .unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()));
     anyhow::ensure!(threads > 0, "--threads must be at least 1");
-    anyhow::ensure!(a.jobs > 0, "--jobs must be at least 1");
+    let jobs = a
+        .jobs
+        .unwrap_or_else(|| dexopt_worker::job_loop::default_jobs(threads));
+    anyhow::ensure!(jobs > 0, "--jobs must be at least 1");
+    tracing::info!(threads, jobs, "worker pools");
     let name = a.name.clone().unwrap_or_else(|| {
         std::fs::read_to_string("/etc/hostname")
             .map(|s| s.trim().to_string())
@@ -341,7 +346,7 @@ pub fn run_worker_cmd(a: WorkerArgs) -> Result<()> {
         token,
         name,
         threads,
-        slots: a.jobs,
+        slots: jobs,
         tls_ca,
         exit_when_finished: !a.stay,
         alive_file: a.alive_file.clone(),
