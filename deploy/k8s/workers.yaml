@@ -1,6 +1,6 @@
 # Workers: stateless; `replicas` is the scaling knob (one per 128-core node). Each worker
-# splits its threads between `--jobs` concurrent evaluations (about 8 threads each: one
-# evaluation keeps about 8 busy, docs/DEPLOY.md "Sizing").
+# splits its threads between `--jobs` concurrent evaluations (about 16 threads each, where one
+# evaluation's speed-up levels off: docs/DEPLOY.md "Sizing").
 apiVersion: apps/v1
 kind: Deployment
 metadata:
@@ -43,7 +43,7 @@ spec:
             - --coordinator=http://dexopt-coordinator:50051
             - --token-file=/secrets/token
             - --threads=124
-            - --jobs=16
+            - --jobs=8
             - --stay
             - --alive-file=/tmp/alive
           env:

@@ -46,7 +46,7 @@ COORD=$!
 # One worker per node; each keeps retrying until the coordinator answers.
 srun --nodes="${#NODES[@]}" --ntasks="${#NODES[@]}" --ntasks-per-node=1 --overlap \
   bash -c 'if [ "$(hostname -s)" = "'"${HEAD%%.*}"'" ]; then T=$(( '"$CORES"' - 2 )); else T='"$CORES"'; fi;
-           exec "'"$BIN"'" worker --coordinator "http://'"$HEAD"':'"$PORT"'" --threads "$T" --jobs "$(( (T + 7) / 8 ))"' &
+           exec "'"$BIN"'" worker --coordinator "http://'"$HEAD"':'"$PORT"'" --threads "$T" --jobs "$(( (T + 15) / 16 ))"' &
 WORKERS=$!
 
 # The coordinator exits 0 when the run is over; then the workers exit too.

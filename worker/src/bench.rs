@@ -36,8 +36,9 @@ fn workload(n: usize, seed: u64) -> Vec<(ArmKinematics, Config)> {
     out
 }
 
-/// A batch that keeps 128 threads busy within one job (16 samples per thread), compared with
-/// the sequential planner in section D alongside the default.
+/// A batch with 16 samples per thread at 128 threads, compared with the sequential planner in
+/// section D alongside the default (section A2 shows that one job still cannot use 128
+/// threads: its critical path is about 1/24 of its work at this batch size).
 const MANY_CORE_BATCH: u32 = 2048;
 
 /// Thread counts of the work-span projection (section A2).

@@ -153,17 +153,22 @@ fn transient(s: &Status) -> bool {
     )
 }
 
-/// Threads per job that the default `--jobs` aims at. One evaluation's batches have a
-/// critical path (serial steps, each parallel region's longest task) of about 1/14 of their
-/// work at the default batch size (`dexopt bench evaluate`, section A2), which bounds one job's
-/// parallel efficiency to 62-100% at 8 threads but 30-44% at 32 and 10-11% at 128; jobs are
-/// independent, so a many-core worker runs several.
-pub const THREADS_PER_JOB: usize = 8;
+/// Threads per job that the default `--jobs` aims at. A design evaluation's critical path
+/// (serial steps, each parallel region's longest task) is about 1/14 of its work at the
+/// default batch size (`dexopt bench evaluate`, section A2), so one job's speed-up levels off
+/// near 14 threads (Brent's bound: 43-93% efficiency at 16 threads, 28-47% at 32, 9-12% at
+/// 128). Smaller jobs would use their threads better but hold more iterations in the
+/// coordinator's speculation window, whose rest is dropped at every acceptance, and more
+/// roadmaps in memory (docs/DEPLOY.md, "Sizing").
+pub const THREADS_PER_JOB: usize = 16;
+
+/// The most jobs a worker may hold (the coordinator refuses more slots).
+pub const MAX_JOBS: usize = 1024;
 
 /// The default number of jobs held at once on `threads` threads: one per
-/// [`THREADS_PER_JOB`] threads, at least one.
+/// [`THREADS_PER_JOB`] threads, at least one, at most [`MAX_JOBS`].
 pub fn default_jobs(threads: usize) -> usize {
-    threads.div_ceil(THREADS_PER_JOB).max(1)
+    threads.div_ceil(THREADS_PER_JOB).clamp(1, MAX_JOBS)
 }
 
 /// Threads of each job's pool: `threads` split as evenly as possible between `slots` jobs
@@ -599,20 +604,26 @@ mod tests {
             pool_sizes(124, 16),
             [8, 8, 8, 8, 8, 8, 8, 8, 8, 8, 8, 8, 7, 7, 7, 7]
         );
+        assert_eq!(pool_sizes(124, 8), [16, 16, 16, 16, 15, 15, 15, 15]);
     }
 
     #[test]
-    fn default_jobs_give_each_about_eight_threads() {
+    fn default_jobs_give_each_about_sixteen_threads() {
         assert_eq!(default_jobs(0), 1);
         assert_eq!(default_jobs(1), 1);
         assert_eq!(default_jobs(2), 1);
-        assert_eq!(default_jobs(8), 1);
-        assert_eq!(default_jobs(9), 2);
-        assert_eq!(default_jobs(124), 16);
-        assert_eq!(default_jobs(128), 16);
-        for t in 1..=512 {
+        assert_eq!(default_jobs(16), 1);
+        assert_eq!(default_jobs(17), 2);
+        assert_eq!(default_jobs(124), 8);
+        assert_eq!(default_jobs(128), 8);
+        assert_eq!(default_jobs(1 << 20), MAX_JOBS);
+        for t in 1..=1024 {
             let p = pool_sizes(t, default_jobs(t));
             assert!(p.iter().all(|&n| n <= THREADS_PER_JOB), "{t}: {p:?}");
+            assert!(
+                p.iter().all(|&n| n >= THREADS_PER_JOB / 2) || t < 16,
+                "{t}: {p:?}"
+            );
         }
     }
 }

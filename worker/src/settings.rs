@@ -93,7 +93,7 @@ impl FromStr for Objective {
     }
 }
 
-/// The largest batch validation accepts: 32 times the 2048 that keeps 128 threads busy.
+/// The largest batch validation accepts: 32 times 2048 (16 samples per thread at 128 threads).
 pub const MAX_BATCH_SIZE: u32 = 1 << 16;
 
 /// The most walk steps a batch may hold (`batch_size x walk_length`): the planner keeps them

@@ -306,8 +306,8 @@ pub struct WorkerArgs {
     /// Evaluation threads (default: all cores).
     #[arg(long, env = "DEXOPT_THREADS")]
     threads: Option<usize>,
-    /// Jobs held at once, the threads split evenly between them (default: one per 8
-    /// threads, as one job's batches keep about 8 threads busy: docs/DEPLOY.md).
+    /// Jobs held at once, the threads split evenly between them (default: one per 16
+    /// threads, where one job's speed-up levels off: docs/DEPLOY.md, "Sizing").
     #[arg(long, env = "DEXOPT_JOBS")]
     jobs: Option<usize>,
     /// Worker name (default: the host name).
