@@ -241,7 +241,7 @@ fn evaluate_prints_json_and_witnesses_and_refuses_bad_input() {
     assert_eq!(code, 0);
     assert!(out.contains("RVDSA"));
     // (design, anatomy, budget, extra flags): each one bad input.
-    let bad: [(&str, &str, &str, &[&str]); 17] = [
+    let bad: [(&str, &str, &str, &[&str]); 18] = [
         ("20,20,30", "nowhere", "10", &[]),
         ("20,NaN,30", "synthetic-0", "10", &[]),
         ("20,20,60", "synthetic-0", "10", &[]),
@@ -256,6 +256,12 @@ fn evaluate_prints_json_and_witnesses_and_refuses_bad_input() {
             &["--edge-resolution", "-1"],
         ),
         ("20,20,30", "synthetic-0", "10", &["--threads", "0"]),
+        (
+            "20,20,30",
+            "synthetic-0",
+            "10",
+            &["--span", "--threads", "2"],
+        ),
         ("20,20,30", "synthetic-0", "10", &["--strategy", "magic"]),
         ("20,20,30", "synthetic-0", "10", &["--edge-resolution", "0"]),
         (
@@ -441,4 +447,49 @@ fn report_writes_plots_and_tables_of_an_evaluation_and_refuses_bad_input() {
     let (code, _, err) = dexopt(&["report", "run", "nope", "--db", db.to_str().unwrap()]);
     assert_ne!(code, 0);
     assert!(err.contains("no run named 'nope'"), "{err}");
+}
+
+#[test]
+fn evaluate_measures_work_and_span_on_one_thread() {
+    let args = [
+        "evaluate",
+        "--design",
+        "20,20,30",
+        "--anatomy",
+        "synthetic-1",
+        "--budget",
+        "3000",
+        "--seed",
+        "4",
+    ];
+    let with = |extra: &[&str]| {
+        let mut v: Vec<&str> = args.to_vec();
+        v.extend_from_slice(extra);
+        let (code, out, err) = dexopt(&v);
+        assert_eq!(code, 0, "{err}");
+        out
+    };
+    let plain: serde_json::Value = serde_json::from_str(&with(&["--json"])).unwrap();
+    let spanned: serde_json::Value = serde_json::from_str(&with(&["--json", "--span"])).unwrap();
+    for (p, s) in plain["arms"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .zip(spanned["arms"].as_array().unwrap())
+    {
+        assert!(p["timings"].get("span").is_none());
+        let span = &s["timings"]["span"];
+        let (w, c) = (
+            span["work_s"].as_f64().unwrap(),
+            span["span_s"].as_f64().unwrap(),
+        );
+        assert!(c > 0.0 && c <= w, "{span}");
+        assert!(span["batches"].as_u64().unwrap() >= 1);
+        assert_eq!(p["rvdsa_sr"], s["rvdsa_sr"]);
+        assert_eq!(p["edges_checked"], s["edges_checked"]);
+    }
+    assert_eq!(plain["rvdsa_sr"], spanned["rvdsa_sr"]);
+    let table = with(&["--span"]);
+    assert!(table.contains("critical path"), "{table}");
+    assert!(table.contains("128 threads"), "{table}");
 }

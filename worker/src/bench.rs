@@ -331,6 +331,7 @@ pub fn evaluate_table(cfg: &EvaluateBench, out: &mut dyn Write) -> std::io::Resu
             checkpoints,
             witnesses: false,
             cancel: None,
+            measure_span: false,
         };
         evaluate(env, &model, &req, &opts, pool, None).map_err(std::io::Error::other)
     };

@@ -53,6 +53,9 @@ pub struct EvalOptions {
     /// Set by another thread to stop the evaluation early: `evaluate` then returns
     /// [`WorkerError::Cancelled`] within one batch of planning.
     pub cancel: Option<Arc<AtomicBool>>,
+    /// Measure each arm's work and span ([`crate::span`]; meaningful on a one-thread pool).
+    /// Changes no result.
+    pub measure_span: bool,
 }
 
 impl EvalOptions {
@@ -151,7 +154,7 @@ pub fn evaluate(
             cancel: opts.cancel.as_deref(),
             exhaustive_neighbours: false,
             eager_batch_edges: false,
-            measure_span: false,
+            measure_span: opts.measure_span,
         };
         run_arm(env, &kin, &req.planner, &run)
     };

@@ -520,6 +520,7 @@ async fn run_job(shared: Arc<Shared>, job: JobSpec, cancel: Arc<AtomicBool>) -> 
         let req = job.request.clone();
         let opts = EvalOptions {
             cancel: Some(cancel.clone()),
+            measure_span: false,
             ..EvalOptions::default()
         };
         let result = tokio::task::spawn_blocking(move || {

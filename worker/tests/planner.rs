@@ -43,6 +43,7 @@ fn run(
         checkpoints: EvalOptions::even_checkpoints(budget, 20),
         witnesses: true,
         cancel: None,
+        measure_span: false,
     };
     evaluate(
         env,
@@ -497,6 +498,7 @@ fn a_cancelled_evaluation_stops_within_a_batch() {
     let cancel = Arc::new(AtomicBool::new(false));
     let opts = EvalOptions {
         cancel: Some(cancel.clone()),
+        measure_span: false,
         ..EvalOptions::default()
     };
     let most = AtomicU64::new(0);
@@ -534,6 +536,7 @@ fn a_cancelled_evaluation_stops_within_a_batch() {
     // Cancelled before it starts: nothing is planned.
     let opts = EvalOptions {
         cancel: Some(Arc::new(AtomicBool::new(true))),
+        measure_span: false,
         ..EvalOptions::default()
     };
     let got = evaluate(env, &RobotModel::default(), &req, &opts, &pool, None);

@@ -8,6 +8,7 @@ use clap::Args;
 use dexopt_common::anatomy;
 use dexopt_common::environment::Environment;
 use dexopt_common::robot::{Design, RobotModel};
+use dexopt_worker::span::Span;
 use dexopt_worker::{
     EvalOptions, EvalRequest, Objective, PlannerSettings, Strategy, evaluate, thread_pool,
 };
@@ -100,12 +101,23 @@ pub struct EvaluateArgs {
     /// No progress bar.
     #[arg(long)]
     quiet: bool,
+    /// Measure the evaluation's work and critical path on one thread (the default thread
+    /// count then) and print how far it would scale: bounds on its parallel efficiency at
+    /// 8, 16, 32 and 128 threads, for sizing `dexopt worker --jobs` (docs/DEPLOY.md,
+    /// "Sizing"). With `--json`, each arm's `timings.span` holds `work_s`, `span_s`,
+    /// `serial_s`, `regions` and `batches`. Never changes the scores.
+    #[arg(long)]
+    span: bool,
 }
 
 pub fn run(a: EvaluateArgs) -> Result<()> {
     let design = Design::parse(&a.design)?;
     let threads = match a.threads {
+        Some(t) if a.span && t != 1 => anyhow::bail!(
+            "--span measures on one thread (its task times must be their own): drop --threads or pass --threads 1"
+        ),
         Some(t) => t,
+        None if a.span => 1,
         None => std::thread::available_parallelism().map_or(1, |n| n.get()),
     };
     let pool = thread_pool(threads)?;
@@ -147,6 +159,7 @@ pub fn run(a: EvaluateArgs) -> Result<()> {
         checkpoints: Vec::new(),
         witnesses: a.witnesses.is_some(),
         cancel: None,
+        measure_span: a.span,
     };
     let ev = evaluate(
         &env,
@@ -235,5 +248,28 @@ pub fn run(a: EvaluateArgs) -> Result<()> {
         t(|p| p.edges_s),
         t(|p| p.bookkeeping_s),
     );
+    if a.span {
+        let span = ev
+            .arms
+            .iter()
+            .map(|r| r.timings.span)
+            .fold(Span::default(), Span::beside);
+        let bounds: Vec<String> = [8, 16, 32, 128]
+            .iter()
+            .map(|&p| {
+                let (lo, hi) = span.efficiency(p);
+                format!("{p} threads {:.0}-{:.0}%", 100.0 * lo, 100.0 * hi)
+            })
+            .collect();
+        println!(
+            "work {:.3} s, critical path {:.3} s (serial {:.3} s), W/S {:.1}, {} batches; one job's parallel efficiency (Brent's bound): {}",
+            span.work_s,
+            span.span_s,
+            span.serial_s,
+            span.parallelism(),
+            span.batches,
+            bounds.join(", ")
+        );
+    }
     Ok(())
 }
