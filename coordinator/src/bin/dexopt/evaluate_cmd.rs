@@ -104,7 +104,8 @@ pub struct EvaluateArgs {
     /// Measure the evaluation's work and critical path on one thread (the default thread
     /// count then) and print how far it would scale: bounds on its parallel efficiency at
     /// 8, 16, 32 and 128 threads, for sizing `dexopt worker --jobs` (docs/DEPLOY.md,
-    /// "Sizing"). With `--json`, each arm's `timings.span` holds `work_s`, `span_s`,
+    /// "Sizing"). Run it on an otherwise idle machine: load lengthens the longest tasks more
+    /// than the work. With `--json`, each arm's `timings.span` holds `work_s`, `span_s`,
     /// `serial_s`, `regions` and `batches`. Never changes the scores.
     #[arg(long)]
     span: bool,
