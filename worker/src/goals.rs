@@ -17,11 +17,18 @@
 //! order; rounded arithmetic is monotone), so a pruned subtree holds no goal the tip would
 //! improve.
 
+use rayon::prelude::*;
+
 use crate::forest::Neighbours;
 use crate::kdtree::sq_dist;
+use crate::span::Tasks;
 
 /// Goals per leaf at most.
 const LEAF: usize = 8;
+
+/// Depth of the subtrees that [`NearestToGoals::insert_all`] updates in parallel (up to
+/// `2^FRONTIER_DEPTH` of them).
+const FRONTIER_DEPTH: u32 = 4;
 
 #[derive(Clone, Copy, Debug)]
 struct Node {
@@ -45,8 +52,15 @@ pub struct NearestToGoals {
     /// Goal ids, in tree order.
     order: Vec<u32>,
     nodes: Vec<Node>,
-    /// `best[goal]`: `(squared distance, node id)`, `(INFINITY, u32::MAX)` before any node.
+    /// `best[i]` for the goal at tree position `i`: `(squared distance, node id)`,
+    /// `(INFINITY, u32::MAX)` before any node.
     best: Vec<(f64, u32)>,
+    /// Tree position of each goal.
+    position: Vec<u32>,
+    /// The subtrees of [`Self::insert_all`], in tree order: `(node range, goal range)`, with
+    /// their ancestors (the other nodes) listed deepest first in `ancestors`.
+    frontier: Vec<(std::ops::Range<usize>, std::ops::Range<usize>)>,
+    ancestors: Vec<usize>,
 }
 
 impl NearestToGoals {
@@ -57,31 +71,118 @@ impl NearestToGoals {
         if !goals.is_empty() {
             build(goals, &mut order, 0, &mut nodes);
         }
+        let mut position = vec![0u32; goals.len()];
+        for (i, &g) in order.iter().enumerate() {
+            position[g as usize] = i as u32;
+        }
+        let (mut frontier, mut ancestors) = (Vec::new(), Vec::new());
+        if !nodes.is_empty() {
+            split_frontier(&nodes, 0, nodes.len(), 0, &mut frontier, &mut ancestors);
+        }
+        // Parents after their children: a parent precedes its subtree in pre-order.
+        ancestors.sort_unstable_by(|a, b| b.cmp(a));
         Self {
             points: order.iter().map(|&g| goals[g as usize]).collect(),
             order,
             nodes,
             best: vec![(f64::INFINITY, u32::MAX); goals.len()],
+            position,
+            frontier,
+            ancestors,
         }
     }
 
     /// The node nearest goal `goal`, as `(squared distance, id)`; `None` before any insertion.
     #[inline]
     pub fn nearest(&self, goal: usize) -> Option<(f64, u32)> {
-        let b = self.best[goal];
+        let b = self.best[self.position[goal] as usize];
         (b.1 != u32::MAX).then_some(b)
     }
 
     /// Records node `id` with tip `tip`.
     pub fn insert(&mut self, id: u32, tip: &[f64; 3]) {
         if !self.nodes.is_empty() {
-            self.visit(0, id, tip);
+            let mut sub = Subtree {
+                nodes: &mut self.nodes,
+                node0: 0,
+                best: &mut self.best,
+                goal0: 0,
+                points: &self.points,
+            };
+            sub.visit(0, id, tip);
         }
     }
 
+    /// Records the nodes `(id, tip)` in order, as [`Self::insert`] one after the other would
+    /// (the same table, bit for bit), with the subtrees below [`FRONTIER_DEPTH`] updated in
+    /// parallel, each a task of `tasks`: every goal lives in one subtree and sees the nodes in
+    /// the same order, and visiting a subtree that the sequential walk would have pruned at an
+    /// ancestor changes nothing (pruning is exact, and a node's largest stored distance is
+    /// always the largest of its children's). The ancestors' distances are then taken from
+    /// their children.
+    pub(crate) fn insert_all(&mut self, items: &[(u32, [f64; 3])], tasks: &Tasks) {
+        if self.nodes.is_empty() || items.is_empty() {
+            return;
+        }
+        let mut subs = Vec::with_capacity(self.frontier.len());
+        let (mut nodes, mut best) = (&mut self.nodes[..], &mut self.best[..]);
+        let (mut n_at, mut g_at) = (0usize, 0usize);
+        for (nr, gr) in &self.frontier {
+            let (_, rest) = nodes.split_at_mut(nr.start - n_at);
+            let (mine, rest) = rest.split_at_mut(nr.len());
+            nodes = rest;
+            n_at = nr.end;
+            let (_, rest) = best.split_at_mut(gr.start - g_at);
+            let (mine_b, rest) = rest.split_at_mut(gr.len());
+            best = rest;
+            g_at = gr.end;
+            subs.push(Subtree {
+                nodes: mine,
+                node0: nr.start,
+                best: mine_b,
+                goal0: gr.start,
+                points: &self.points,
+            });
+        }
+        subs.par_iter_mut().with_max_len(1).for_each(|sub| {
+            tasks.time(|| {
+                let root = sub.node0;
+                for (id, tip) in items {
+                    sub.visit(root, *id, tip);
+                }
+            })
+        });
+        for &a in &self.ancestors {
+            let node = self.nodes[a];
+            self.nodes[a].worst = self.nodes[a + 1]
+                .worst
+                .max(self.nodes[node.right as usize].worst);
+        }
+    }
+
+    pub fn heap_bytes(&self) -> usize {
+        self.points.capacity() * std::mem::size_of::<[f64; 3]>()
+            + self.order.capacity() * 4
+            + self.position.capacity() * 4
+            + self.nodes.capacity() * std::mem::size_of::<Node>()
+            + self.best.capacity() * std::mem::size_of::<(f64, u32)>()
+    }
+}
+
+/// One subtree of the goal tree: its nodes (pre-order indices from `node0`) and its goals'
+/// stored best (tree positions from `goal0`).
+struct Subtree<'a> {
+    nodes: &'a mut [Node],
+    node0: usize,
+    best: &'a mut [(f64, u32)],
+    goal0: usize,
+    points: &'a [[f64; 3]],
+}
+
+impl Subtree<'_> {
     /// Updates the goals below node `n`; returns its new largest stored distance.
     fn visit(&mut self, n: usize, id: u32, tip: &[f64; 3]) -> f64 {
-        let node = self.nodes[n];
+        let node = self.nodes[n - self.node0];
         let mut off = 0.0;
         for d in 0..3 {
             let o = (node.lo[d] - tip[d]).max(tip[d] - node.hi[d]).max(0.0);
@@ -93,12 +194,12 @@ impl NearestToGoals {
         let worst = if node.right == 0 {
             let mut worst = 0.0f64;
             for i in node.start as usize..node.end as usize {
-                let g = self.order[i] as usize;
+                let b = &mut self.best[i - self.goal0];
                 let cand = (sq_dist(&self.points[i], tip), id);
-                if Neighbours::better(cand, self.best[g]) {
-                    self.best[g] = cand;
+                if Neighbours::better(cand, *b) {
+                    *b = cand;
                 }
-                worst = worst.max(self.best[g].0);
+                worst = worst.max(b.0);
             }
             worst
         } else {
@@ -106,16 +207,30 @@ impl NearestToGoals {
             let b = self.visit(node.right as usize, id, tip);
             a.max(b)
         };
-        self.nodes[n].worst = worst;
+        self.nodes[n - self.node0].worst = worst;
         worst
     }
+}
 
-    pub fn heap_bytes(&self) -> usize {
-        self.points.capacity() * std::mem::size_of::<[f64; 3]>()
-            + self.order.capacity() * 4
-            + self.nodes.capacity() * std::mem::size_of::<Node>()
-            + self.best.capacity() * std::mem::size_of::<(f64, u32)>()
+/// The subtrees at depth [`FRONTIER_DEPTH`] (or leaves above it) of the subtree of node `n`,
+/// whose nodes are `n..end` in pre-order, and the nodes above them.
+fn split_frontier(
+    nodes: &[Node],
+    n: usize,
+    end: usize,
+    depth: u32,
+    frontier: &mut Vec<(std::ops::Range<usize>, std::ops::Range<usize>)>,
+    ancestors: &mut Vec<usize>,
+) {
+    let node = nodes[n];
+    if node.right == 0 || depth == FRONTIER_DEPTH {
+        frontier.push((n..end, node.start as usize..node.end as usize));
+        return;
     }
+    ancestors.push(n);
+    let right = node.right as usize;
+    split_frontier(nodes, n + 1, right, depth + 1, frontier, ancestors);
+    split_frontier(nodes, right, end, depth + 1, frontier, ancestors);
 }
 
 /// Builds the subtree over `order[..]` (positions `offset..` of the tree order) in pre-order.
@@ -211,5 +326,74 @@ mod tests {
         let mut t = NearestToGoals::new(&[]);
         t.insert(0, &[0.0; 3]);
         assert!(t.best.is_empty() && t.nodes.is_empty());
+        t.insert_all(&[(1, [0.0; 3])], &Tasks::off());
+        assert!(t.best.is_empty());
+    }
+
+    /// Batches of nodes recorded in parallel subtrees leave the table exactly as one insertion
+    /// after another: every goal's best and every tree node's largest stored distance, on one
+    /// and on three threads, goal counts from a single leaf to many subtrees.
+    #[test]
+    fn inserting_a_batch_equals_inserting_one_by_one() {
+        for (seed, goals_n, threads) in [
+            (91u64, 1usize, 1usize),
+            (92, 9, 3),
+            (93, 700, 1),
+            (94, 1353, 3),
+        ] {
+            let mut rng = Stream::new(&[seed]);
+            let goals: Vec<[f64; 3]> = (0..goals_n)
+                .map(|_| {
+                    [
+                        rng.range(-20.0, 20.0),
+                        rng.range(-20.0, 20.0),
+                        rng.range(-5.0, 5.0),
+                    ]
+                })
+                .collect();
+            let (mut one, mut all) = (NearestToGoals::new(&goals), NearestToGoals::new(&goals));
+            assert!(all.frontier.len() <= 1 << FRONTIER_DEPTH);
+            let covered: usize = all.frontier.iter().map(|(_, g)| g.len()).sum();
+            assert_eq!(covered, goals_n, "the subtrees hold every goal once");
+            let pool = crate::thread_pool(threads).unwrap();
+            let mut next = 0u32;
+            for batch in 0..40 {
+                let size = [1usize, 7, 64, 300][batch % 4];
+                let items: Vec<(u32, [f64; 3])> = (0..size)
+                    .map(|i| {
+                        next += 1;
+                        let id = if i % 3 == 0 { 1_000_000 - next } else { next };
+                        let t = if i % 5 == 0 {
+                            goals[rng.below(goals_n as u64) as usize]
+                        } else {
+                            [
+                                rng.range(-25.0, 25.0),
+                                rng.range(-25.0, 25.0),
+                                rng.range(-6.0, 6.0),
+                            ]
+                        };
+                        (id, t)
+                    })
+                    .collect();
+                for (id, t) in &items {
+                    one.insert(*id, t);
+                }
+                pool.install(|| all.insert_all(&items, &Tasks::off()));
+                for g in 0..goals_n {
+                    assert_eq!(
+                        one.nearest(g),
+                        all.nearest(g),
+                        "seed {seed} batch {batch} goal {g}"
+                    );
+                }
+                for (a, b) in one.nodes.iter().zip(&all.nodes) {
+                    assert_eq!(
+                        a.worst.to_bits(),
+                        b.worst.to_bits(),
+                        "seed {seed} batch {batch}"
+                    );
+                }
+            }
+        }
     }
 }

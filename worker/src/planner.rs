@@ -269,6 +269,8 @@ pub fn run_arm(
     let mut new8: Vec<(u32, [f64; 8])> = Vec::with_capacity(max_new);
     let mut outside: Vec<(u32, [f64; 8])> = Vec::new();
     let mut batch_out: Vec<u32> = Vec::with_capacity(max_new);
+    // A batch's free nodes as `(id, tip)`, for the goal table.
+    let mut goal_items: Vec<(u32, [f64; 3])> = Vec::with_capacity(max_new);
 
     let checkpoints: Vec<u64> = opts
         .checkpoints
@@ -440,16 +442,14 @@ pub fn run_arm(
             // read the table, and the next batch's walks do. Nodes the apply cuts off at the
             // budget end the run, after which the table is not read.
             let base_id = roadmap.len() as u32;
+            goal_items.clear();
+            goal_items.extend(free_index.iter().enumerate().map(|(n, &(si, j))| {
+                let tip = slots[si as usize].steps[j as usize].shape.tip;
+                (base_id + n as u32, tip.into())
+            }));
             let nearest = &mut nearest;
+            let goal_items = &goal_items;
             let longest_node = &longest_node;
-            let goal_update = || {
-                let t = Instant::now();
-                for (n, &(si, j)) in free_index.iter().enumerate() {
-                    let tip = slots[si as usize].steps[j as usize].shape.tip;
-                    nearest.insert(base_id + n as u32, &tip.into());
-                }
-                t.elapsed().as_nanos() as u64
-            };
             // Small leaves for the same reason: a few nodes query and check edges, most return
             // at once.
             let edges = || {
@@ -622,8 +622,13 @@ pub fn run_arm(
                     })
             };
             meter.region(|tasks| {
+                // The goal table's subtrees are tasks of this region too.
+                let goal_update = || {
+                    let t = Instant::now();
+                    nearest.insert_all(goal_items, tasks);
+                    t.elapsed().as_nanos() as u64
+                };
                 let goals_ns = rayon::join(goal_update, edges).0;
-                tasks.report(goals_ns);
                 tasks.report(longest_node.load(Ordering::Relaxed));
                 goals_ns
             })

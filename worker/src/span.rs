@@ -32,6 +32,15 @@ pub(crate) struct Tasks {
 }
 
 impl Tasks {
+    /// Tasks that are not timed (outside a measured run).
+    #[cfg(test)]
+    pub(crate) fn off() -> Self {
+        Self {
+            on: false,
+            longest_ns: AtomicU64::new(0),
+        }
+    }
+
     /// Runs one task, timing it if the meter is on.
     #[inline]
     pub(crate) fn time<R>(&self, f: impl FnOnce() -> R) -> R {
