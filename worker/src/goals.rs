@@ -57,8 +57,8 @@ pub struct NearestToGoals {
     best: Vec<(f64, u32)>,
     /// Tree position of each goal.
     position: Vec<u32>,
-    /// The subtrees of [`Self::insert_all`], in tree order: `(node range, goal range)`, with
-    /// their ancestors (the other nodes) listed deepest first in `ancestors`.
+    /// The subtrees of [`Self::insert_all`], in tree order: `(node range, goal range)`, and
+    /// the nodes above them in descending pre-order (children before their parents).
     frontier: Vec<(std::ops::Range<usize>, std::ops::Range<usize>)>,
     ancestors: Vec<usize>,
 }

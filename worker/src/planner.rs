@@ -442,13 +442,8 @@ pub fn run_arm(
             // read the table, and the next batch's walks do. Nodes the apply cuts off at the
             // budget end the run, after which the table is not read.
             let base_id = roadmap.len() as u32;
-            goal_items.clear();
-            goal_items.extend(free_index.iter().enumerate().map(|(n, &(si, j))| {
-                let tip = slots[si as usize].steps[j as usize].shape.tip;
-                (base_id + n as u32, tip.into())
-            }));
             let nearest = &mut nearest;
-            let goal_items = &goal_items;
+            let goal_items = &mut goal_items;
             let longest_node = &longest_node;
             // Small leaves for the same reason: a few nodes query and check edges, most return
             // at once.
@@ -625,6 +620,11 @@ pub fn run_arm(
                 // The goal table's subtrees are tasks of this region too.
                 let goal_update = || {
                     let t = Instant::now();
+                    goal_items.clear();
+                    goal_items.extend(free_index.iter().enumerate().map(|(n, &(si, j))| {
+                        let tip = slots[si as usize].steps[j as usize].shape.tip;
+                        (base_id + n as u32, tip.into())
+                    }));
                     nearest.insert_all(goal_items, tasks);
                     t.elapsed().as_nanos() as u64
                 };
