@@ -371,17 +371,7 @@ pub fn evaluate_table(cfg: &EvaluateBench, out: &mut dyn Write) -> std::io::Resu
             return Ok::<_, std::io::Error>((nodes, e.elapsed_s));
         }
         let kin = ArmKinematics::new(&model, Arm::Left, cfg.design);
-        let opts = RunOptions {
-            budget: cfg.throughput_budget,
-            seed: cfg.seed,
-            checkpoints: vec![],
-            witnesses: false,
-            progress: None,
-            cancel: None,
-            exhaustive_neighbours: false,
-            eager_batch_edges: false,
-            measure_span: false,
-        };
+        let opts = RunOptions::new(cfg.throughput_budget, cfg.seed);
         let a = pool.install(|| run_arm(env, &kin, &settings, &opts));
         Ok((a.nodes_evaluated, a.timings.total_s))
     };
@@ -479,15 +469,8 @@ pub fn evaluate_table(cfg: &EvaluateBench, out: &mut dyn Write) -> std::io::Resu
             for arm in [Arm::Left, Arm::Right] {
                 let kin = ArmKinematics::new(&model, arm, cfg.design);
                 let opts = RunOptions {
-                    budget: cfg.throughput_budget,
-                    seed: cfg.seed,
-                    checkpoints: vec![],
-                    witnesses: false,
-                    progress: None,
-                    cancel: None,
-                    exhaustive_neighbours: false,
-                    eager_batch_edges: false,
                     measure_span: true,
+                    ..RunOptions::new(cfg.throughput_budget, cfg.seed)
                 };
                 let a = one.install(|| run_arm(env, &kin, &settings, &opts));
                 span = span.beside(a.timings.span);
@@ -923,6 +906,7 @@ mod tests {
         let text = String::from_utf8(out).unwrap();
         for head in [
             "A. throughput",
+            "A2. work and span",
             "B. RVDSA",
             "C. sweep",
             "D. batching",
@@ -932,6 +916,7 @@ mod tests {
         }
         for f in [
             "throughput.csv",
+            "span.csv",
             "score_vs_budget.csv",
             "sweep.csv",
             "batch.csv",

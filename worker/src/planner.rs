@@ -191,6 +191,23 @@ pub struct RunOptions<'a> {
     pub measure_span: bool,
 }
 
+impl RunOptions<'_> {
+    /// A plain run: no checkpoints, witnesses, progress, cancellation or test references.
+    pub fn new(budget: u64, seed: u64) -> Self {
+        Self {
+            budget,
+            seed,
+            checkpoints: Vec::new(),
+            witnesses: false,
+            progress: None,
+            cancel: None,
+            exhaustive_neighbours: false,
+            eager_batch_edges: false,
+            measure_span: false,
+        }
+    }
+}
+
 /// Runs the planner for one arm on the current rayon pool.
 pub fn run_arm(
     env: &Environment,
