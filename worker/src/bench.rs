@@ -41,9 +41,6 @@ fn workload(n: usize, seed: u64) -> Vec<(ArmKinematics, Config)> {
 /// threads: its critical path is about 1/24 of its work at this batch size).
 const MANY_CORE_BATCH: u32 = 2048;
 
-/// Thread counts of the work-span projection (section A2).
-const SPAN_THREADS: [u32; 4] = [2, 8, 32, 128];
-
 fn ns_per(start: Instant, n: usize) -> f64 {
     start.elapsed().as_secs_f64() * 1e9 / n as f64
 }
@@ -449,13 +446,13 @@ pub fn evaluate_table(cfg: &EvaluateBench, out: &mut dyn Write) -> std::io::Resu
         "{:<12} {:>6} {:>8} {:>8} {:>8} {:>6} {:>9}",
         "anatomy", "batch", "W s", "S s", "serial s", "W/S", "regions/b"
     )?;
-    for p in SPAN_THREADS {
+    for p in crate::span::PROJECTED_THREADS {
         write!(out, " {:>12}", format!("eff {p} thr"))?;
     }
     writeln!(out)?;
     let mut csv =
         String::from("anatomy,batch_size,work_s,span_s,serial_s,parallelism,regions,batches");
-    for p in SPAN_THREADS {
+    for p in crate::span::PROJECTED_THREADS {
         csv += &format!(",efficiency_low_{p},efficiency_high_{p}");
     }
     csv += "\n";
@@ -496,7 +493,7 @@ pub fn evaluate_table(cfg: &EvaluateBench, out: &mut dyn Write) -> std::io::Resu
                 span.regions,
                 span.batches
             );
-            for p in SPAN_THREADS {
+            for p in crate::span::PROJECTED_THREADS {
                 let (lo, hi) = span.efficiency(p);
                 write!(
                     out,

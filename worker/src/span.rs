@@ -12,6 +12,9 @@
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::time::Instant;
 
+/// The thread counts the bench (section A2) and `dexopt evaluate --span` project to.
+pub const PROJECTED_THREADS: [u32; 5] = [2, 8, 16, 32, 128];
+
 /// Collects the work and span of one run; does nothing unless enabled.
 #[derive(Debug, Default)]
 pub(crate) struct SpanMeter {

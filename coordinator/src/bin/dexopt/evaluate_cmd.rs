@@ -103,7 +103,7 @@ pub struct EvaluateArgs {
     quiet: bool,
     /// Measure the evaluation's work and critical path on one thread (the default thread
     /// count then) and print how far it would scale: bounds on its parallel efficiency at
-    /// 8, 16, 32 and 128 threads, for sizing `dexopt worker --jobs` (docs/DEPLOY.md,
+    /// 2, 8, 16, 32 and 128 threads, for sizing `dexopt worker --jobs` (docs/DEPLOY.md,
     /// "Sizing"). Run it on an otherwise idle machine: load lengthens the longest tasks more
     /// than the work. With `--json`, each arm's `timings.span` holds `work_s`, `span_s`,
     /// `serial_s`, `regions` and `batches`. Never changes the scores.
@@ -255,7 +255,7 @@ pub fn run(a: EvaluateArgs) -> Result<()> {
             .iter()
             .map(|r| r.timings.span)
             .fold(Span::default(), Span::beside);
-        let bounds: Vec<String> = [8, 16, 32, 128]
+        let bounds: Vec<String> = dexopt_worker::span::PROJECTED_THREADS
             .iter()
             .map(|&p| {
                 let (lo, hi) = span.efficiency(p);
