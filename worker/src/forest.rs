@@ -17,6 +17,8 @@
 //! session 9; walks now read their origin from [`crate::goals::NearestToGoals`] (the same
 //! answers for about a quarter of the work); the type stays for tests and benchmarks.
 
+use std::time::Instant;
+
 use rayon::prelude::*;
 
 pub use crate::kdtree::{KdTree, sq_dist};
@@ -82,6 +84,8 @@ impl Neighbours {
 /// A static index a [`Forest`] is made of.
 pub trait StaticTree<const K: usize>: Sized + Send + Sync {
     fn build(entries: Vec<(u32, [f64; K])>) -> Self;
+    /// The critical path of the build that made this tree (ns; see [`KdTree::build_span_ns`]).
+    fn build_span_ns(&self) -> u64;
     fn size(&self) -> usize;
     /// Appends the tree's entries (in any order) to `out`.
     fn extend_entries(&self, out: &mut Vec<(u32, [f64; K])>);
@@ -90,6 +94,10 @@ pub trait StaticTree<const K: usize>: Sized + Send + Sync {
 impl<const K: usize> StaticTree<K> for KdTree<K> {
     fn build(entries: Vec<(u32, [f64; K])>) -> Self {
         KdTree::build(entries)
+    }
+
+    fn build_span_ns(&self) -> u64 {
+        KdTree::build_span_ns(self)
     }
 
     fn size(&self) -> usize {
@@ -147,12 +155,15 @@ impl<const K: usize, T: StaticTree<K>> Forest<K, T> {
         self.buffer.len() + n >= self.buffer_max
     }
 
-    /// Adds points; ids must be unique.
-    pub fn insert(&mut self, entries: &[(u32, [f64; K])]) {
+    /// Adds points; ids must be unique. Returns the insertion's critical path (ns): its wall
+    /// time, less what the halves of a tree build split over rayon tasks could overlap (the
+    /// planner's work-and-span measurement, [`crate::span`]).
+    pub fn insert(&mut self, entries: &[(u32, [f64; K])]) -> u64 {
+        let start = Instant::now();
         self.len += entries.len();
         self.buffer.extend_from_slice(entries);
         if self.buffer.len() < self.buffer_max {
-            return;
+            return start.elapsed().as_nanos() as u64;
         }
         let mut pending = std::mem::replace(&mut self.buffer, Vec::with_capacity(self.buffer_max));
         // Trees of similar size are merged before anything is built (one build, and each
@@ -166,7 +177,12 @@ impl<const K: usize, T: StaticTree<K>> Forest<K, T> {
             pending.reserve(last.size());
             last.extend_entries(&mut pending);
         }
-        self.trees.push(T::build(pending));
+        let t = Instant::now();
+        let tree = T::build(pending);
+        let build_wall = t.elapsed();
+        let build_span = tree.build_span_ns();
+        self.trees.push(tree);
+        start.elapsed().saturating_sub(build_wall).as_nanos() as u64 + build_span
     }
 }
 

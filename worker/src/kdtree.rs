@@ -21,14 +21,18 @@
 //! point that could enter the list. A leaf is first screened in `f32` (`screen_bound`):
 //! only points that could enter the list get their exact distance.
 
+use std::time::Instant;
+
 use crate::forest::Neighbours;
 
 /// Points per leaf at most (32 measured best for the 8D embedding, against 8, 16 and 64).
 const LEAF: usize = 32;
 
-/// Trees (ours: subtrees) at least this large are built on rayon tasks; both kinds of tree
-/// run the same recursion in parallel as serially, so they are the same trees.
-pub(crate) const PARALLEL_BUILD: usize = 16_384;
+/// Subtrees at least this large are built on two rayon tasks; the recursion is the same
+/// either way, so they are the same trees. A 4,096-point subtree takes ~0.5 ms, far above a
+/// task's hand-over; at 16,384 the largest rebuilds of a run (64k points) kept ~2 ms of
+/// serial work on one job's critical path (session 22, docs/MODEL.md).
+pub(crate) const PARALLEL_BUILD: usize = 4_096;
 
 /// Marks a leaf in [`Node::dim`].
 const IS_LEAF: u32 = u32::MAX;
@@ -85,6 +89,9 @@ pub struct KdTree<const K: usize> {
     lanes: Vec<[f32; LEAF]>,
     /// The largest coordinate magnitude, for the screen's error bound.
     max_abs: f64,
+    /// The build's critical path (ns): its serial steps plus, where the build splits over
+    /// rayon tasks, the longer of each pair (see [`build_timed`]).
+    build_span_ns: u64,
 }
 
 /// `f32` unit roundoff.
@@ -164,10 +171,13 @@ fn node_count(m: usize) -> usize {
 impl<const K: usize> KdTree<K> {
     /// Builds the tree over `entries`, reordering them in place; coordinates must be finite.
     pub fn build(mut entries: Vec<(u32, [f64; K])>) -> Self {
+        let start = Instant::now();
         let count = node_count(entries.len().max(1));
         let mut nodes = vec![Node::default(); count];
         let mut boxes = vec![[[0.0; K]; 2]; count];
-        build_rec(&mut entries, 0, 0, &mut nodes, &mut boxes);
+        let t_rec = Instant::now();
+        let rec_span = build_timed(&mut entries, 0, 0, &mut nodes, &mut boxes);
+        let rec_wall = t_rec.elapsed();
         // Each leaf's block of f32 columns; a leaf's `right` (unused by leaves) holds its block.
         let mut lanes = Vec::new();
         for node in nodes.iter_mut().filter(|n| n.dim == IS_LEAF) {
@@ -186,13 +196,22 @@ impl<const K: usize> KdTree<K> {
             .iter()
             .flat_map(|(_, p)| p.iter())
             .fold(0.0f64, |m, x| m.max(x.abs()));
+        // Everything outside the recursion is serial.
+        let serial = start.elapsed().saturating_sub(rec_wall);
         Self {
             entries,
             nodes,
             boxes,
             lanes,
             max_abs,
+            build_span_ns: serial.as_nanos() as u64 + rec_span,
         }
+    }
+
+    /// The critical path of this tree's build, ns: what it would take on unlimited threads
+    /// (on one thread, its wall time less what its parallel halves could overlap).
+    pub fn build_span_ns(&self) -> u64 {
+        self.build_span_ns
     }
 
     pub fn size(&self) -> usize {
@@ -374,14 +393,16 @@ struct Query<'a, const K: usize> {
 }
 
 /// Builds the subtree over `e` (points `offset..offset + e.len()` of the tree) into
-/// `nodes[0..node_count(e.len())]`.
+/// `nodes[0..node_count(e.len())]`. A subtree that splits over two rayon tasks returns its
+/// critical path (ns, `start` being when it began); one built on its task returns 0.
 fn build_rec<const K: usize>(
     e: &mut [(u32, [f64; K])],
     offset: usize,
     me: usize,
     nodes: &mut [Node],
     boxes: &mut [[[f64; K]; 2]],
-) {
+    start: Option<Instant>,
+) -> u64 {
     let m = e.len();
     let mut lo = [f64::INFINITY; K];
     let mut hi = [f64::NEG_INFINITY; K];
@@ -400,7 +421,7 @@ fn build_rec<const K: usize>(
             end: (offset + m) as u32,
             split: 0.0,
         };
-        return;
+        return 0;
     }
     let mut dim = 0;
     for d in 1..K {
@@ -427,13 +448,36 @@ fn build_rec<const K: usize>(
     };
     let (l, r) = e.split_at_mut(mid);
     if m >= PARALLEL_BUILD {
-        rayon::join(
-            || build_rec(l, offset, me + 1, left_n, left_b),
-            || build_rec(r, offset + mid, me + 1 + left_nodes, right_n, right_b),
+        let own = start.map_or(0, |t| t.elapsed().as_nanos() as u64);
+        let (sl, sr) = rayon::join(
+            || build_timed(l, offset, me + 1, left_n, left_b),
+            || build_timed(r, offset + mid, me + 1 + left_nodes, right_n, right_b),
         );
+        own + sl.max(sr)
     } else {
-        build_rec(l, offset, me + 1, left_n, left_b);
-        build_rec(r, offset + mid, me + 1 + left_nodes, right_n, right_b);
+        build_rec(l, offset, me + 1, left_n, left_b, None);
+        build_rec(r, offset + mid, me + 1 + left_nodes, right_n, right_b, None);
+        0
+    }
+}
+
+/// [`build_rec`] with its critical path (ns): a subtree built on one task counts whole, one
+/// that splits over two tasks counts its own serial steps (bounding box, median selection)
+/// plus the longer of its halves. Only subtrees of at least [`PARALLEL_BUILD`] points read
+/// the clock, a handful per build.
+fn build_timed<const K: usize>(
+    e: &mut [(u32, [f64; K])],
+    offset: usize,
+    me: usize,
+    nodes: &mut [Node],
+    boxes: &mut [[[f64; K]; 2]],
+) -> u64 {
+    let t = Instant::now();
+    if e.len() >= PARALLEL_BUILD {
+        build_rec(e, offset, me, nodes, boxes, Some(t))
+    } else {
+        build_rec(e, offset, me, nodes, boxes, None);
+        t.elapsed().as_nanos() as u64
     }
 }
 
@@ -590,6 +634,29 @@ mod tests {
                 t.knn_into(&q, 40, &mut nb);
             }
             assert_eq!(nb.as_slice(), &linear(&pts, &q, 40)[..], "seed 73");
+        }
+    }
+
+    /// On one thread a build's critical path is its serial steps plus the longer half at each
+    /// parallel split: positive, and never more than the build's own wall time (the clock
+    /// readings nest inside it). A tree below the parallel size counts whole.
+    #[test]
+    fn build_span_is_at_most_the_build_time() {
+        let mut rng = Stream::new(&[75]);
+        let one = rayon::ThreadPoolBuilder::new()
+            .num_threads(1)
+            .build()
+            .unwrap();
+        for n in [100, PARALLEL_BUILD - 1, 4 * PARALLEL_BUILD + 17] {
+            let pts = points::<8>(&mut rng, n, false);
+            let t = Instant::now();
+            let tree = one.install(|| KdTree::build(pts));
+            let wall = t.elapsed().as_nanos() as u64;
+            let span = tree.build_span_ns();
+            assert!(
+                span > 0 && span <= wall,
+                "n {n}: span {span} ns, wall {wall} ns, seed 75"
+            );
         }
     }
 

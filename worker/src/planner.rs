@@ -328,11 +328,11 @@ pub fn run_arm(
             // samples: nothing in this phase reads the forest, and the insertion (a tree
             // build in most batches) is the largest serial step of a batch. One task builds,
             // the other threads sample, and the builder joins them when done.
-            let (build_ns, ()) = rayon::join(
+            let ((build_ns, build_span_ns), ()) = rayon::join(
                 || {
                     let t = Instant::now();
-                    forest8.insert(new8);
-                    t.elapsed().as_nanos() as u64
+                    let span = forest8.insert(new8);
+                    (t.elapsed().as_nanos() as u64, span)
                 },
                 || {
                     // Single-sample leaves: a walk costs up to hundreds of times a random
@@ -353,7 +353,8 @@ pub fn run_arm(
                         });
                 },
             );
-            tasks.report(build_ns);
+            // A large build splits over tasks itself: its critical path, not its wall time.
+            tasks.report(build_span_ns);
             build_ns
         });
         if settings.refresh_origins && batch > 1 {
