@@ -154,9 +154,9 @@ fn transient(s: &Status) -> bool {
 }
 
 /// Threads per job that the default `--jobs` aims at. A design evaluation's critical path
-/// (serial steps, each parallel region's longest task) is about 1/15 of its work at the
+/// (serial steps, each parallel region's longest task) is about 1/18 of its work at the
 /// default batch size (`dexopt bench evaluate`, section A2), so one job's speed-up levels off
-/// near 15 threads (Brent's bound: 47-96% efficiency at 16 threads, 31-48% at 32, 10-12% at
+/// near 18 threads (Brent's bound: 52-100% efficiency at 16 threads, 36-61% at 32, 12-15% at
 /// 128). Smaller jobs would use their threads better but hold more iterations in the
 /// coordinator's speculation window, whose rest is dropped at every acceptance, and more
 /// roadmaps in memory (docs/DEPLOY.md, "Sizing").
