@@ -393,17 +393,17 @@ struct Query<'a, const K: usize> {
 }
 
 /// Builds the subtree over `e` (points `offset..offset + e.len()` of the tree) into
-/// `nodes[0..node_count(e.len())]`. A subtree that splits over two rayon tasks returns its
-/// critical path (ns, `start` being when it began); one built on its task returns 0.
+/// `nodes[0..node_count(e.len())]`. A subtree that splits over two rayon tasks (at least
+/// [`PARALLEL_BUILD`] points) returns its critical path in ns; one built on its task returns 0.
 fn build_rec<const K: usize>(
     e: &mut [(u32, [f64; K])],
     offset: usize,
     me: usize,
     nodes: &mut [Node],
     boxes: &mut [[[f64; K]; 2]],
-    start: Option<Instant>,
 ) -> u64 {
     let m = e.len();
+    let start = (m >= PARALLEL_BUILD).then(Instant::now);
     let mut lo = [f64::INFINITY; K];
     let mut hi = [f64::NEG_INFINITY; K];
     for (_, p) in e.iter() {
@@ -455,8 +455,8 @@ fn build_rec<const K: usize>(
         );
         own + sl.max(sr)
     } else {
-        build_rec(l, offset, me + 1, left_n, left_b, None);
-        build_rec(r, offset + mid, me + 1 + left_nodes, right_n, right_b, None);
+        build_rec(l, offset, me + 1, left_n, left_b);
+        build_rec(r, offset + mid, me + 1 + left_nodes, right_n, right_b);
         0
     }
 }
@@ -472,13 +472,12 @@ fn build_timed<const K: usize>(
     nodes: &mut [Node],
     boxes: &mut [[[f64; K]; 2]],
 ) -> u64 {
-    let t = Instant::now();
     if e.len() >= PARALLEL_BUILD {
-        build_rec(e, offset, me, nodes, boxes, Some(t))
-    } else {
-        build_rec(e, offset, me, nodes, boxes, None);
-        t.elapsed().as_nanos() as u64
+        return build_rec(e, offset, me, nodes, boxes);
     }
+    let t = Instant::now();
+    build_rec(e, offset, me, nodes, boxes);
+    t.elapsed().as_nanos() as u64
 }
 
 /// The oracle of the neighbour tests: the `k` best `(distance, id)` by a linear scan.
