@@ -58,7 +58,28 @@ pub fn machine() -> String {
         })
         .unwrap_or_else(|| std::env::consts::ARCH.to_string());
     let cpus = std::thread::available_parallelism().map_or(1, |n| n.get());
-    format!("machine: {cpu}, {cpus} logical CPUs available")
+    format!(
+        "machine: {cpu}, {cpus} logical CPUs available; binary built for {}",
+        build_level()
+    )
+}
+
+/// The instruction-set level the binary was compiled for (`.cargo/config.toml`, or
+/// `RUSTFLAGS`): it moves throughput by a few percent and no score (docs/DEPLOY.md).
+fn build_level() -> &'static str {
+    if cfg!(not(target_arch = "x86_64")) {
+        std::env::consts::ARCH
+    } else if cfg!(all(
+        target_feature = "avx2",
+        target_feature = "fma",
+        target_feature = "bmi2"
+    )) {
+        "x86-64-v3 or above"
+    } else if cfg!(all(target_feature = "sse4.2", target_feature = "popcnt")) {
+        "x86-64-v2"
+    } else {
+        "x86-64 (baseline)"
+    }
 }
 
 /// `dexopt bench model`: ns per call of tip FK, centerline sampling and collision checks.
