@@ -77,6 +77,8 @@ pub enum ModelError {
     NoScopePose { reason: String },
     #[error("invalid scope pose: {reason}")]
     BadScopePose { reason: String },
+    #[error("invalid preprocessing settings: {reason}")]
+    Preprocess { reason: String },
     #[error("anatomy blob: {reason}")]
     Blob { reason: String },
     #[error("cannot write {path}: {reason}")]

@@ -1,6 +1,7 @@
 //! NIfTI-1 label maps (`.nii`, `.nii.gz`): reading with sform / qform / pixdim affines and any
 //! integer or float datatype, and writing (uint8 / int16 / int32, sform and qform).
 
+use std::borrow::Cow;
 use std::io::{Read, Write};
 use std::path::Path;
 
@@ -22,21 +23,32 @@ fn malformed(path: &Path, reason: impl Into<String>) -> ModelError {
     }
 }
 
-/// Reads a whole file, gunzipping when it starts with the gzip magic.
-pub(crate) fn read_maybe_gz(path: &Path) -> Result<Vec<u8>> {
-    let raw = std::fs::read(path).map_err(|e| ModelError::io(path, e))?;
-    if raw.len() >= 2 && raw[0] == 0x1f && raw[1] == 0x8b {
+/// Bytes a gzip stream may hold past what its header says the data need. A stream is
+/// inflated only up to that much more, so a small file cannot expand into gigabytes, and one
+/// that fits is read to its end, where gzip's checksum is verified.
+pub(crate) const GZIP_SLACK: usize = 1 << 20;
+
+/// Whether bytes start with the gzip magic.
+fn is_gzip(raw: &[u8]) -> bool {
+    raw.starts_with(&[0x1f, 0x8b])
+}
+
+/// A file's content, gunzipped when it starts with the gzip magic, at most `limit` bytes of
+/// it (see [`GZIP_SLACK`]).
+pub(crate) fn read_maybe_gz<'a>(path: &Path, raw: &'a [u8], limit: usize) -> Result<Cow<'a, [u8]>> {
+    if is_gzip(raw) {
         let mut out = Vec::new();
-        GzDecoder::new(&raw[..])
+        GzDecoder::new(raw)
+            .take(limit as u64)
             .read_to_end(&mut out)
             .map_err(|e| ModelError::Malformed {
                 format: "gzip",
                 path: path.to_path_buf(),
                 reason: format!("corrupt or truncated gzip stream: {e}"),
             })?;
-        Ok(out)
+        Ok(Cow::Owned(out))
     } else {
-        Ok(raw)
+        Ok(Cow::Borrowed(&raw[..raw.len().min(limit)]))
     }
 }
 
@@ -111,7 +123,7 @@ pub(crate) fn decode_values(
     Ok(out)
 }
 
-fn float_label(v: f64) -> std::result::Result<i64, String> {
+pub(crate) fn float_label(v: f64) -> std::result::Result<i64, String> {
     if v.is_finite() && v.fract() == 0.0 && v.abs() < 9e15 {
         Ok(v as i64)
     } else {
@@ -163,7 +175,9 @@ impl ValueType {
 
 /// Reads a NIfTI-1 label map.
 pub fn read(path: &Path) -> Result<LabelVolume> {
-    let bytes = read_maybe_gz(path)?;
+    let raw = std::fs::read(path).map_err(|e| ModelError::io(path, e))?;
+    // The header first; the voxel data once the header has said how much there is.
+    let bytes = read_maybe_gz(path, &raw, HEADER)?;
     if bytes.len() < HEADER {
         return Err(malformed(
             path,
@@ -314,6 +328,16 @@ pub fn read(path: &Path) -> Result<LabelVolume> {
     };
     grid.validate().map_err(|e| malformed(path, e))?;
     let off = vox_offset as usize;
+    let need = off
+        .checked_add(grid.len() * kind.size())
+        .ok_or_else(|| malformed(path, format!("vox_offset {vox_offset} is invalid")))?;
+    let bytes = read_maybe_gz(path, &raw, need.saturating_add(GZIP_SLACK + 1))?;
+    if is_gzip(&raw) && bytes.len() > need.saturating_add(GZIP_SLACK) {
+        return Err(malformed(
+            path,
+            format!("the data run more than {GZIP_SLACK} bytes past the header's voxels"),
+        ));
+    }
     if off > bytes.len() {
         return Err(malformed(path, "truncated: no voxel data after the header"));
     }
@@ -461,6 +485,40 @@ mod tests {
         let p = dir.join("wide.nii");
         write(&p, &v).unwrap();
         assert_eq!(read(&p).unwrap(), v);
+    }
+
+    #[test]
+    /// A gzip stream is inflated only up to `GZIP_SLACK` bytes past the voxels: a few KB that
+    /// expand into 64 MB are refused after ~1 MB, and the gzip trailer is still verified for
+    /// a stream of the right length.
+    fn gzip_streams_are_inflated_only_as_far_as_the_voxels() {
+        let dir = test_dir("bomb");
+        let p = dir.join("plain.nii");
+        write(&p, &sample()).unwrap();
+        let mut full = std::fs::read(&p).unwrap();
+        let gz = |data: &[u8]| {
+            let mut e = GzEncoder::new(Vec::new(), Compression::new(6));
+            e.write_all(data).unwrap();
+            e.finish().unwrap()
+        };
+        let pz = dir.join("bomb.nii.gz");
+        let mut bomb = full.clone();
+        bomb.resize(full.len() + (64 << 20), 0);
+        let z = gz(&bomb);
+        assert!(z.len() < 200_000, "{} bytes", z.len());
+        std::fs::write(&pz, &z).unwrap();
+        let e = read(&pz).unwrap_err().to_string();
+        assert!(e.contains("past the header's voxels"), "{e}");
+        // Within the slack: read, as before.
+        full.resize(full.len() + 1000, 0);
+        std::fs::write(&pz, gz(&full)).unwrap();
+        assert_eq!(read(&pz).unwrap(), sample());
+        // A corrupt checksum is still found.
+        let mut z = gz(&full);
+        let n = z.len();
+        z[n - 8] ^= 1;
+        std::fs::write(&pz, &z).unwrap();
+        assert!(read(&pz).unwrap_err().to_string().contains("gzip"));
     }
 
     #[test]

@@ -11,7 +11,7 @@ use flate2::read::GzDecoder;
 use nalgebra::Matrix4;
 
 use crate::error::{ModelError, Result};
-use crate::nifti::{ValueType, decode_values};
+use crate::nifti::{GZIP_SLACK, ValueType, decode_values, float_label};
 use crate::volume::{Grid, LabelVolume};
 
 fn malformed(path: &Path, reason: impl Into<String>) -> ModelError {
@@ -213,31 +213,62 @@ pub fn read(path: &Path) -> Result<LabelVolume> {
         None => bytes[pos..].to_vec(),
     };
     let skip: i64 = get("byte skip")
+        .or_else(|| get("byteskip"))
         .map(str::parse)
         .transpose()
         .map_err(|_| malformed(path, "'byte skip' is not an integer"))?
         .unwrap_or(0);
-    let decoded: Vec<u8> = match encoding.as_str() {
-        "raw" => raw,
+    // `line skip` lines of the data file come before the data (before decompression, as
+    // in teem; `byte skip` applies after it).
+    let line_skip: usize = get("line skip")
+        .or_else(|| get("lineskip"))
+        .map(str::parse)
+        .transpose()
+        .map_err(|_| malformed(path, "'line skip' is not a non-negative integer"))?
+        .unwrap_or(0);
+    let mut start = 0usize;
+    for _ in 0..line_skip {
+        match raw[start..].iter().position(|&b| b == b'\n') {
+            Some(e) => start += e + 1,
+            None => {
+                return Err(malformed(
+                    path,
+                    format!("'line skip: {line_skip}' skips past the end of the data"),
+                ));
+            }
+        }
+    }
+    let raw = &raw[start..];
+    let need = grid.len() * kind.size();
+    let decoded: std::borrow::Cow<'_, [u8]> = match encoding.as_str() {
+        "raw" => raw.into(),
         "gzip" | "gz" => {
+            // Inflated at most `GZIP_SLACK` bytes past the voxels (with `byte skip: -1` the
+            // voxels are the stream's last bytes, so the slack bounds what precedes them):
+            // see `GZIP_SLACK`.
+            let used = need.saturating_add(skip.max(0) as usize);
             let mut out = Vec::new();
-            GzDecoder::new(&raw[..])
+            GzDecoder::new(raw)
+                .take(used.saturating_add(GZIP_SLACK + 1) as u64)
                 .read_to_end(&mut out)
                 .map_err(|e| malformed(path, format!("corrupt or truncated gzip data: {e}")))?;
-            out
+            if out.len() > used.saturating_add(GZIP_SLACK) {
+                return Err(malformed(
+                    path,
+                    format!("the gzip data run more than {GZIP_SLACK} bytes past the voxels"),
+                ));
+            }
+            out.into()
         }
         "ascii" | "text" | "txt" => {
-            let text = String::from_utf8_lossy(&raw);
+            let text = String::from_utf8_lossy(raw);
             let labels: Vec<i64> = text
                 .split_whitespace()
                 .map(|t| {
                     t.parse::<f64>()
-                        .ok()
-                        .filter(|v| v.fract() == 0.0)
-                        .map(|v| v as i64)
-                        .ok_or_else(|| {
-                            malformed(path, format!("ascii value '{t}' is not an integer"))
-                        })
+                        .map_err(|_| format!("'{t}' is not a number"))
+                        .and_then(float_label)
+                        .map_err(|e| malformed(path, format!("ascii value: {e}")))
                 })
                 .collect::<Result<_>>()?;
             if labels.len() < grid.len() {
@@ -257,7 +288,6 @@ pub fn read(path: &Path) -> Result<LabelVolume> {
         }
         other => return Err(unsupported(path, format!("encoding '{other}'"))),
     };
-    let need = grid.len() * kind.size();
     let data = if skip == -1 {
         if decoded.len() < need {
             return Err(malformed(path, "truncated voxel data"));
@@ -372,6 +402,49 @@ mod tests {
         assert_eq!(w, [-10.5, -20.5, 30.0]);
     }
 
+    /// `line skip` lines of a data file come before `byte skip` and the data.
+    #[test]
+    fn line_skip_then_byte_skip() {
+        let d = dir();
+        let mut data = b"a first line\nand a second\n".to_vec();
+        data.extend_from_slice(&[9, 9, 0, 1, 2, 3]);
+        std::fs::write(d.join("ls.raw"), &data).unwrap();
+        std::fs::write(
+            d.join("ls.nhdr"),
+            "NRRD0004\ntype: uchar\ndimension: 3\nsizes: 2 2 1\nspacings: 1 1 1\nencoding: raw\nline skip: 2\nbyte skip: 2\ndata file: ls.raw\n",
+        )
+        .unwrap();
+        assert_eq!(read(&d.join("ls.nhdr")).unwrap().labels, vec![0, 1, 2, 3]);
+        // gzip: the lines are skipped in the file, the bytes in the inflated stream.
+        let mut enc = flate2::write::GzEncoder::new(Vec::new(), flate2::Compression::new(6));
+        std::io::Write::write_all(&mut enc, &[9, 0, 1, 2, 3]).unwrap();
+        let mut gz = b"text\n".to_vec();
+        gz.extend_from_slice(&enc.finish().unwrap());
+        std::fs::write(d.join("lz.raw.gz"), &gz).unwrap();
+        std::fs::write(
+            d.join("lz.nhdr"),
+            "NRRD0004\ntype: uchar\ndimension: 3\nsizes: 2 2 1\nspacings: 1 1 1\nencoding: gzip\nlineskip: 1\nbyteskip: 1\ndata file: lz.raw.gz\n",
+        )
+        .unwrap();
+        assert_eq!(read(&d.join("lz.nhdr")).unwrap().labels, vec![0, 1, 2, 3]);
+    }
+
+    /// A gzip stream that inflates far past the voxels is refused after `GZIP_SLACK` bytes
+    /// more, instead of being inflated whole.
+    #[test]
+    fn gzip_bombs_are_refused() {
+        let p = dir().join("bomb.nrrd");
+        let mut enc = flate2::write::GzEncoder::new(Vec::new(), flate2::Compression::new(6));
+        std::io::Write::write_all(&mut enc, &vec![0u8; 64 << 20]).unwrap();
+        let mut f =
+            b"NRRD0004\ntype: uchar\ndimension: 3\nsizes: 1 1 1\nencoding: gzip\n\n".to_vec();
+        f.extend_from_slice(&enc.finish().unwrap());
+        assert!(f.len() < 200_000);
+        std::fs::write(&p, &f).unwrap();
+        let e = read(&p).unwrap_err().to_string();
+        assert!(e.contains("past the voxels"), "{e}");
+    }
+
     #[test]
     fn detached_ascii_and_errors() {
         let d = dir();
@@ -412,6 +485,34 @@ mod tests {
             ),
             ("hello", "magic"),
         ];
+        let bad = [
+            bad.as_slice(),
+            &[
+                // Sizes whose product overflows (wraps to 0, and to 2 voxels).
+                (
+                    "NRRD0004\ntype: uchar\ndimension: 3\nsizes: 4294967296 4294967296 1\nencoding: raw\n\n\x01",
+                    "too large",
+                ),
+                (
+                    "NRRD0004\ntype: uchar\ndimension: 3\nsizes: 9223372036854775809 2 1\nencoding: raw\n\n\x01\x02",
+                    "too large",
+                ),
+                // Ascii labels too large to be exact integers (they would merge).
+                (
+                    "NRRD0004\ntype: double\ndimension: 3\nsizes: 2 1 1\nencoding: ascii\n\n2e19 3e19",
+                    "not an integer",
+                ),
+                (
+                    "NRRD0004\ntype: uchar\ndimension: 3\nsizes: 1 1 1\nencoding: raw\nline skip: 2\n\nx\n",
+                    "line skip",
+                ),
+                (
+                    "NRRD0004\ntype: uchar\ndimension: 3\nsizes: 1 1 1\nencoding: raw\nline skip: -1\n\nx\n",
+                    "line skip",
+                ),
+            ],
+        ]
+        .concat();
         for (i, (text, want)) in bad.iter().enumerate() {
             let p = d.join(format!("bad{i}.nrrd"));
             std::fs::write(&p, text).unwrap();

@@ -19,6 +19,9 @@ pub fn nearest_index(x: f64) -> i64 {
     if x >= -0.5 { (x + 0.5) as i64 } else { -1 }
 }
 
+/// The most voxels a volume may hold (2^31: a 1290^3 scan).
+pub const MAX_VOXELS: usize = 1 << 31;
+
 /// Grid geometry shared by label volumes and derived grids.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct Grid {
@@ -94,8 +97,18 @@ impl Grid {
         if self.dims.contains(&0) {
             return Err(format!("empty dimensions {:?}", self.dims));
         }
-        if self.len() > 1 << 31 {
-            return Err(format!("volume of {:?} voxels is too large", self.dims));
+        // The product is checked: header sizes come from files, and a wrapped product would
+        // pass the size test and then index past the data.
+        let voxels = self
+            .dims
+            .iter()
+            .try_fold(1usize, |n, &d| n.checked_mul(d))
+            .filter(|&n| n <= MAX_VOXELS);
+        if voxels.is_none() {
+            return Err(format!(
+                "volume of {:?} voxels is too large (at most {MAX_VOXELS} voxels)",
+                self.dims
+            ));
         }
         if self.spacing.iter().any(|s| !s.is_finite() || *s <= 0.0) {
             return Err(format!("invalid voxel spacing {:?}", self.spacing));
@@ -149,3 +162,34 @@ pub const NEIGHBOURS6: [[i64; 3]; 6] = [
     [0, 0, -1],
     [0, 0, 1],
 ];
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn grid(dims: [usize; 3]) -> Grid {
+        Grid {
+            dims,
+            spacing: [1.0; 3],
+            affine: Matrix4::identity(),
+        }
+    }
+
+    /// Dimensions come from file headers: a product that overflows `usize` is an error, not a
+    /// wrapped (small) length that would pass.
+    #[test]
+    fn validate_checks_the_voxel_count_without_overflow() {
+        assert!(grid([1290, 1290, 1290]).validate().is_ok());
+        for dims in [
+            [1 << 32, 1 << 32, 1],
+            [(1 << 63) + 1, 2, 1],
+            [usize::MAX, usize::MAX, usize::MAX],
+            [1 << 11, 1 << 11, (1 << 9) + 1],
+        ] {
+            let e = grid(dims).validate().unwrap_err();
+            assert!(e.contains("too large"), "{dims:?}: {e}");
+        }
+        assert!(grid([1 << 11, 1 << 11, 1 << 9]).validate().is_ok());
+        assert!(grid([0, 5, 5]).validate().unwrap_err().contains("empty"));
+    }
+}

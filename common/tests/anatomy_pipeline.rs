@@ -275,3 +275,115 @@ fn manifests_are_validated_and_a_scope_override_wins() {
         Err(ModelError::BadScopePose { .. })
     ));
 }
+
+/// Re-encodes a blob with its metadata JSON edited (the voxel stream kept as is).
+fn with_meta(bytes: &[u8], edit: impl FnOnce(&mut serde_json::Value)) -> Vec<u8> {
+    let len = u64::from_le_bytes(bytes[8..16].try_into().unwrap()) as usize;
+    let mut meta: serde_json::Value = serde_json::from_slice(&bytes[16..16 + len]).unwrap();
+    edit(&mut meta);
+    let json = serde_json::to_vec(&meta).unwrap();
+    let mut out = bytes[..8].to_vec();
+    out.extend_from_slice(&(json.len() as u64).to_le_bytes());
+    out.extend_from_slice(&json);
+    out.extend_from_slice(&bytes[16 + len..]);
+    out
+}
+
+/// Sizes and offsets in a blob come from a file: ones that overflow are errors, not panics
+/// (or, in a release build, wrapped values that pass the checks).
+#[test]
+fn blobs_with_overflowing_lengths_are_errors() {
+    let a = synthetic::build(1).unwrap();
+    let bytes = a.to_bytes();
+    assert_eq!(Anatomy::from_bytes(&with_meta(&bytes, |_| {})).unwrap(), a);
+    let blob_err = |b: &[u8]| match Anatomy::from_bytes(b) {
+        Err(ModelError::Blob { reason }) => reason,
+        other => panic!("expected a blob error, got {other:?}"),
+    };
+    // A metadata length of u64::MAX: `16 + len` would wrap to 15.
+    let mut huge = bytes.clone();
+    huge[8..16].copy_from_slice(&u64::MAX.to_le_bytes());
+    assert!(blob_err(&huge).contains("truncated metadata"));
+    let mut past = bytes.clone();
+    past[8..16].copy_from_slice(&(bytes.len() as u64).to_le_bytes());
+    assert!(blob_err(&past).contains("truncated metadata"));
+    // A crop offset whose sum with the crop's size wraps.
+    let off = with_meta(&bytes, |m| m["crop_offset"][0] = u64::MAX.into());
+    assert!(blob_err(&off).contains("outside the source volume"));
+    // Dimensions whose product wraps (to 0 and to 2 voxels).
+    for dims in [[1u64 << 32, 1 << 32, 1], [(1 << 63) + 1, 2, 1]] {
+        for field in ["crop_dims", "source_dims"] {
+            let b = with_meta(&bytes, |m| m[field] = serde_json::json!(dims));
+            assert!(blob_err(&b).contains("too large"), "{field} {dims:?}");
+        }
+    }
+    // A voxel stream that inflates far past the crop is refused after one byte more.
+    let mut enc = flate2::write::GzEncoder::new(Vec::new(), flate2::Compression::new(6));
+    std::io::Write::write_all(&mut enc, &vec![0u8; 16 << 20]).unwrap();
+    let bomb = enc.finish().unwrap();
+    let len = u64::from_le_bytes(bytes[8..16].try_into().unwrap()) as usize;
+    let mut b = bytes[..16 + len].to_vec();
+    b.extend_from_slice(&bomb);
+    assert!(blob_err(&b).contains("does not match the crop"));
+}
+
+/// Preprocessing settings are validated: a crop margin below the tube radius or a reach below
+/// the robot's would turn lumen near the crop's border into tissue (silently lower scores).
+#[test]
+fn preprocessing_settings_are_validated() {
+    assert!(PreprocessSettings::default().validate().is_ok());
+    let robot = RobotModel::default();
+    type Edit = fn(&mut PreprocessSettings);
+    let cases: [(&str, Edit); 10] = [
+        ("crop_margin", |s| s.crop_margin = f64::NAN),
+        ("crop_margin", |s| s.crop_margin = -1.0),
+        ("crop_margin", |s| s.crop_margin = 1.0),
+        ("crop_margin", |s| s.crop_margin = 1e300),
+        ("reach", |s| s.reach = f64::NAN),
+        ("reach", |s| s.reach = 10.0),
+        ("resection_margin", |s| s.resection_margin = -5.0),
+        ("scope_max_distance", |s| {
+            s.scope_max_distance = f64::INFINITY
+        }),
+        ("centerline_power", |s| s.centerline_power = f64::NAN),
+        ("centerline_power", |s| s.centerline_power = -1.0),
+    ];
+    for (field, edit) in cases {
+        let mut s = PreprocessSettings::default();
+        edit(&mut s);
+        let e = s.validate().unwrap_err();
+        assert!(e.starts_with(field), "{field}: {e}");
+    }
+    // The floors are the robot's own figures, which pass.
+    let floor = PreprocessSettings {
+        crop_margin: robot.left.outer_radius.max(robot.right.outer_radius),
+        reach: robot.max_reach(),
+        resection_margin: 0.0,
+        ..PreprocessSettings::default()
+    };
+    assert!(floor.validate().is_ok());
+
+    // Through a manifest: a clear error naming the section and field, before any work.
+    let d = tmp("preprocess");
+    let mpath = synthetic::export(0, &d.join("m.nrrd")).unwrap();
+    let mut m = Manifest::parse(&mpath).unwrap();
+    m.preprocess = Some(PreprocessSettings {
+        crop_margin: -3.0,
+        ..PreprocessSettings::default()
+    });
+    let p = d.join("bad.toml");
+    m.write(&p).unwrap();
+    let e = anatomy::load(p.to_str().unwrap()).unwrap_err().to_string();
+    assert!(e.contains("[preprocess] crop_margin = -3"), "{e}");
+    // And directly.
+    let (vol, spec, entry) = synthetic::SyntheticParams::for_index(0).generate();
+    let classes = classify(&vol, &spec, entry).unwrap();
+    let bad = PreprocessSettings {
+        reach: 1.0,
+        ..PreprocessSettings::default()
+    };
+    assert!(matches!(
+        preprocess("x", &classes, entry, None, &bad),
+        Err(ModelError::Preprocess { .. })
+    ));
+}

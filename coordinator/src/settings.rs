@@ -119,6 +119,20 @@ impl RunSettings {
         if self.budget.initial == 0 {
             return bad("initial_budget", "must be at least 1");
         }
+        // Every job's budget must be one the evaluator accepts, up to the last iteration (a
+        // resumed run is validated again with its new count), rather than the run failing
+        // when the schedule first passes the limit, possibly hours in.
+        let last = self.budget.at(self.iterations);
+        if last > dexopt_worker::evaluate::MAX_BUDGET {
+            return Err(CoordinatorError::InvalidSetting {
+                field: "budget",
+                reason: format!(
+                    "the schedule reaches {last} nodes by iteration {}, above the evaluator's limit of {}",
+                    self.iterations,
+                    dexopt_worker::evaluate::MAX_BUDGET
+                ),
+            });
+        }
         self.planner.validate()?;
         let a = &self.asa;
         let pos = |v: f64| v.is_finite() && v > 0.0;
@@ -191,6 +205,29 @@ mod tests {
             asa: AsaSettings::default(),
             evaluator: dexopt_worker::EVALUATOR_REVISION,
         }
+    }
+
+    /// A schedule that passes the evaluator's budget limit is refused when the run is set up,
+    /// not when its first job over the limit fails hours in.
+    #[test]
+    fn a_schedule_past_the_evaluators_limit_is_refused() {
+        let max = dexopt_worker::evaluate::MAX_BUDGET;
+        let mut s = settings(&[("a", "h1")]);
+        s.budget.initial = max;
+        assert!(s.validate().is_ok());
+        s.budget.initial = max + 1;
+        let e = s.validate().unwrap_err().to_string();
+        assert!(e.contains("above the evaluator's limit"), "{e}");
+        // Reached by the step at the last iteration (3): 100 + 3 * step.
+        s.budget = BudgetSchedule {
+            initial: 100,
+            step: (max - 100) / 3,
+        };
+        assert!(s.validate().is_ok());
+        s.budget.step += 1;
+        assert!(s.validate().is_err());
+        s.budget.step = u64::MAX;
+        assert!(s.validate().is_err());
     }
 
     /// Two names for one anatomy would make two jobs per candidate that one result fills.

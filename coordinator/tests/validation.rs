@@ -216,6 +216,7 @@ async fn bad_and_unauthenticated_requests_are_refused() {
             Code::InvalidArgument,
         ),
         (Box::new(|r| r.rvdsa_sr = 0.7), Code::InvalidArgument),
+        (Box::new(|r| r.voxel_coverage = 0.9), Code::InvalidArgument),
         (
             Box::new(|r| r.arms[0].voxel_coverage = 1.5),
             Code::InvalidArgument,

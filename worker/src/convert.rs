@@ -238,6 +238,9 @@ impl TryFrom<pb::SubmitRequest> for SubmittedResult {
         if (rvdsa_sr - 0.5 * (left.rvdsa_sr + right.rvdsa_sr)).abs() > 1e-9 {
             return Err(invalid("rvdsa_sr", "is not the mean of the arms"));
         }
+        if (voxel_coverage - 0.5 * (left.voxel_coverage + right.voxel_coverage)).abs() > 1e-9 {
+            return Err(invalid("voxel_coverage", "is not the mean of the arms"));
+        }
         if r.budget == 0 {
             return Err(invalid("budget", "must be at least 1"));
         }

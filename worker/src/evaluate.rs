@@ -25,6 +25,9 @@ pub struct EvalRequest {
     pub objective: Objective,
 }
 
+/// The largest node budget an evaluation accepts (2^40: years of one machine's work).
+pub const MAX_BUDGET: u64 = 1 << 40;
+
 impl EvalRequest {
     pub fn validate(&self) -> Result<()> {
         Design::new(self.design.to_array())?;
@@ -34,10 +37,10 @@ impl EvalRequest {
                 reason: "must be at least 1".into(),
             });
         }
-        if self.budget > 1 << 40 {
+        if self.budget > MAX_BUDGET {
             return Err(WorkerError::InvalidSetting {
                 field: "budget",
-                reason: "is unreasonably large".into(),
+                reason: format!("is unreasonably large (at most {MAX_BUDGET} nodes)"),
             });
         }
         self.planner.validate()

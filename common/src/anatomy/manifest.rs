@@ -65,14 +65,21 @@ impl Manifest {
 
     pub fn parse(path: &Path) -> Result<Self> {
         let text = std::fs::read_to_string(path).map_err(|e| ModelError::io(path, e))?;
-        toml::from_str(&text).map_err(|e| ModelError::Manifest {
+        let m: Self = toml::from_str(&text).map_err(|e| ModelError::Manifest {
             path: path.to_path_buf(),
             reason: e
                 .to_string()
                 .split_whitespace()
                 .collect::<Vec<_>>()
                 .join(" "),
-        })
+        })?;
+        if let Some(p) = &m.preprocess {
+            p.validate().map_err(|reason| ModelError::Manifest {
+                path: path.to_path_buf(),
+                reason: format!("[preprocess] {reason}"),
+            })?;
+        }
+        Ok(m)
     }
 
     pub fn write(&self, path: &Path) -> Result<()> {

@@ -189,19 +189,17 @@ impl Anatomy {
         if bytes.len() < 16 || &bytes[..8] != BLOB_MAGIC {
             return Err(bad("not a dexopt anatomy (bad magic)".into()));
         }
-        let len = u64::from_le_bytes(bytes[8..16].try_into().unwrap()) as usize;
-        if bytes.len() < 16 + len {
-            return Err(bad("truncated metadata".into()));
-        }
-        let meta: BlobMeta = serde_json::from_slice(&bytes[16..16 + len])
+        // (Checked: the length is read from the file, and `16 + len` must not wrap.)
+        let meta_end = usize::try_from(u64::from_le_bytes(bytes[8..16].try_into().unwrap()))
+            .ok()
+            .and_then(|len| len.checked_add(16))
+            .filter(|&end| end <= bytes.len())
+            .ok_or_else(|| bad("truncated metadata".into()))?;
+        let meta: BlobMeta = serde_json::from_slice(&bytes[16..meta_end])
             .map_err(|e| bad(format!("bad metadata: {e}")))?;
         if meta.format != 1 {
             return Err(bad(format!("unsupported format version {}", meta.format)));
         }
-        let mut classes = Vec::new();
-        GzDecoder::new(&bytes[16 + len..])
-            .read_to_end(&mut classes)
-            .map_err(|e| bad(format!("corrupt voxel data: {e}")))?;
         let source = Grid {
             dims: meta.source_dims,
             spacing: meta.spacing,
@@ -220,13 +218,24 @@ impl Anatomy {
             affine: crop_affine,
         };
         crop_grid.validate().map_err(bad)?;
-        if classes.len() != crop_grid.len() || classes.iter().any(|&c| c > 2) {
-            return Err(bad("voxel data does not match the crop dimensions".into()));
-        }
         for a in 0..3 {
-            if o[a] + meta.crop_dims[a] > meta.source_dims[a] {
+            if o[a]
+                .checked_add(meta.crop_dims[a])
+                .is_none_or(|end| end > meta.source_dims[a])
+            {
                 return Err(bad("crop lies outside the source volume".into()));
             }
+        }
+        // Inflated only up to one byte past the crop's voxel count: a small blob cannot
+        // expand into gigabytes before the length test (and a blob of the right length is
+        // read to its end, where gzip's checksum is verified).
+        let mut classes = Vec::new();
+        GzDecoder::new(&bytes[meta_end..])
+            .take(crop_grid.len() as u64 + 1)
+            .read_to_end(&mut classes)
+            .map_err(|e| bad(format!("corrupt voxel data: {e}")))?;
+        if classes.len() != crop_grid.len() || classes.iter().any(|&c| c > 2) {
+            return Err(bad("voxel data does not match the crop dimensions".into()));
         }
         let a = Anatomy {
             name: meta.name,

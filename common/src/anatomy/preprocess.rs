@@ -44,6 +44,47 @@ impl Default for PreprocessSettings {
     }
 }
 
+/// Lengths (mm) above this are refused: no anatomy is 10 m across, and a crop margin or reach
+/// that large would overflow the crop's voxel arithmetic.
+const MAX_LENGTH_MM: f64 = 10_000.0;
+
+impl PreprocessSettings {
+    /// Checks every setting; the message names the field. The crop treats everything outside
+    /// it as tissue, so a `reach` below the robot's or a `crop_margin` below its largest tube
+    /// radius would turn free space near the crop's border into collisions: silently lower
+    /// scores, which is why both have floors.
+    pub fn validate(&self) -> std::result::Result<(), String> {
+        let robot = RobotModel::default();
+        let tube = robot.left.outer_radius.max(robot.right.outer_radius);
+        let reach = robot.max_reach();
+        let check = |name: &str, v: f64, min: f64, why: &str| {
+            if v.is_finite() && v >= min && v <= MAX_LENGTH_MM {
+                Ok(())
+            } else {
+                Err(format!(
+                    "{name} = {v} must be a number in [{min}, {MAX_LENGTH_MM}]{why}"
+                ))
+            }
+        };
+        check("resection_margin", self.resection_margin, 0.0, "")?;
+        check("scope_max_distance", self.scope_max_distance, 0.0, "")?;
+        check(
+            "crop_margin",
+            self.crop_margin,
+            tube,
+            " (at least the largest tube radius)",
+        )?;
+        check("reach", self.reach, reach, " (at least the robot's reach)")?;
+        if !(self.centerline_power.is_finite() && (0.0..=16.0).contains(&self.centerline_power)) {
+            return Err(format!(
+                "centerline_power = {} must be a number in [0, 16]",
+                self.centerline_power
+            ));
+        }
+        Ok(())
+    }
+}
+
 /// Runs the pipeline on a class volume (already flood-filled from `entry`).
 pub fn preprocess(
     name: &str,
@@ -52,6 +93,9 @@ pub fn preprocess(
     scope_override: Option<ScopeOverride>,
     settings: &PreprocessSettings,
 ) -> Result<Anatomy> {
+    settings
+        .validate()
+        .map_err(|reason| ModelError::Preprocess { reason })?;
     let grid = full.grid;
     let cls = &full.classes;
     let n = grid.len();
