@@ -104,6 +104,9 @@ async fn drive_locked<S: Storage>(
             d.insert(it.iteration, EvaluationRecord::design_key(&it.candidate));
         }
     }
+    // Submissions wait for this (see `Hub::loaded`): a result stored before `decided` and
+    // the candidate numbers are known would be marked and numbered wrongly for good.
+    hub.loaded.store(true, Ordering::SeqCst);
     if let Some(s) = &state {
         info!(run = %hub.run_name, iteration = s.iteration, evaluations = known.len(), "resuming");
     }
@@ -144,7 +147,18 @@ async fn drive_locked<S: Storage>(
                     Some(v) => values[pos] = Some(*v),
                     None => {
                         let job = hub.job(i, candidate, design, pos);
-                        hub.scheduler.lock().unwrap().enqueue(job, (i, pos as u32));
+                        let mut sch = hub.scheduler.lock().unwrap();
+                        // A job that failed for good while nothing waited for it (its
+                        // candidate discarded, its failure ignored) and is wanted again,
+                        // regenerated identically: the run cannot go on without it.
+                        if let Some((attempts, error)) = sch.gave_up(&job.job_id) {
+                            return Err(CoordinatorError::JobFailed {
+                                job: job.job_id,
+                                attempts,
+                                error,
+                            });
+                        }
+                        sch.enqueue(job, (i, pos as u32));
                     }
                 }
             }
@@ -256,7 +270,6 @@ async fn drive_locked<S: Storage>(
         for ev in pending_events {
             match ev {
                 DriverEvent::Evaluated(e) => {
-                    evaluated_here += 1;
                     let key = EvaluationRecord::design_key(&e.design);
                     let v = objective_of(objective, &e);
                     for p in window.iter_mut() {
@@ -267,7 +280,13 @@ async fn drive_locked<S: Storage>(
                             p.values[pos] = Some(v);
                         }
                     }
-                    known.insert((e.iteration, key, e.anatomy_hash.clone()), v);
+                    // (A repeated submission of a stored result sends its event again.)
+                    if known
+                        .insert((e.iteration, key, e.anatomy_hash.clone()), v)
+                        .is_none()
+                    {
+                        evaluated_here += 1;
+                    }
                 }
                 DriverEvent::JobFailed {
                     job_id,

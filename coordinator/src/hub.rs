@@ -90,6 +90,10 @@ pub struct Hub {
     pub scheduler: Mutex<Scheduler>,
     pub events: mpsc::UnboundedSender<DriverEvent>,
     pub finished: AtomicBool,
+    /// Set by the driver once it has loaded the stored run (`decided`, candidate numbers):
+    /// until then a submission could not tell a discarded candidate or number a design, so
+    /// it is refused as `unavailable` (workers retry).
+    pub loaded: AtomicBool,
     /// The decided candidate of every decided iteration (design key), for marking late
     /// results of discarded candidates as speculative.
     pub decided: Mutex<HashMap<u64, String>>,
@@ -119,6 +123,10 @@ impl Hub {
             .iter()
             .find(|(h, _)| h == hash)
             .map(|(_, b)| b.clone())
+    }
+
+    pub fn is_loaded(&self) -> bool {
+        self.loaded.load(Ordering::SeqCst)
     }
 
     pub fn is_finished(&self) -> bool {

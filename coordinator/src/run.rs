@@ -132,6 +132,7 @@ pub async fn open_run<S: Storage>(
         scheduler: Mutex::new(Scheduler::new(lease, timing.max_failures)),
         events: tx,
         finished: AtomicBool::new(false),
+        loaded: AtomicBool::new(false),
         decided: Mutex::new(HashMap::new()),
         decision: tokio::sync::RwLock::new(()),
         candidates: Mutex::new(Default::default()),

@@ -179,7 +179,8 @@ impl Scheduler {
             .all(|w| w.told_finished)
     }
 
-    /// Adds a job (no-op if it exists and is not done or failed).
+    /// Adds a job; one that exists only loses its cancellation. (A failed one stays failed:
+    /// the caller asks [`Self::gave_up`] first.)
     pub fn enqueue(&mut self, spec: JobSpec, priority: (u64, u32)) {
         if let Some(j) = self.jobs.get_mut(&spec.job_id) {
             j.cancelled = false;
@@ -197,6 +198,14 @@ impl Scheduler {
                 cancelled: false,
             },
         );
+    }
+
+    /// The failure count and last error of a job given up after `max_failures`.
+    pub fn gave_up(&self, job_id: &str) -> Option<(u32, String)> {
+        self.jobs
+            .get(job_id)
+            .filter(|j| j.state == JobState::Failed)
+            .map(|j| (j.failures, j.last_error.clone()))
     }
 
     /// Drops a queued job that is no longer needed; a leased one is marked so the worker is
@@ -473,6 +482,14 @@ mod tests {
             }
         );
         assert_eq!(s.fail("nope", &w, "?"), FailureOutcome::Unknown);
+        // Given up, it stays so when enqueued again (a candidate regenerated identically
+        // after its failure was ignored): the driver asks `gave_up` and ends the run.
+        assert_eq!(s.gave_up("x"), Some((2, "boom again".to_string())));
+        s.cancel("x");
+        s.enqueue(job("x"), (1, 0));
+        assert_eq!(s.gave_up("x"), Some((2, "boom again".to_string())));
+        assert!(s.lease(&w, 1).is_empty());
+        assert_eq!(s.gave_up("nope"), None);
         // A cancelled job that fails is dropped, however often it failed before.
         s.enqueue(job("z"), (3, 0));
         s.lease(&w, 1);

@@ -181,6 +181,11 @@ impl<S: Storage> Coordinator for CoordinatorService<S> {
         req: Request<pb::SubmitRequest>,
     ) -> Result<Response<pb::SubmitResponse>, Status> {
         let r = SubmittedResult::try_from(req.into_inner())?;
+        if !self.hub.is_loaded() {
+            return Err(Status::unavailable(
+                "the coordinator is loading the run; retry",
+            ));
+        }
         // The job id names the iteration, anatomy and design; check the submission against
         // what the run would have asked for (so results survive a coordinator restart).
         let short: String = r.job_id.chars().take(120).collect();
@@ -262,6 +267,10 @@ impl<S: Storage> Coordinator for CoordinatorService<S> {
                 }))
             }
             Inserted::Existing(old) if old.same_scores(&rec) => {
+                // The driver may never have heard of the stored row: a handler dropped
+                // between the commit and its event (the client went away), or a commit whose
+                // reply was lost (the worker retried). The event is idempotent.
+                let _ = hub.events.send(DriverEvent::Evaluated(old));
                 Ok(Response::new(pb::SubmitResponse {
                     accepted: true,
                     duplicate: true,

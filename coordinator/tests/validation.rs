@@ -36,7 +36,7 @@ async fn bad_and_unauthenticated_requests_are_refused() {
         asa: AsaSettings::default(),
         evaluator: dexopt_worker::EVALUATOR_REVISION,
     };
-    let (hub, _events) = open_run(&*store, "v", settings, blobs, Timing::default())
+    let (hub, mut events) = open_run(&*store, "v", settings, blobs, Timing::default())
         .await
         .unwrap();
     let server = serve(
@@ -249,6 +249,13 @@ async fn bad_and_unauthenticated_requests_are_refused() {
             Code::InvalidArgument,
         ),
     ];
+    // Until the driver has loaded the stored run, a submission could be marked or numbered
+    // wrongly: it is refused as retryable. (No driver runs here; the flag is what it sets.)
+    assert_eq!(
+        c.submit_result(good.clone()).await.unwrap_err().code(),
+        Code::Unavailable
+    );
+    hub.loaded.store(true, std::sync::atomic::Ordering::SeqCst);
     for (i, (mutate, want)) in variants.iter().enumerate() {
         let mut r = good.clone();
         mutate(&mut r);
@@ -273,6 +280,15 @@ async fn bad_and_unauthenticated_requests_are_refused() {
     assert!(r.accepted && !r.duplicate);
     let r = c.submit_result(good.clone()).await.unwrap().into_inner();
     assert!(r.accepted && r.duplicate);
+    // Both tell the driver: the stored row may be one it never heard of (a handler dropped
+    // between its commit and its event, or a retry after a lost reply).
+    let mut evaluated = Vec::new();
+    while let Ok(ev) = events.try_recv() {
+        if let dexopt_coordinator::hub::DriverEvent::Evaluated(e) = ev {
+            evaluated.push((e.iteration, e.rvdsa_sr));
+        }
+    }
+    assert_eq!(evaluated, vec![(0, 0.5); 2]);
     let mut other = good.clone();
     other.rvdsa_sr = 0.55;
     other.arms[0].rvdsa_sr = 0.5;

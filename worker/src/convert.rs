@@ -200,16 +200,19 @@ impl TryFrom<pb::SubmitRequest> for SubmittedResult {
         }
         check_hash("anatomy_hash", &r.anatomy_hash)?;
         let design = design_from("design", r.design.as_ref())?;
+        // `v + 0.0` turns -0.0 into +0.0 (and changes nothing else): SQLite stores a whole
+        // REAL as an integer and returns -0.0 as +0.0, so a signed zero would make the
+        // stored result differ from the submitted one on one backend only.
         let sr = |f: &str, v: f64| {
             if v.is_finite() && (0.0..=4.0 * std::f64::consts::PI + 1e-9).contains(&v) {
-                Ok(v)
+                Ok(v + 0.0)
             } else {
                 Err(invalid(f, format!("{v} is not a solid angle in [0, 4 pi]")))
             }
         };
         let frac = |f: &str, v: f64| {
             if v.is_finite() && (0.0..=1.0).contains(&v) {
-                Ok(v)
+                Ok(v + 0.0)
             } else {
                 Err(invalid(f, format!("{v} is not a fraction in [0, 1]")))
             }
@@ -336,6 +339,51 @@ impl<'a> Summary<'a> {
                 .collect(),
             planner: &ev.planner,
             elapsed_s: ev.elapsed_s,
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A signed zero is stored as +0.0: SQLite would return -0.0 as +0.0, so a resubmitted
+    /// duplicate would differ from the stored row on one backend only.
+    #[test]
+    fn submitted_scores_have_no_negative_zero() {
+        let arm = |name: &str| pb::ArmScore {
+            arm: name.into(),
+            rvdsa_sr: -0.0,
+            voxel_coverage: -0.0,
+            ..Default::default()
+        };
+        let r = SubmittedResult::try_from(pb::SubmitRequest {
+            worker_id: "w".into(),
+            job_id: "j".into(),
+            design: Some(pb::Design {
+                d1: 20.0,
+                d2: 20.0,
+                d3: 30.0,
+            }),
+            anatomy_hash: "0".repeat(64),
+            budget: 1,
+            seed: 1,
+            rvdsa_sr: -0.0,
+            voxel_coverage: -0.0,
+            arms: vec![arm("left"), arm("right")],
+            elapsed_s: 0.0,
+            result_json: "{}".into(),
+        })
+        .unwrap();
+        for v in [
+            r.rvdsa_sr,
+            r.voxel_coverage,
+            r.left.rvdsa_sr,
+            r.left.voxel_coverage,
+            r.right.rvdsa_sr,
+            r.right.voxel_coverage,
+        ] {
+            assert_eq!(v.to_bits(), 0);
         }
     }
 }
