@@ -487,10 +487,10 @@ mod tests {
         assert_eq!(read(&p).unwrap(), v);
     }
 
+    /// A gzip stream is inflated only up to `GZIP_SLACK` bytes past the voxels: a file under
+    /// 200 KB that expands into 64 MB is refused after ~1 MB, and the gzip trailer is still
+    /// verified for a stream of the right length.
     #[test]
-    /// A gzip stream is inflated only up to `GZIP_SLACK` bytes past the voxels: a few KB that
-    /// expand into 64 MB are refused after ~1 MB, and the gzip trailer is still verified for
-    /// a stream of the right length.
     fn gzip_streams_are_inflated_only_as_far_as_the_voxels() {
         let dir = test_dir("bomb");
         let p = dir.join("plain.nii");
