@@ -428,18 +428,22 @@ pub fn write(path: &Path, vol: &LabelVolume) -> Result<()> {
 }
 
 pub(crate) fn write_maybe_gz(path: &Path, bytes: &[u8]) -> Result<()> {
-    let werr = |e: std::io::Error| ModelError::Write {
-        path: path.to_path_buf(),
-        reason: e.to_string(),
-    };
     let out = if path.extension().is_some_and(|e| e == "gz") {
-        let mut enc = GzEncoder::new(Vec::new(), Compression::new(6));
-        enc.write_all(bytes).map_err(werr)?;
-        enc.finish().map_err(werr)?
+        gzip(bytes)
     } else {
         bytes.to_vec()
     };
-    std::fs::write(path, out).map_err(werr)
+    std::fs::write(path, out).map_err(|e| ModelError::Write {
+        path: path.to_path_buf(),
+        reason: e.to_string(),
+    })
+}
+
+/// `bytes` as a gzip stream (level 6), in memory.
+pub(crate) fn gzip(bytes: &[u8]) -> Vec<u8> {
+    let mut enc = GzEncoder::new(Vec::new(), Compression::new(6));
+    enc.write_all(bytes).expect("in-memory write");
+    enc.finish().expect("in-memory write")
 }
 
 #[cfg(test)]
@@ -496,25 +500,20 @@ mod tests {
         let p = dir.join("plain.nii");
         write(&p, &sample()).unwrap();
         let mut full = std::fs::read(&p).unwrap();
-        let gz = |data: &[u8]| {
-            let mut e = GzEncoder::new(Vec::new(), Compression::new(6));
-            e.write_all(data).unwrap();
-            e.finish().unwrap()
-        };
         let pz = dir.join("bomb.nii.gz");
         let mut bomb = full.clone();
         bomb.resize(full.len() + (64 << 20), 0);
-        let z = gz(&bomb);
+        let z = gzip(&bomb);
         assert!(z.len() < 200_000, "{} bytes", z.len());
         std::fs::write(&pz, &z).unwrap();
         let e = read(&pz).unwrap_err().to_string();
         assert!(e.contains("past the header's voxels"), "{e}");
         // Within the slack: read, as before.
         full.resize(full.len() + 1000, 0);
-        std::fs::write(&pz, gz(&full)).unwrap();
+        std::fs::write(&pz, gzip(&full)).unwrap();
         assert_eq!(read(&pz).unwrap(), sample());
         // A corrupt checksum is still found.
-        let mut z = gz(&full);
+        let mut z = gzip(&full);
         let n = z.len();
         z[n - 8] ^= 1;
         std::fs::write(&pz, &z).unwrap();

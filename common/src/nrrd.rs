@@ -11,7 +11,7 @@ use flate2::read::GzDecoder;
 use nalgebra::Matrix4;
 
 use crate::error::{ModelError, Result};
-use crate::nifti::{GZIP_SLACK, ValueType, decode_values, float_label};
+use crate::nifti::{GZIP_SLACK, ValueType, decode_values, float_label, gzip};
 use crate::volume::{Grid, LabelVolume};
 
 fn malformed(path: &Path, reason: impl Into<String>) -> ModelError {
@@ -342,15 +342,12 @@ pub fn write(path: &Path, vol: &LabelVolume) -> Result<()> {
             data.extend_from_slice(&(v as i32).to_le_bytes());
         }
     }
-    let werr = |e: std::io::Error| ModelError::Write {
+    let mut out = header.into_bytes();
+    out.extend_from_slice(&gzip(&data));
+    std::fs::write(path, out).map_err(|e| ModelError::Write {
         path: path.to_path_buf(),
         reason: e.to_string(),
-    };
-    let mut enc = flate2::write::GzEncoder::new(Vec::new(), flate2::Compression::new(6));
-    std::io::Write::write_all(&mut enc, &data).map_err(werr)?;
-    let mut out = header.into_bytes();
-    out.extend_from_slice(&enc.finish().map_err(werr)?);
-    std::fs::write(path, out).map_err(werr)
+    })
 }
 
 #[cfg(test)]
@@ -416,10 +413,8 @@ mod tests {
         .unwrap();
         assert_eq!(read(&d.join("ls.nhdr")).unwrap().labels, vec![0, 1, 2, 3]);
         // gzip: the lines are skipped in the file, the bytes in the inflated stream.
-        let mut enc = flate2::write::GzEncoder::new(Vec::new(), flate2::Compression::new(6));
-        std::io::Write::write_all(&mut enc, &[9, 0, 1, 2, 3]).unwrap();
         let mut gz = b"text\n".to_vec();
-        gz.extend_from_slice(&enc.finish().unwrap());
+        gz.extend_from_slice(&gzip(&[9, 0, 1, 2, 3]));
         std::fs::write(d.join("lz.raw.gz"), &gz).unwrap();
         std::fs::write(
             d.join("lz.nhdr"),
@@ -434,11 +429,9 @@ mod tests {
     #[test]
     fn gzip_bombs_are_refused() {
         let p = dir().join("bomb.nrrd");
-        let mut enc = flate2::write::GzEncoder::new(Vec::new(), flate2::Compression::new(6));
-        std::io::Write::write_all(&mut enc, &vec![0u8; 64 << 20]).unwrap();
         let mut f =
             b"NRRD0004\ntype: uchar\ndimension: 3\nsizes: 1 1 1\nencoding: gzip\n\n".to_vec();
-        f.extend_from_slice(&enc.finish().unwrap());
+        f.extend_from_slice(&gzip(&vec![0u8; 64 << 20]));
         assert!(f.len() < 200_000);
         std::fs::write(&p, &f).unwrap();
         let e = read(&p).unwrap_err().to_string();
