@@ -22,6 +22,12 @@ pub type Cell = u32;
 /// Marks "no cell" (the end effector is in no goal voxel).
 pub const NO_CELL: Cell = u32::MAX;
 
+/// The most goal voxels an anatomy may have: every cell `goal * 320 + triangle` must be a
+/// [`Cell`] below [`NO_CELL`] (13,421,772 goals; the paper's anatomies have ~670).
+pub const MAX_GOALS: usize = (NO_CELL / TRIANGLES as u32) as usize;
+const _: () =
+    assert!((MAX_GOALS as u64 - 1) * TRIANGLES as u64 + (TRIANGLES as u64 - 1) < NO_CELL as u64);
+
 #[inline]
 pub fn cell(goal: u32, triangle: usize) -> Cell {
     goal * TRIANGLES as u32 + triangle as u32

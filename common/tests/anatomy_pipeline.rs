@@ -325,6 +325,14 @@ fn blobs_with_overflowing_lengths_are_errors() {
     let mut b = bytes[..16 + len].to_vec();
     b.extend_from_slice(&bomb);
     assert!(blob_err(&b).contains("does not match the crop"));
+    // No goal voxels: a score would divide by zero. (More than `MAX_GOALS`, which cells
+    // cannot number, meets the same check; a compile-time assertion proves the bound.)
+    let none = with_meta(&bytes, |m| m["goals"] = serde_json::json!([]));
+    assert!(
+        blob_err(&none).contains("0 goal voxels (1 to"),
+        "{}",
+        blob_err(&none)
+    );
 }
 
 /// Preprocessing settings are validated: a crop margin below the tube radius or a reach below

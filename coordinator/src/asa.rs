@@ -173,10 +173,15 @@ impl Asa {
         (next, accept)
     }
 
-    /// Whether the decision at `iteration` changes what later candidates are generated from.
-    pub fn changes_generation(&self, accepted: bool, iteration: u64) -> bool {
-        let ri = self.settings.reanneal_interval;
-        accepted || (ri > 0 && iteration.is_multiple_of(ri))
+    /// Whether a decision (from state `before` to `after`) changes what later candidates are
+    /// generated from: [`Self::candidate`] reads only the current design and the annealing
+    /// offsets, so a decision that leaves their bits alone (a rejection, a re-anneal that had
+    /// too little history or nothing to learn, an acceptance of the current design itself)
+    /// leaves every speculative candidate as it was, and they need not be regenerated.
+    pub fn changes_generation(before: &AsaState, after: &AsaState) -> bool {
+        let bits =
+            |a: &[f64; 3], b: &[f64; 3]| a.iter().zip(b).any(|(x, y)| x.to_bits() != y.to_bits());
+        bits(&before.current, &after.current) || bits(&before.anneal_offset, &after.anneal_offset)
     }
 
     /// Ingber's re-annealing: sensitivities `s_i` from a least-squares linear fit of the
@@ -217,7 +222,13 @@ impl Asa {
             let t_new = (t * smax / si).min(self.settings.t0);
             // Annealing time k' with T(k') = t_new.
             let k_new = libm::pow(libm::log(self.settings.t0 / t_new) / self.c, DIMS);
-            state.anneal_offset[i] = k_new - iteration as f64;
+            // A temperature that underflowed to 0 (long after the schedule's end, or with an
+            // extreme final ratio) has no finite annealing time: that dimension keeps its
+            // offset. An infinite one would be stored as JSON `null`, and the run could not
+            // be resumed while an uninterrupted one went on.
+            if k_new.is_finite() {
+                state.anneal_offset[i] = k_new - iteration as f64;
+            }
         }
         state.history.clear();
     }
@@ -320,5 +331,53 @@ mod tests {
             .map(|i| asa.generating_temperature(&st, i, 51))
             .collect();
         assert!(t[1] > t[0] && t[2] > t[0], "{t:?}");
+    }
+
+    /// A re-anneal whose temperature underflowed keeps a finite offset, so the state
+    /// survives its JSON round trip (an infinite one was stored as `null`: no resume).
+    #[test]
+    fn an_underflowed_temperature_keeps_the_state_resumable() {
+        let asa = Asa::new(AsaSettings::default(), 11);
+        let mut st = asa.initial_state(asa.initial(), 0.0);
+        // Far past the schedule's end every temperature is 0.
+        let i = 1_000_000_000_000;
+        assert_eq!(
+            asa.generating_temperature(&st, 0, i),
+            0.0,
+            "the case in point"
+        );
+        st.history = (0..8)
+            .map(|k| {
+                let k = f64::from(k);
+                ([k, 2.0 * k, 50.0 - k], k / 10.0 + (k * k) / 100.0)
+            })
+            .collect();
+        asa.reanneal(&mut st, i);
+        assert!(st.history.is_empty(), "the re-anneal ran");
+        assert_eq!(st.anneal_offset, [0.0; 3]);
+        let back: AsaState = serde_json::from_str(&serde_json::to_string(&st).unwrap()).unwrap();
+        assert_eq!(back, st);
+    }
+
+    /// Candidates are regenerated exactly when a decision changes what they are drawn from.
+    #[test]
+    fn only_decisions_that_change_generation_regenerate() {
+        let s = AsaSettings {
+            reanneal_interval: 4,
+            ..AsaSettings::default()
+        };
+        let asa = Asa::new(s, 2);
+        let st = asa.initial_state(asa.initial(), 0.5);
+        let c = asa.candidate(&st, 1);
+        let (rejected, accepted) = asa.decide(&st, 1, c, -1e9);
+        assert!(!accepted && !Asa::changes_generation(&st, &rejected));
+        let (taken, accepted) = asa.decide(&st, 1, c, 1.0);
+        assert!(accepted && Asa::changes_generation(&st, &taken));
+        // A re-anneal with too little history (3 of the 8 it needs) changes nothing, and the
+        // candidates drawn from either state are the same.
+        let (noop, _) = asa.decide(&rejected, 4, asa.candidate(&rejected, 4), -1e9);
+        assert_eq!(noop.anneal_offset, [0.0; 3]);
+        assert!(!Asa::changes_generation(&rejected, &noop));
+        assert_eq!(asa.candidate(&rejected, 5), asa.candidate(&noop, 5));
     }
 }

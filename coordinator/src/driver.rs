@@ -53,9 +53,15 @@ pub async fn drive<S: Storage>(
         });
     };
     let result = drive_locked(&hub, &store, &lock, events, on_progress).await;
-    // A lost lock's status is the next holder's to write.
+    // A lost lock's status is the next holder's to write. An iteration conflict means another
+    // coordinator writes the run, so its status is that one's too; any other error is
+    // written only while the lock is still held.
     if let Err(e) = &result
-        && !matches!(e, CoordinatorError::RunLockLost { .. })
+        && !matches!(
+            e,
+            CoordinatorError::RunLockLost { .. } | CoordinatorError::IterationConflict { .. }
+        )
+        && lock.ensure_held().await.is_ok()
     {
         let _ = store
             .set_run_status(hub.run_id, "failed", Some(&e.to_string()))
@@ -107,8 +113,22 @@ async fn drive_locked<S: Storage>(
     // Submissions wait for this (see `Hub::loaded`): a result stored before `decided` and
     // the candidate numbers are known would be marked and numbered wrongly for good.
     hub.loaded.store(true, Ordering::SeqCst);
-    if let Some(s) = &state {
+    if let (Some(s), Some(last)) = (&state, iterations.last()) {
         info!(run = %hub.run_name, iteration = s.iteration, evaluations = known.len(), "resuming");
+        // Status and metrics show the stored run at once, not zeros until the next decision
+        // (which a finished run, served on with `--stay`, never makes).
+        *hub.progress.lock().unwrap() = crate::hub::Progress {
+            iteration: s.iteration,
+            iterations: settings.iterations,
+            best_objective: s.best_value,
+            best_design: s.best,
+            current_design: s.current,
+            temperature: last.temperature,
+            acceptance_temperature: last.acceptance_temperature,
+            evaluations: known.len() as u64,
+            evaluations_per_s: 0.0,
+            accepted: s.accepted,
+        };
     }
     let mut next = state.as_ref().map_or(0, |s| s.iteration + 1);
     let mut window: Vec<Pending> = Vec::new();
@@ -210,7 +230,10 @@ async fn drive_locked<S: Storage>(
                     .unwrap()
                     .insert(i, EvaluationRecord::design_key(&rec.candidate));
             }
-            let regenerate = i == 0 || asa.changes_generation(accepted, i);
+            let regenerate = match &state {
+                None => true,
+                Some(before) => Asa::changes_generation(before, &new_state),
+            };
             if regenerate {
                 let mut sch = hub.scheduler.lock().unwrap();
                 for p in window.drain(..).skip(1) {

@@ -57,4 +57,63 @@ pub enum CoordinatorError {
     },
 }
 
+impl CoordinatorError {
+    /// Whether a driver that stopped with this error has ended its run for good, so that
+    /// workers should be told the run is over. A lost lock, a second coordinator, or a
+    /// database or network failure does not: the run resumes when its coordinator is started
+    /// again (a restart policy does that), and workers told "finished" would have exited and
+    /// left it none.
+    pub fn ends_run(&self) -> bool {
+        match self {
+            Self::JobFailed { .. }
+            | Self::Corrupt(_)
+            | Self::InvalidSetting { .. }
+            | Self::SettingsConflict { .. }
+            | Self::UnknownRun(_)
+            | Self::Model(_)
+            | Self::Worker(_) => true,
+            Self::Database { .. }
+            | Self::Sql(_)
+            | Self::Migration(_)
+            | Self::DatabaseUrl(_)
+            | Self::Transport(_)
+            | Self::Io { .. }
+            | Self::IterationConflict { .. }
+            | Self::RunLocked { .. }
+            | Self::RunLockLost { .. }
+            | Self::NoDatabase { .. } => false,
+        }
+    }
+}
+
 pub type Result<T, E = CoordinatorError> = std::result::Result<T, E>;
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn only_errors_of_the_run_itself_end_it() {
+        let failed = CoordinatorError::JobFailed {
+            job: "j".into(),
+            attempts: 3,
+            error: "boom".into(),
+        };
+        assert!(failed.ends_run());
+        assert!(CoordinatorError::Corrupt("state".into()).ends_run());
+        for e in [
+            CoordinatorError::RunLockLost {
+                run_id: 1,
+                reason: "gone".into(),
+            },
+            CoordinatorError::IterationConflict {
+                run_id: 1,
+                iteration: 2,
+            },
+            CoordinatorError::Sql(sqlx::Error::PoolTimedOut),
+            CoordinatorError::Transport("reset".into()),
+        ] {
+            assert!(!e.ends_run(), "{e}");
+        }
+    }
+}

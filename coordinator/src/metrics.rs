@@ -14,6 +14,21 @@ use tokio::net::TcpListener;
 use crate::error::{CoordinatorError, Result};
 use crate::hub::Hub;
 
+/// A label value in the text format: backslash, double quote and line feed escaped (a run
+/// name may hold any of them, and one unescaped would break every scrape).
+fn label_value(v: &str) -> String {
+    let mut out = String::with_capacity(v.len());
+    for c in v.chars() {
+        match c {
+            '\\' => out.push_str("\\\\"),
+            '"' => out.push_str("\\\""),
+            '\n' => out.push_str("\\n"),
+            c => out.push(c),
+        }
+    }
+    out
+}
+
 /// The metrics text for a hub.
 pub fn render(hub: &Hub) -> String {
     let p = hub.progress.lock().unwrap().clone();
@@ -21,7 +36,7 @@ pub fn render(hub: &Hub) -> String {
         let s = hub.scheduler.lock().unwrap();
         (s.counts(), s.active_workers(), s.active_slots())
     };
-    let run = &hub.run_name;
+    let run = label_value(&hub.run_name);
     let mut out = String::new();
     let mut gauge = |name: &str, help: &str, kind: &str, lines: &[(String, f64)]| {
         let _ = writeln!(out, "# HELP {name} {help}");
@@ -128,4 +143,15 @@ pub async fn serve_metrics(
         let _ = axum::serve(listener, app).await;
     });
     Ok((bound, join))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn label_values_are_escaped() {
+        assert_eq!(label_value("plain-run_1"), "plain-run_1");
+        assert_eq!(label_value("a\"b\\c\nd"), "a\\\"b\\\\c\\nd");
+    }
 }

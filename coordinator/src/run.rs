@@ -41,6 +41,35 @@ impl Default for Timing {
     }
 }
 
+impl Timing {
+    /// Bounds that keep every lease and wait representable (a heartbeat of hours would
+    /// also make a lost worker's job wait that long).
+    pub fn validate(&self) -> Result<()> {
+        let bad = |field: &'static str, reason: &str| {
+            Err(CoordinatorError::InvalidSetting {
+                field,
+                reason: reason.to_string(),
+            })
+        };
+        if !(1..=600_000).contains(&self.heartbeat_ms) {
+            return bad("heartbeat_ms", "must be in 1 ..= 600000 (10 minutes)");
+        }
+        if !(1..=1000).contains(&self.missed_heartbeats) {
+            return bad("missed_heartbeats", "must be in 1 ..= 1000");
+        }
+        if self.max_failures == 0 {
+            return bad("max_failures", "must be at least 1");
+        }
+        if self.lock_wait_ms > 86_400_000 || !(1..=86_400_000).contains(&self.lock_check_ms) {
+            return bad(
+                "lock_wait_ms",
+                "waits must be at most a day (lock_check_ms at least 1)",
+            );
+        }
+        Ok(())
+    }
+}
+
 /// Loads anatomies by name (synthetic-N, manifests, blobs) into `(RunAnatomy, blob)`.
 pub fn resolve_anatomies(names: &[String]) -> Result<Vec<(RunAnatomy, Vec<u8>)>> {
     names
@@ -83,6 +112,19 @@ pub async fn open_run<S: Storage>(
     timing: Timing,
 ) -> Result<(Arc<Hub>, mpsc::UnboundedReceiver<DriverEvent>)> {
     settings.validate()?;
+    timing.validate()?;
+    if settings.budget.step == 0 {
+        tracing::warn!(
+            "budget step 0: every iteration evaluates at the same node budget, so the \
+             optimiser loses the asymptotic guarantee of a growing budget (SPEC section 6)"
+        );
+    }
+    if settings.asa.uniform_probability == 0.0 {
+        tracing::warn!(
+            "uniform probability 0: no uniform candidates, so not every neighbourhood is \
+             sampled infinitely often (SPEC section 6)"
+        );
+    }
     if name.is_empty() || name.len() > 200 {
         return Err(CoordinatorError::InvalidSetting {
             field: "run",

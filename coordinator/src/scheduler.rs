@@ -24,6 +24,9 @@ struct JobEntry {
     last_error: String,
     /// Not needed any more (a discarded speculative candidate).
     cancelled: bool,
+    /// The worker told to drop it (a heartbeat reply listed it as cancelled) while that
+    /// worker may still list it: it must not adopt the job back.
+    dropping: Option<String>,
 }
 
 #[derive(Clone, Debug)]
@@ -180,9 +183,22 @@ impl Scheduler {
     }
 
     /// Adds a job; one that exists only loses its cancellation. (A failed one stays failed:
-    /// the caller asks [`Self::gave_up`] first.)
+    /// the caller asks [`Self::gave_up`] first.) A cancelled lease whose worker was already
+    /// told to drop it goes back to the queue: that worker will not finish it, and waiting
+    /// for the lease to expire would stall the run for the lease timeout. (Should the worker
+    /// still report it, the result is stored like any other; results are idempotent.)
     pub fn enqueue(&mut self, spec: JobSpec, priority: (u64, u32)) {
         if let Some(j) = self.jobs.get_mut(&spec.job_id) {
+            let told = matches!(
+                (&j.state, &j.dropping),
+                (JobState::Leased { worker, .. }, Some(d)) if worker == d
+            );
+            if j.cancelled && told {
+                j.state = JobState::Queued;
+                self.queue.insert((j.priority, spec.job_id.clone()));
+            } else if j.cancelled {
+                j.dropping = None;
+            }
             j.cancelled = false;
             return;
         }
@@ -196,6 +212,7 @@ impl Scheduler {
                 failures: 0,
                 last_error: String::new(),
                 cancelled: false,
+                dropping: None,
             },
         );
     }
@@ -259,6 +276,9 @@ impl Scheduler {
             };
             self.queue.remove(&first);
             let j = self.jobs.get_mut(&first.1).expect("queued jobs exist");
+            if j.dropping.as_deref() == Some(worker) {
+                j.dropping = None;
+            }
             j.state = JobState::Leased {
                 worker: worker.to_string(),
                 deadline,
@@ -279,6 +299,12 @@ impl Scheduler {
         self.release_cancelled(worker, jobs);
         for id in jobs {
             match self.jobs.get_mut(id) {
+                Some(j) if j.dropping.as_deref() == Some(worker) && !j.cancelled => {
+                    // Told to drop it and queued again since: the worker is stopping it, so
+                    // it is not adopted back (it would sit leased to a worker that runs
+                    // nothing until the lease expired); the reminder is harmless.
+                    out.cancelled.push(id.clone());
+                }
                 Some(j) => {
                     match &mut j.state {
                         JobState::Leased {
@@ -296,6 +322,11 @@ impl Scheduler {
                         _ => {}
                     }
                     if j.cancelled || matches!(j.state, JobState::Done | JobState::Failed) {
+                        if j.cancelled
+                            && matches!(&j.state, JobState::Leased { worker: w, .. } if w == worker)
+                        {
+                            j.dropping = Some(worker.to_string());
+                        }
                         out.cancelled.push(id.clone());
                     }
                 }
@@ -322,6 +353,11 @@ impl Scheduler {
             .collect();
         for id in &released {
             self.jobs.remove(id);
+        }
+        for (id, j) in self.jobs.iter_mut() {
+            if j.dropping.as_deref() == Some(worker) && !running.contains(id) {
+                j.dropping = None;
+            }
         }
     }
 
@@ -526,6 +562,59 @@ mod tests {
         s.enqueue(job("z"), (3, 0));
         s.cancel("z");
         assert_eq!(s.counts().queued, 0);
+    }
+
+    #[test]
+    fn a_cancelled_job_enqueued_again_after_its_worker_was_told_is_leased_at_once() {
+        let mut s = Scheduler::new(Duration::from_secs(60), 2);
+        let a = s.register("a", 1, 2);
+        let b = s.register("b", 1, 1);
+        s.enqueue(job("x"), (1, 0));
+        assert_eq!(s.lease(&a, 1).len(), 1);
+        s.cancel("x");
+        assert_eq!(
+            s.heartbeat(&a, &["x".to_string()]).cancelled,
+            vec!["x".to_string()]
+        );
+        // Regenerated identically before `a`'s next heartbeat: `a` is dropping it, so it
+        // is queued again instead of waiting 60 s for the lease to expire.
+        s.enqueue(job("x"), (1, 0));
+        assert_eq!(s.counts().queued, 1);
+        // `a` has not stopped it yet and still lists it: it is reminded, not given it back.
+        let h = s.heartbeat(&a, &["x".to_string()]);
+        assert_eq!((h.cancelled, h.adopted), (vec!["x".to_string()], 0));
+        assert_eq!(s.counts().queued, 1);
+        assert_eq!(s.lease(&b, 1)[0].job_id, "x");
+        assert_eq!(
+            s.heartbeat(&a, &["x".to_string()]).cancelled,
+            vec!["x".to_string()],
+            "leased to b now"
+        );
+        assert!(s.heartbeat(&a, &[]).cancelled.is_empty());
+        assert!(s.heartbeat(&b, &["x".to_string()]).cancelled.is_empty());
+        assert!(s.complete("x"));
+        // Cancelled but not yet told: its worker keeps it, and nothing is queued twice.
+        s.enqueue(job("y"), (2, 0));
+        assert_eq!(s.lease(&a, 1).len(), 1);
+        s.cancel("y");
+        s.enqueue(job("y"), (2, 0));
+        assert_eq!(s.counts().queued, 0);
+        assert!(s.heartbeat(&a, &["y".to_string()]).cancelled.is_empty());
+        assert!(s.complete("y"));
+        // Told, queued again, and leased back by the same worker once it stopped: its own
+        // lease now, extended by its heartbeats.
+        s.enqueue(job("z"), (3, 0));
+        assert_eq!(s.lease(&a, 1).len(), 1);
+        s.cancel("z");
+        assert_eq!(s.heartbeat(&a, &["z".to_string()]).cancelled.len(), 1);
+        s.enqueue(job("z"), (3, 0));
+        assert_eq!(s.lease(&a, 1)[0].job_id, "z");
+        assert!(s.heartbeat(&a, &["z".to_string()]).cancelled.is_empty());
+        assert!(
+            s.expire(Instant::now() + Duration::from_secs(30))
+                .is_empty()
+        );
+        assert!(s.complete("z"));
     }
 
     #[test]

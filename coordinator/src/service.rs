@@ -283,6 +283,10 @@ impl<S: Storage> Coordinator for CoordinatorService<S> {
                     submitted = rec.rvdsa_sr,
                     "a second result for a job differs from the stored one: the evaluation is not deterministic"
                 );
+                // The stored row stays authoritative, and the job is done: the driver must
+                // hear of it even if the first submission's event was lost, or it would wait
+                // for the job forever.
+                let _ = hub.events.send(DriverEvent::Evaluated(old));
                 Err(Status::failed_precondition(
                     "a different result for this job is stored; evaluations must be deterministic",
                 ))

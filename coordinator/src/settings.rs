@@ -43,6 +43,9 @@ impl Default for AsaSettings {
     }
 }
 
+/// The most design iterations a run may ask for (2^32).
+pub const MAX_ITERATIONS: u64 = 1 << 32;
+
 /// Node budget per iteration: `initial + step * iteration` (non-decreasing, unbounded).
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -118,6 +121,14 @@ impl RunSettings {
         }
         if self.budget.initial == 0 {
             return bad("initial_budget", "must be at least 1");
+        }
+        // Far beyond any run (4,000 iterations take 100 hours), and small enough that
+        // iteration counts, progress totals and `iteration + 1` never overflow.
+        if self.iterations > MAX_ITERATIONS {
+            return Err(CoordinatorError::InvalidSetting {
+                field: "iterations",
+                reason: format!("{} is above the limit of {MAX_ITERATIONS}", self.iterations),
+            });
         }
         // Every job's budget must be one the evaluator accepts, up to the last iteration (a
         // resumed run is validated again with its new count), rather than the run failing

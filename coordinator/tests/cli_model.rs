@@ -127,6 +127,17 @@ fn fk_rejects_bad_input_with_one_line() {
             "--q",
             "0,0,0,0,0,0",
         ],
+        vec![
+            "fk",
+            "--arm",
+            "left",
+            "--design",
+            "20,30,40",
+            "--q",
+            "0,0,0,0,0,0",
+            "--centerline",
+            "1e-9",
+        ],
     ] {
         let (code, out, err) = dexopt(&args);
         assert_ne!(code, 0, "{args:?} succeeded: {out}");

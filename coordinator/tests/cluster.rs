@@ -387,6 +387,24 @@ async fn workers_exit_when_the_coordinator_stops_after_the_run() {
             .unwrap();
     }
     no_evaluation_missing_or_duplicated(&*c.store).await;
+    // Opened again (a coordinator served on after the run, or rescheduled), the finished run
+    // shows its stored progress at once: it decides nothing more that would fill it in.
+    let (s, blobs) = settings(4);
+    let (hub, events) = open_run(&*c.store, "t", s, blobs, Timing::default())
+        .await
+        .unwrap();
+    let again = drive(hub.clone(), c.store.clone(), events, None)
+        .await
+        .unwrap();
+    assert_eq!(again, state);
+    let p = hub.progress.lock().unwrap().clone();
+    assert_eq!((p.iteration, p.iterations), (4, 4));
+    assert_eq!(
+        (p.best_objective, p.best_design),
+        (state.best_value, state.best)
+    );
+    assert_eq!(p.accepted, state.accepted);
+    assert!(p.evaluations >= 5, "{p:?}");
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 4)]

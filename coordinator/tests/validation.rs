@@ -297,6 +297,26 @@ async fn bad_and_unauthenticated_requests_are_refused() {
         Code::FailedPrecondition
     );
     assert_eq!(store.evaluations(hub.run_id).await.unwrap().len(), 1);
+    // The refused one still tells the driver of the stored row: the job is done now, and if
+    // the first submission's event was lost the driver would otherwise wait for it forever.
+    let mut evaluated = Vec::new();
+    while let Ok(ev) = events.try_recv() {
+        if let dexopt_coordinator::hub::DriverEvent::Evaluated(e) = ev {
+            evaluated.push((e.iteration, e.rvdsa_sr));
+        }
+    }
+    assert_eq!(
+        evaluated,
+        vec![(0, 0.5)],
+        "the stored score, not the refused one"
+    );
+    // Postgres text cannot hold NUL (SQLite can): refused the same way on both backends.
+    let mut nul = good.clone();
+    nul.result_json = "{\"x\":\"\0\"}".into();
+    assert_eq!(
+        c.submit_result(nul).await.unwrap_err().code(),
+        Code::InvalidArgument
+    );
 
     // Failure reports for unknown jobs.
     assert_eq!(

@@ -253,6 +253,17 @@ impl TryFrom<pb::SubmitRequest> for SubmittedResult {
         if r.result_json.len() > MAX_RESULT_JSON {
             return Err(invalid("result_json", "too large"));
         }
+        // Postgres text cannot hold NUL (SQLite can): refused here, so both backends store
+        // the same rows and a client is told why instead of retrying a storage error.
+        for (field, v) in [
+            ("worker_id", &r.worker_id),
+            ("job_id", &r.job_id),
+            ("result_json", &r.result_json),
+        ] {
+            if v.contains('\0') {
+                return Err(invalid(field, "contains a NUL character"));
+            }
+        }
         Ok(Self {
             worker_id: r.worker_id,
             job_id: r.job_id,
@@ -346,6 +357,49 @@ impl<'a> Summary<'a> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    fn request() -> pb::SubmitRequest {
+        let arm = |name: &str| pb::ArmScore {
+            arm: name.into(),
+            rvdsa_sr: 0.5,
+            voxel_coverage: 0.25,
+            ..Default::default()
+        };
+        pb::SubmitRequest {
+            worker_id: "w".into(),
+            job_id: "j".into(),
+            design: Some(pb::Design {
+                d1: 20.0,
+                d2: 20.0,
+                d3: 30.0,
+            }),
+            anatomy_hash: "0".repeat(64),
+            budget: 1,
+            seed: 1,
+            rvdsa_sr: 0.5,
+            voxel_coverage: 0.25,
+            arms: vec![arm("left"), arm("right")],
+            elapsed_s: 0.0,
+            result_json: "{}".into(),
+        }
+    }
+
+    #[test]
+    fn nul_characters_are_refused_in_stored_strings() {
+        assert!(SubmittedResult::try_from(request()).is_ok());
+        let cases: [fn(&mut pb::SubmitRequest); 3] = [
+            |r| r.worker_id = "w\0".into(),
+            |r| r.job_id = "j\0x".into(),
+            |r| r.result_json = "{\"a\":\"\0\"}".into(),
+        ];
+        for (case, field) in cases.iter().zip(["worker_id", "job_id", "result_json"]) {
+            let mut r = request();
+            case(&mut r);
+            let e = SubmittedResult::try_from(r).unwrap_err();
+            assert_eq!(e.code(), tonic::Code::InvalidArgument);
+            assert!(e.message().contains(field), "{}", e.message());
+        }
+    }
 
     /// A signed zero is stored as +0.0: SQLite would return -0.0 as +0.0, so a resubmitted
     /// duplicate would differ from the stored row on one backend only.

@@ -25,8 +25,11 @@ pub struct EvalRequest {
     pub objective: Objective,
 }
 
-/// The largest node budget an evaluation accepts (2^40: years of one machine's work).
-pub const MAX_BUDGET: u64 = 1 << 40;
+/// The largest node budget an evaluation accepts (2^31 - 1 per arm, a roadmap of ~480 GB):
+/// node ids are `u32` with the top bit marking a node of the current batch, and a roadmap
+/// holds at most `budget + 1` nodes, so every id stays below that bit.
+pub const MAX_BUDGET: u64 = crate::planner::BATCH as u64 - 1;
+const _: () = assert!(MAX_BUDGET < crate::planner::BATCH as u64 && MAX_BUDGET < u32::MAX as u64);
 
 impl EvalRequest {
     pub fn validate(&self) -> Result<()> {
@@ -229,6 +232,24 @@ mod tests {
             assert!(c.windows(2).all(|w| w[0] < w[1]), "{budget}: {c:?}");
             assert_eq!(*c.last().unwrap(), budget);
             assert_eq!(c.len() as u64, budget.min(20));
+        }
+    }
+
+    /// Node ids are `u32` with a batch bit: a budget that could reach it is refused.
+    #[test]
+    fn budgets_that_node_ids_cannot_hold_are_refused() {
+        let mut r = EvalRequest {
+            design: Design::new([20.0, 20.0, 30.0]).unwrap(),
+            budget: MAX_BUDGET,
+            seed: 1,
+            planner: PlannerSettings::default(),
+            objective: Objective::Rvdsa,
+        };
+        assert!(r.validate().is_ok());
+        for budget in [1 << 31, 1 << 32, u64::MAX] {
+            r.budget = budget;
+            let e = r.validate().unwrap_err().to_string();
+            assert!(e.contains("budget"), "{e}");
         }
     }
 }

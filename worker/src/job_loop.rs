@@ -85,11 +85,20 @@ pub fn client(coordinator: &str, token: &str, tls_ca: Option<&[u8]>) -> Result<C
         .tcp_nodelay(true)
         .http2_keep_alive_interval(Duration::from_secs(20));
     if coordinator.starts_with("https://") {
-        let mut tls = ClientTlsConfig::new();
-        if let Some(ca) = tls_ca {
-            tls = tls.ca_certificate(Certificate::from_pem(ca));
-        }
+        // This build trusts no system roots (tonic's `tls-ring` only): without the CA no
+        // certificate could be verified, and every call would fail as `Unavailable`, which
+        // looks like a coordinator that is merely down.
+        let ca = tls_ca.ok_or_else(|| {
+            bad(format!(
+                "'{coordinator}' is https: give the CA that signed its certificate (--tls-ca)"
+            ))
+        })?;
+        let tls = ClientTlsConfig::new().ca_certificate(Certificate::from_pem(ca));
         ep = ep.tls_config(tls).map_err(|e| bad(e.to_string()))?;
+    } else if tls_ca.is_some() {
+        return Err(bad(format!(
+            "'{coordinator}' is not https, but a TLS CA was given"
+        )));
     }
     let channel = ep.connect_lazy();
     Ok(
@@ -120,7 +129,9 @@ struct Shared {
     worker_id: Mutex<String>,
     /// The jobs held, each with the flag that cancels its evaluation.
     held: Mutex<HashMap<String, Arc<AtomicBool>>>,
-    anatomies: tokio::sync::Mutex<HashMap<String, Arc<Environment>>>,
+    /// Prepared anatomies by content hash, least recently used first, at most
+    /// [`MAX_CACHED_ANATOMIES`] (a worker that stays up serves run after run).
+    anatomies: tokio::sync::Mutex<Vec<(String, Arc<Environment>)>>,
     pools: Vec<Arc<rayon::ThreadPool>>,
     free_pools: Mutex<Vec<usize>>,
     /// Anatomy preprocessing runs here, on the worker's `--threads`, not on rayon's global
@@ -128,6 +139,9 @@ struct Shared {
     prepare_pool: Arc<rayon::ThreadPool>,
     /// Held while registering, so the job loop and the heartbeats register once between them.
     registering: tokio::sync::Mutex<()>,
+    /// The heartbeat interval the coordinator last asked for (a restarted one may ask for
+    /// another: its leases expire by its own interval).
+    heartbeat_ms: std::sync::atomic::AtomicU64,
 }
 
 impl Shared {
@@ -136,6 +150,39 @@ impl Shared {
         for cancel in self.held.lock().unwrap().values() {
             cancel.store(true, Ordering::Relaxed);
         }
+    }
+
+    /// Takes a leased job into `held`, with the flag that cancels it; `None` if the same job
+    /// already runs here and is not cancelled (a restarted coordinator re-created it and this
+    /// worker leased it before its heartbeat adopted the one in flight): it is kept, and its
+    /// heartbeats hold the new lease. A cancelled one that is still stopping is replaced.
+    fn hold(&self, job_id: &str) -> Option<Arc<AtomicBool>> {
+        let mut held = self.held.lock().unwrap();
+        if held.get(job_id).is_some_and(|c| !c.load(Ordering::Relaxed)) {
+            return None;
+        }
+        let cancel = Arc::new(AtomicBool::new(false));
+        held.insert(job_id.to_string(), cancel.clone());
+        Some(cancel)
+    }
+
+    /// Ends a job's entry in `held`, if it is still this task's (a replaced one is not).
+    fn release(&self, job_id: &str, cancel: &Arc<AtomicBool>) {
+        let mut held = self.held.lock().unwrap();
+        if held.get(job_id).is_some_and(|c| Arc::ptr_eq(c, cancel)) {
+            held.remove(job_id);
+        }
+    }
+}
+
+/// Cancels every evaluation held when the job loop ends, on every path (an error included):
+/// evaluations run on blocking threads, which neither dropping their tasks nor the runtime's
+/// shutdown stops, so an exiting worker would otherwise burn its cores on unwanted results.
+struct CancelOnDrop(Arc<Shared>);
+
+impl Drop for CancelOnDrop {
+    fn drop(&mut self) {
+        self.0.cancel_held();
     }
 }
 
@@ -161,6 +208,10 @@ fn transient(s: &Status) -> bool {
 /// coordinator's speculation window, whose rest is dropped at every acceptance, and more
 /// roadmaps in memory (docs/DEPLOY.md, "Sizing").
 pub const THREADS_PER_JOB: usize = 16;
+
+/// Prepared anatomies a worker keeps (each tens of MB): more than a run's usual handful, so a
+/// run never prepares one twice, while a worker that stays up for run after run stays bounded.
+pub const MAX_CACHED_ANATOMIES: usize = 16;
 
 /// The most jobs a worker may hold (the coordinator refuses more slots).
 pub const MAX_JOBS: usize = 1024;
@@ -197,23 +248,37 @@ pub async fn run_worker(
         client: client(&cfg.coordinator, &cfg.token, cfg.tls_ca.as_deref())?,
         worker_id: Mutex::new(String::new()),
         held: Mutex::new(HashMap::new()),
-        anatomies: tokio::sync::Mutex::new(HashMap::new()),
+        anatomies: tokio::sync::Mutex::new(Vec::new()),
         pools,
         free_pools: Mutex::new((0..slots).collect()),
         prepare_pool,
         registering: tokio::sync::Mutex::new(()),
+        heartbeat_ms: std::sync::atomic::AtomicU64::new(2_000),
     });
-    let heartbeat_ms = register(&shared, &cfg, &mut shutdown).await?;
+    let _cancel_on_exit = CancelOnDrop(shared.clone());
+    // The liveness file is kept fresh while the first registration waits for a coordinator
+    // that is slow to come up (the heartbeat loop takes over once registered).
+    let first_ticks = cfg.alive_file.clone().map(|f| {
+        AbortOnDrop(tokio::spawn(async move {
+            let mut tick = tokio::time::interval(Duration::from_secs(2));
+            loop {
+                tick.tick().await;
+                touch_alive(&f);
+            }
+        }))
+    });
+    register(&shared, &cfg, &mut shutdown).await?;
+    drop(first_ticks);
     // Aborted when this future is dropped: a killed worker stops heartbeating at once.
     let _heartbeats = AbortOnDrop(tokio::spawn(heartbeat_loop(
         shared.clone(),
         cfg.clone(),
-        heartbeat_ms,
         shutdown.clone(),
     )));
     let mut running: JoinSet<JobOutcome> = JoinSet::new();
     let mut summary = WorkerSummary::default();
     let mut backoff = Duration::from_millis(100);
+    let mut unreachable = Unreachable::default();
     // Whether the last lease reply said the run is over. Kept across polls: a coordinator that
     // has told every worker may stop serving before a worker polls again.
     let mut run_over = false;
@@ -232,6 +297,7 @@ pub async fn run_worker(
             match shared.client.clone().lease_jobs(req).await {
                 Ok(resp) => {
                     backoff = Duration::from_millis(100);
+                    unreachable = Unreachable::default();
                     let resp = resp.into_inner();
                     run_over = resp.finished;
                     if run_over {
@@ -242,15 +308,12 @@ pub async fn run_worker(
                     for job in resp.jobs {
                         let id = job.job_id.clone();
                         match JobSpec::try_from(job) {
-                            Ok(spec) => {
-                                let cancel = Arc::new(AtomicBool::new(false));
-                                shared
-                                    .held
-                                    .lock()
-                                    .unwrap()
-                                    .insert(spec.job_id.clone(), cancel.clone());
-                                running.spawn(run_job(shared.clone(), spec, cancel));
-                            }
+                            Ok(spec) => match shared.hold(&spec.job_id) {
+                                Some(cancel) => {
+                                    running.spawn(run_job(shared.clone(), spec, cancel));
+                                }
+                                None => debug!(job = %id, "already running here; kept"),
+                            },
                             Err(e) => {
                                 warn!(job = %id, error = %e, "refusing a malformed job");
                                 report_failure(&shared, &id, &e.to_string()).await;
@@ -263,7 +326,7 @@ pub async fn run_worker(
                     continue;
                 }
                 Err(s) if transient(&s) => {
-                    debug!(error = %s, "coordinator unreachable; retrying");
+                    unreachable.note(&s);
                     wait = backoff;
                     backoff = (backoff * 2).min(Duration::from_secs(5));
                 }
@@ -294,7 +357,8 @@ pub async fn run_worker(
                 }
             }
             _ = tokio::time::sleep(wait), if free > 0 || running.is_empty() => {}
-            _ = shutdown.changed() => {}
+            // (A dropped sender is a shutdown too: waiting on it again would spin.)
+            changed = shutdown.changed() => if changed.is_err() { break },
         }
     }
     // The evaluations run on blocking threads, which aborting their tasks does not stop.
@@ -311,12 +375,48 @@ impl Drop for AbortOnDrop {
     }
 }
 
+/// Says, at `warn`, that the coordinator has been unreachable for a while, and why (a TLS or
+/// address mistake looks like this too), then again every minute; the retries themselves log
+/// at `debug`.
+struct Unreachable {
+    since: std::time::Instant,
+    next_warning: Duration,
+}
+
+impl Default for Unreachable {
+    fn default() -> Self {
+        Self {
+            since: std::time::Instant::now(),
+            next_warning: Duration::from_secs(30),
+        }
+    }
+}
+
+impl Unreachable {
+    fn note(&mut self, s: &Status) {
+        let waited = self.since.elapsed();
+        if waited >= self.next_warning {
+            warn!(error = %s, waited_s = waited.as_secs(), "coordinator unreachable; still retrying");
+            self.next_warning = waited + Duration::from_secs(60);
+        } else {
+            debug!(error = %s, "coordinator unreachable; retrying");
+        }
+    }
+}
+
+fn touch_alive(f: &std::path::Path) {
+    let _ = std::fs::write(f, format!("{:?}\n", std::time::SystemTime::now()));
+}
+
+/// Registers (waiting for a coordinator that is not up yet) and takes the heartbeat interval
+/// it asks for.
 async fn register(
     shared: &Shared,
     cfg: &WorkerConfig,
     shutdown: &mut watch::Receiver<bool>,
-) -> Result<u64> {
+) -> Result<()> {
     let mut backoff = Duration::from_millis(100);
+    let mut unreachable = Unreachable::default();
     loop {
         let req = pb::RegisterRequest {
             name: cfg.name.clone(),
@@ -327,17 +427,20 @@ async fn register(
         match shared.client.clone().register(req).await {
             Ok(r) => {
                 let r = r.into_inner();
-                info!(worker = %r.worker_id, "registered");
+                info!(worker = %r.worker_id, heartbeat_ms = r.heartbeat_ms, "registered");
                 *shared.worker_id.lock().unwrap() = r.worker_id;
-                return Ok(r.heartbeat_ms.max(100));
+                shared
+                    .heartbeat_ms
+                    .store(r.heartbeat_ms.clamp(100, 600_000), Ordering::Relaxed);
+                return Ok(());
             }
             Err(s) if transient(&s) => {
-                debug!(error = %s, "coordinator not reachable yet");
-                tokio::select! {
-                    _ = tokio::time::sleep(backoff) => {}
-                    _ = shutdown.changed() => {}
-                }
-                if *shutdown.borrow() {
+                unreachable.note(&s);
+                let dropped = tokio::select! {
+                    _ = tokio::time::sleep(backoff) => false,
+                    changed = shutdown.changed() => changed.is_err(),
+                };
+                if dropped || *shutdown.borrow() {
                     return Err(WorkerError::InvalidSetting {
                         field: "coordinator",
                         reason: "shut down before registering".into(),
@@ -368,15 +471,15 @@ async fn reregister(
         return Ok(());
     }
     info!("coordinator does not know this worker (restarted?); registering again");
-    register(shared, cfg, shutdown).await.map(|_| ())
+    register(shared, cfg, shutdown).await
 }
 
 async fn heartbeat_loop(
     shared: Arc<Shared>,
     cfg: WorkerConfig,
-    every_ms: u64,
     mut shutdown: watch::Receiver<bool>,
 ) {
+    let mut every_ms = shared.heartbeat_ms.load(Ordering::Relaxed);
     let mut tick = tokio::time::interval(Duration::from_millis(every_ms));
     // Registration retries while the coordinator is unreachable; on its own task, so that the
     // ticks (and the liveness file) go on meanwhile.
@@ -387,7 +490,14 @@ async fn heartbeat_loop(
             _ = shutdown.changed() => return,
         }
         if let Some(f) = &cfg.alive_file {
-            let _ = std::fs::write(f, format!("{:?}\n", std::time::SystemTime::now()));
+            touch_alive(f);
+        }
+        // A coordinator registered with since may want another interval.
+        let want = shared.heartbeat_ms.load(Ordering::Relaxed);
+        if want != every_ms {
+            every_ms = want;
+            tick = tokio::time::interval(Duration::from_millis(every_ms));
+            tick.tick().await;
         }
         let jobs: Vec<String> = shared.held.lock().unwrap().keys().cloned().collect();
         if jobs.is_empty() {
@@ -447,8 +557,11 @@ async fn environment(
     cancel: &AtomicBool,
 ) -> std::result::Result<Arc<Environment>, String> {
     let mut cache = shared.anatomies.lock().await;
-    if let Some(e) = cache.get(hash) {
-        return Ok(e.clone());
+    if let Some(i) = cache.iter().position(|(h, _)| h == hash) {
+        let hit = cache.remove(i);
+        let env = hit.1.clone();
+        cache.push(hit);
+        return Ok(env);
     }
     let mut backoff = Duration::from_millis(100);
     let bytes = loop {
@@ -478,7 +591,11 @@ async fn environment(
     })
     .await
     .map_err(|e| e.to_string())??;
-    cache.insert(hash.to_string(), env.clone());
+    cache.push((hash.to_string(), env.clone()));
+    if cache.len() > MAX_CACHED_ANATOMIES {
+        // (Jobs still running on it keep their own reference.)
+        cache.remove(0);
+    }
     Ok(env)
 }
 
@@ -568,7 +685,7 @@ async fn run_job(shared: Arc<Shared>, job: JobSpec, cancel: Arc<AtomicBool>) -> 
         Ok(Err(e)) => failed(&shared, &job.job_id, &e.to_string()).await,
         Err(e) => failed(&shared, &job.job_id, &e).await,
     };
-    shared.held.lock().unwrap().remove(&job.job_id);
+    shared.release(&job.job_id, &cancel);
     outcome
 }
 
@@ -581,6 +698,56 @@ async fn failed(shared: &Shared, job_id: &str, error: &str) -> JobOutcome {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    fn shared() -> Shared {
+        Shared {
+            client: client("http://127.0.0.1:1", "t", None).unwrap(),
+            worker_id: Mutex::new(String::new()),
+            held: Mutex::new(HashMap::new()),
+            anatomies: tokio::sync::Mutex::new(Vec::new()),
+            pools: Vec::new(),
+            free_pools: Mutex::new(Vec::new()),
+            prepare_pool: Arc::new(thread_pool(1).unwrap()),
+            registering: tokio::sync::Mutex::new(()),
+            heartbeat_ms: std::sync::atomic::AtomicU64::new(2_000),
+        }
+    }
+
+    /// A job leased again while it runs here is kept, not run twice; one leased again while
+    /// its cancelled predecessor is still stopping replaces it, and the predecessor's end
+    /// does not remove the new entry (whose heartbeats hold the new lease).
+    #[tokio::test]
+    async fn a_job_leased_twice_is_held_once() {
+        let s = shared();
+        let first = s.hold("x").unwrap();
+        assert!(s.hold("x").is_none(), "running and wanted: kept");
+        first.store(true, Ordering::Relaxed);
+        let second = s.hold("x").unwrap();
+        assert!(!Arc::ptr_eq(&first, &second));
+        s.release("x", &first);
+        assert!(
+            s.held.lock().unwrap().contains_key("x"),
+            "the new entry stays"
+        );
+        s.cancel_held();
+        assert!(second.load(Ordering::Relaxed));
+        s.release("x", &second);
+        assert!(s.held.lock().unwrap().is_empty());
+    }
+
+    #[tokio::test]
+    async fn https_needs_its_ca_and_http_takes_none() {
+        let e = client("https://127.0.0.1:1", "t", None)
+            .err()
+            .unwrap()
+            .to_string();
+        assert!(e.contains("--tls-ca"), "{e}");
+        let e = client("http://127.0.0.1:1", "t", Some(b"pem"))
+            .err()
+            .unwrap()
+            .to_string();
+        assert!(e.contains("not https"), "{e}");
+    }
 
     #[test]
     fn threads_are_split_evenly_between_jobs() {

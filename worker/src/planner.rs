@@ -48,7 +48,7 @@ const NONE: u32 = u32::MAX;
 
 /// Marks a neighbour that is a node of the current batch (flat index of the batch's free
 /// nodes) rather than a frozen roadmap node.
-const BATCH: u32 = 1 << 31;
+pub(crate) const BATCH: u32 = 1 << 31;
 
 /// Neighbours found before the rest are sought only outside the start component, and the
 /// most frozen nodes outside it for which that is done (docs/MODEL.md, "Neighbour search").

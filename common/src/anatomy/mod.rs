@@ -255,6 +255,13 @@ impl Anatomy {
             settings: meta.settings,
             hash: meta.hash,
         };
+        if a.goals.is_empty() || a.goals.len() > crate::coverage::MAX_GOALS {
+            return Err(bad(format!(
+                "{} goal voxels (1 to {} are possible)",
+                a.goals.len(),
+                crate::coverage::MAX_GOALS
+            )));
+        }
         let h = a.compute_hash();
         if h != a.hash {
             return Err(bad(format!(

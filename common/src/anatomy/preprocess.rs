@@ -128,6 +128,16 @@ pub fn preprocess(
     if goal_idx.is_empty() {
         return Err(ModelError::PolypUnreachable);
     }
+    if goal_idx.len() > crate::coverage::MAX_GOALS {
+        return Err(ModelError::Preprocess {
+            reason: format!(
+                "{} goal voxels (lumen next to the polyp) are more than the {} an anatomy can \
+                 hold; check the polyp label",
+                goal_idx.len(),
+                crate::coverage::MAX_GOALS
+            ),
+        });
+    }
     let polyp_idx: Vec<usize> = (0..n).filter(|&i| cls[i] == POLYP).collect();
     let target_count = target.iter().filter(|&&t| t).count();
     let centroid = |idx: &mut dyn Iterator<Item = usize>| {

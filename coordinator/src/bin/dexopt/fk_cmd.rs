@@ -34,9 +34,10 @@ pub fn run(a: FkArgs) -> Result<()> {
     let ray = kin.tip_ray(&q);
     let mut out = serde_json::json!({ "tip": ray.tip, "tangent": ray.tangent });
     if let Some(step) = a.centerline {
+        // (At most ~154,000 points along the robot's 153.5 mm; finer would only exhaust memory.)
         anyhow::ensure!(
-            step.is_finite() && step > 0.0,
-            "--centerline step must be positive"
+            step.is_finite() && step >= 1e-3,
+            "--centerline step must be at least 0.001 mm, got {step}"
         );
         let mut pts = Vec::new();
         kin.shape(&q).centerline(step, &mut pts);

@@ -100,6 +100,37 @@ pub struct OptimizeArgs {
     quiet: bool,
 }
 
+/// Resolves at the next SIGINT or SIGTERM. `docker stop` and a pod's deletion send SIGTERM,
+/// and a process that is PID 1 in its container (as `dexopt` is, its image's entrypoint)
+/// ignores a signal it has no handler for, so both are handled.
+async fn stop_signal() {
+    #[cfg(unix)]
+    {
+        use tokio::signal::unix::{SignalKind, signal};
+        if let Ok(mut term) = signal(SignalKind::terminate()) {
+            tokio::select! {
+                _ = tokio::signal::ctrl_c() => {}
+                _ = term.recv() => {}
+            }
+            return;
+        }
+    }
+    let _ = tokio::signal::ctrl_c().await;
+}
+
+/// A coordinator stops at once on SIGINT or SIGTERM: every evaluation and decision is
+/// committed as it arrives (the design survives SIGKILL, which the crash tests use), so there
+/// is nothing to flush, and the same command resumes the run.
+fn exit_on_stop_signal() {
+    tokio::spawn(async {
+        stop_signal().await;
+        tracing::warn!(
+            "signal: the coordinator exits; the stored run is kept, and the same command resumes it"
+        );
+        std::process::exit(143);
+    });
+}
+
 pub fn runtime() -> Result<tokio::runtime::Runtime> {
     Ok(tokio::runtime::Builder::new_multi_thread()
         .worker_threads(2)
@@ -228,7 +259,8 @@ pub struct CoordinatorArgs {
     #[arg(long, env = "DEXOPT_METRICS_LISTEN")]
     metrics_listen: Option<SocketAddr>,
     /// Heartbeat interval requested from workers, ms (leases expire after three misses).
-    #[arg(long, env = "DEXOPT_HEARTBEAT_MS", default_value_t = 2000)]
+    #[arg(long, env = "DEXOPT_HEARTBEAT_MS", default_value_t = 2000,
+          value_parser = clap::value_parser!(u64).range(50..=600_000))]
     heartbeat_ms: u64,
     /// Keep serving status and metrics after the run is over (for long-lived services).
     #[arg(long, env = "DEXOPT_STAY")]
@@ -244,10 +276,11 @@ pub fn run_coordinator(a: CoordinatorArgs) -> Result<()> {
     };
     let (settings, blobs) = a.run.settings()?;
     let timing = Timing {
-        heartbeat_ms: a.heartbeat_ms.max(50),
+        heartbeat_ms: a.heartbeat_ms,
         ..Timing::default()
     };
     runtime()?.block_on(async move {
+        exit_on_stop_signal();
         let store = Arc::new(AnyStore::connect(&a.run.db).await?);
         let (hub, events) = open_run(&*store, &a.run.run, settings, blobs, timing).await?;
         let server = serve(
@@ -269,8 +302,17 @@ pub fn run_coordinator(a: CoordinatorArgs) -> Result<()> {
         tracing::info!(run = %a.run.run, addr = %server.addr, "coordinator serving");
         // (A failed run's status is written by the driver, under the run's lock.)
         let result = drive(hub.clone(), store.clone(), events, None).await;
+        if let Err(e) = &result
+            && !e.ends_run()
+        {
+            // The run goes on when this coordinator is started again: its workers keep
+            // retrying (and keep their jobs in flight), so they must not hear "finished".
+            tracing::error!(error = %e, "the coordinator stops; start it again to resume the run");
+            server.stop().await;
+            return Err(result.unwrap_err().into());
+        }
         if result.is_err() {
-            // A failed run is over too: workers should stop, not wait for a retry.
+            // A run that failed for good is over too: workers should stop, not wait.
             hub.finished
                 .store(true, std::sync::atomic::Ordering::SeqCst);
             hub.scheduler.lock().unwrap().cancel_all();
@@ -354,8 +396,11 @@ pub fn run_worker_cmd(a: WorkerArgs) -> Result<()> {
     runtime()?.block_on(async move {
         let (tx, rx) = tokio::sync::watch::channel(false);
         tokio::spawn(async move {
-            let _ = tokio::signal::ctrl_c().await;
+            stop_signal().await;
+            tracing::info!("stopping: jobs in flight are dropped (a second signal exits at once)");
             let _ = tx.send(true);
+            stop_signal().await;
+            std::process::exit(130);
         });
         let s = run_worker(cfg, rx).await?;
         tracing::info!(done = s.jobs_done, failed = s.jobs_failed, "worker stopped");
@@ -462,9 +507,13 @@ pub fn run_runs(cmd: RunsCmd) -> Result<()> {
 
 #[derive(Args)]
 pub struct HealthArgs {
-    /// gRPC health check of a coordinator (http://HOST:PORT); exits 0 when it is serving.
+    /// gRPC health check of a coordinator (http://HOST:PORT, or https:// with --tls-ca); exits
+    /// 0 when it is serving.
     #[arg(long)]
     url: Option<String>,
+    /// PEM of the CA that signed the coordinator's certificate (for an https URL).
+    #[arg(long, env = "DEXOPT_TLS_CA")]
+    tls_ca: Option<PathBuf>,
     /// Liveness of a worker: the file it touches at every heartbeat tick.
     #[arg(long)]
     file: Option<PathBuf>,
@@ -487,10 +536,22 @@ pub fn run_health(a: HealthArgs) -> Result<()> {
         );
     }
     if let Some(url) = a.url.clone() {
+        let mut ep = tonic::transport::Endpoint::from_shared(url.clone())?
+            .connect_timeout(std::time::Duration::from_secs(3))
+            .timeout(std::time::Duration::from_secs(3));
+        if url.starts_with("https://") {
+            let ca = a
+                .tls_ca
+                .as_ref()
+                .context("an https URL needs --tls-ca (the CA that signed its certificate)")?;
+            let pem = std::fs::read(ca).with_context(|| format!("cannot read {}", ca.display()))?;
+            ep = ep.tls_config(
+                tonic::transport::ClientTlsConfig::new()
+                    .ca_certificate(tonic::transport::Certificate::from_pem(pem)),
+            )?;
+        }
         runtime()?.block_on(async move {
-            let channel = tonic::transport::Endpoint::from_shared(url.clone())?
-                .connect_timeout(std::time::Duration::from_secs(3))
-                .timeout(std::time::Duration::from_secs(3))
+            let channel = ep
                 .connect()
                 .await
                 .with_context(|| format!("cannot reach {url}"))?;
