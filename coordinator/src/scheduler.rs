@@ -269,16 +269,20 @@ impl Scheduler {
             self.release_cancelled(worker, &[]);
         }
         let deadline = Instant::now() + self.lease_timeout;
+        // Not to the worker still dropping a job: its drop (or a reply telling it to) may yet
+        // reach the new copy, and the job would sit leased to a worker that runs nothing. It
+        // gets the job once its heartbeats no longer list the old copy.
+        let picked: Vec<((u64, u32), String)> = self
+            .queue
+            .iter()
+            .filter(|k| self.jobs[&k.1].dropping.as_deref() != Some(worker))
+            .take(max)
+            .cloned()
+            .collect();
         let mut out = Vec::new();
-        while out.len() < max {
-            let Some(first) = self.queue.iter().next().cloned() else {
-                break;
-            };
-            self.queue.remove(&first);
-            let j = self.jobs.get_mut(&first.1).expect("queued jobs exist");
-            if j.dropping.as_deref() == Some(worker) {
-                j.dropping = None;
-            }
+        for key in picked {
+            self.queue.remove(&key);
+            let j = self.jobs.get_mut(&key.1).expect("queued jobs exist");
             j.state = JobState::Leased {
                 worker: worker.to_string(),
                 deadline,
@@ -584,6 +588,10 @@ mod tests {
         let h = s.heartbeat(&a, &["x".to_string()]);
         assert_eq!((h.cancelled, h.adopted), (vec!["x".to_string()], 0));
         assert_eq!(s.counts().queued, 1);
+        assert!(
+            s.lease(&a, 1).is_empty(),
+            "not back to `a` while it drops x"
+        );
         assert_eq!(s.lease(&b, 1)[0].job_id, "x");
         assert_eq!(
             s.heartbeat(&a, &["x".to_string()]).cancelled,
@@ -601,13 +609,16 @@ mod tests {
         assert_eq!(s.counts().queued, 0);
         assert!(s.heartbeat(&a, &["y".to_string()]).cancelled.is_empty());
         assert!(s.complete("y"));
-        // Told, queued again, and leased back by the same worker once it stopped: its own
-        // lease now, extended by its heartbeats.
+        // Told, queued again, and leased back by the same worker once it stopped (its
+        // heartbeat no longer lists the old copy; until then it is not offered the job): its
+        // own lease now, extended by its heartbeats.
         s.enqueue(job("z"), (3, 0));
         assert_eq!(s.lease(&a, 1).len(), 1);
         s.cancel("z");
         assert_eq!(s.heartbeat(&a, &["z".to_string()]).cancelled.len(), 1);
         s.enqueue(job("z"), (3, 0));
+        assert!(s.lease(&a, 1).is_empty(), "a is still dropping z");
+        assert!(s.heartbeat(&a, &[]).cancelled.is_empty());
         assert_eq!(s.lease(&a, 1)[0].job_id, "z");
         assert!(s.heartbeat(&a, &["z".to_string()]).cancelled.is_empty());
         assert!(

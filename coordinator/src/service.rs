@@ -300,7 +300,9 @@ impl<S: Storage> Coordinator for CoordinatorService<S> {
     ) -> Result<Response<pb::FailureResponse>, Status> {
         let r = req.into_inner();
         self.known_worker(&r.worker_id)?;
-        let error: String = r.error.chars().take(2000).collect();
+        // (NUL dropped: Postgres text cannot hold it, and the message may become the run's
+        // stored status.)
+        let error: String = r.error.chars().filter(|&c| c != '\0').take(2000).collect();
         if r.job_id.len() > dexopt_worker::convert::MAX_ID_LEN {
             return Err(Status::invalid_argument("job_id: too long"));
         }

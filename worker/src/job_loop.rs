@@ -129,9 +129,9 @@ struct Shared {
     worker_id: Mutex<String>,
     /// The jobs held, each with the flag that cancels its evaluation.
     held: Mutex<HashMap<String, Arc<AtomicBool>>>,
-    /// Prepared anatomies by content hash, least recently used first, at most
-    /// [`MAX_CACHED_ANATOMIES`] (a worker that stays up serves run after run).
-    anatomies: tokio::sync::Mutex<Vec<(String, Arc<Environment>)>>,
+    /// Prepared anatomies by content hash with their last use, least recently used first
+    /// (see [`MAX_CACHED_ANATOMIES`]).
+    anatomies: tokio::sync::Mutex<Vec<(String, Arc<Environment>, std::time::Instant)>>,
     pools: Vec<Arc<rayon::ThreadPool>>,
     free_pools: Mutex<Vec<usize>>,
     /// Anatomy preprocessing runs here, on the worker's `--threads`, not on rayon's global
@@ -209,9 +209,12 @@ fn transient(s: &Status) -> bool {
 /// roadmaps in memory (docs/DEPLOY.md, "Sizing").
 pub const THREADS_PER_JOB: usize = 16;
 
-/// Prepared anatomies a worker keeps (each tens of MB): more than a run's usual handful, so a
-/// run never prepares one twice, while a worker that stays up for run after run stays bounded.
+/// Prepared anatomies (each tens of MB) beyond which a worker that stays up for run after run
+/// evicts the least recently used, once it has been idle for [`CACHE_IDLE`]: a run that
+/// cycles through more anatomies than this keeps them all (its jobs come in anatomy order,
+/// the worst case for plain LRU), and earlier runs' anatomies go.
 pub const MAX_CACHED_ANATOMIES: usize = 16;
+const CACHE_IDLE: Duration = Duration::from_secs(600);
 
 /// The most jobs a worker may hold (the coordinator refuses more slots).
 pub const MAX_JOBS: usize = 1024;
@@ -378,23 +381,20 @@ impl Drop for AbortOnDrop {
 /// Says, at `warn`, that the coordinator has been unreachable for a while, and why (a TLS or
 /// address mistake looks like this too), then again every minute; the retries themselves log
 /// at `debug`.
+#[derive(Default)]
 struct Unreachable {
-    since: std::time::Instant,
+    /// The first failure since the last success.
+    since: Option<std::time::Instant>,
     next_warning: Duration,
-}
-
-impl Default for Unreachable {
-    fn default() -> Self {
-        Self {
-            since: std::time::Instant::now(),
-            next_warning: Duration::from_secs(30),
-        }
-    }
 }
 
 impl Unreachable {
     fn note(&mut self, s: &Status) {
-        let waited = self.since.elapsed();
+        let since = *self.since.get_or_insert_with(|| {
+            self.next_warning = Duration::from_secs(30);
+            std::time::Instant::now()
+        });
+        let waited = since.elapsed();
         if waited >= self.next_warning {
             warn!(error = %s, waited_s = waited.as_secs(), "coordinator unreachable; still retrying");
             self.next_warning = waited + Duration::from_secs(60);
@@ -499,10 +499,19 @@ async fn heartbeat_loop(
             tick = tokio::time::interval(Duration::from_millis(every_ms));
             tick.tick().await;
         }
-        let jobs: Vec<String> = shared.held.lock().unwrap().keys().cloned().collect();
-        if jobs.is_empty() {
+        // The copies reported: a reply cancels only these, not a copy of the same job leased
+        // again while the reply was on its way.
+        let sent: Vec<(String, Arc<AtomicBool>)> = shared
+            .held
+            .lock()
+            .unwrap()
+            .iter()
+            .map(|(id, c)| (id.clone(), c.clone()))
+            .collect();
+        if sent.is_empty() {
             continue;
         }
+        let jobs: Vec<String> = sent.iter().map(|(id, _)| id.clone()).collect();
         let worker_id = shared.worker_id.lock().unwrap().clone();
         let req = pb::HeartbeatRequest {
             worker_id: worker_id.clone(),
@@ -510,9 +519,8 @@ async fn heartbeat_loop(
         };
         match shared.client.clone().heartbeat(req).await {
             Ok(r) => {
-                let held = shared.held.lock().unwrap();
                 for id in r.into_inner().cancelled {
-                    if let Some(cancel) = held.get(&id) {
+                    if let Some((_, cancel)) = sent.iter().find(|(s, _)| *s == id) {
                         debug!(job = %id, "the coordinator no longer needs this job");
                         cancel.store(true, Ordering::Relaxed);
                     }
@@ -557,8 +565,9 @@ async fn environment(
     cancel: &AtomicBool,
 ) -> std::result::Result<Arc<Environment>, String> {
     let mut cache = shared.anatomies.lock().await;
-    if let Some(i) = cache.iter().position(|(h, _)| h == hash) {
-        let hit = cache.remove(i);
+    if let Some(i) = cache.iter().position(|(h, _, _)| h == hash) {
+        let mut hit = cache.remove(i);
+        hit.2 = std::time::Instant::now();
         let env = hit.1.clone();
         cache.push(hit);
         return Ok(env);
@@ -591,9 +600,9 @@ async fn environment(
     })
     .await
     .map_err(|e| e.to_string())??;
-    cache.push((hash.to_string(), env.clone()));
-    if cache.len() > MAX_CACHED_ANATOMIES {
-        // (Jobs still running on it keep their own reference.)
+    cache.push((hash.to_string(), env.clone(), std::time::Instant::now()));
+    // (Jobs still running on an evicted one keep their own reference.)
+    while cache.len() > MAX_CACHED_ANATOMIES && cache[0].2.elapsed() > CACHE_IDLE {
         cache.remove(0);
     }
     Ok(env)

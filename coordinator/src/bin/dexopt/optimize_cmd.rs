@@ -393,7 +393,8 @@ pub fn run_worker_cmd(a: WorkerArgs) -> Result<()> {
         exit_when_finished: !a.stay,
         alive_file: a.alive_file.clone(),
     };
-    runtime()?.block_on(async move {
+    let rt = runtime()?;
+    let result = rt.block_on(async move {
         let (tx, rx) = tokio::sync::watch::channel(false);
         tokio::spawn(async move {
             stop_signal().await;
@@ -405,7 +406,12 @@ pub fn run_worker_cmd(a: WorkerArgs) -> Result<()> {
         let s = run_worker(cfg, rx).await?;
         tracing::info!(done = s.jobs_done, failed = s.jobs_failed, "worker stopped");
         anyhow::Ok(())
-    })
+    });
+    // Without waiting for blocking threads: the evaluations still on them are cancelled (they
+    // stop within a batch, but an anatomy's preparation cannot be), and nothing is left to
+    // submit, so the process need not wait for them to exit.
+    rt.shutdown_background();
+    result
 }
 
 #[derive(clap::Subcommand)]
