@@ -492,7 +492,7 @@ async fn heartbeat_loop(
         if let Some(f) = &cfg.alive_file {
             touch_alive(f);
         }
-        // A coordinator registered with since may want another interval.
+        // A coordinator registered with since then may ask for another interval.
         let want = shared.heartbeat_ms.load(Ordering::Relaxed);
         if want != every_ms {
             every_ms = want;
