@@ -405,30 +405,12 @@ mod tests {
     /// duplicate would differ from the stored row on one backend only.
     #[test]
     fn submitted_scores_have_no_negative_zero() {
-        let arm = |name: &str| pb::ArmScore {
-            arm: name.into(),
-            rvdsa_sr: -0.0,
-            voxel_coverage: -0.0,
-            ..Default::default()
-        };
-        let r = SubmittedResult::try_from(pb::SubmitRequest {
-            worker_id: "w".into(),
-            job_id: "j".into(),
-            design: Some(pb::Design {
-                d1: 20.0,
-                d2: 20.0,
-                d3: 30.0,
-            }),
-            anatomy_hash: "0".repeat(64),
-            budget: 1,
-            seed: 1,
-            rvdsa_sr: -0.0,
-            voxel_coverage: -0.0,
-            arms: vec![arm("left"), arm("right")],
-            elapsed_s: 0.0,
-            result_json: "{}".into(),
-        })
-        .unwrap();
+        let mut q = request();
+        (q.rvdsa_sr, q.voxel_coverage) = (-0.0, -0.0);
+        for a in &mut q.arms {
+            (a.rvdsa_sr, a.voxel_coverage) = (-0.0, -0.0);
+        }
+        let r = SubmittedResult::try_from(q).unwrap();
         for v in [
             r.rvdsa_sr,
             r.voxel_coverage,
