@@ -6,7 +6,7 @@ use std::io::{Read, Write};
 use std::path::Path;
 
 use flate2::Compression;
-use flate2::read::GzDecoder;
+use flate2::read::MultiGzDecoder;
 use flate2::write::GzEncoder;
 use nalgebra::{Matrix3, Matrix4};
 
@@ -28,6 +28,24 @@ fn malformed(path: &Path, reason: impl Into<String>) -> ModelError {
 /// that fits is read to its end, where gzip's checksum is verified.
 pub(crate) const GZIP_SLACK: usize = 1 << 20;
 
+/// The most bytes a header may ask to skip before the voxels (NIfTI extensions, NRRD `byte
+/// skip`): 64 MiB, far above any real extension or skipped header.
+pub(crate) const MAX_SKIP: usize = 1 << 26;
+
+/// Millimetres per unit of a NIfTI `xyzt_units` spatial code (its low three bits): unknown
+/// is taken as mm, as every scanner writes mm.
+fn units_to_mm(path: &Path, xyzt_units: u8) -> Result<f64> {
+    match xyzt_units & 7 {
+        0 | 2 => Ok(1.0),
+        1 => Ok(1000.0),
+        3 => Ok(1e-3),
+        code => Err(malformed(
+            path,
+            format!("xyzt_units spatial code {code} is not metres, millimetres or microns"),
+        )),
+    }
+}
+
 /// Whether bytes start with the gzip magic.
 fn is_gzip(raw: &[u8]) -> bool {
     raw.starts_with(&[0x1f, 0x8b])
@@ -38,7 +56,7 @@ fn is_gzip(raw: &[u8]) -> bool {
 pub(crate) fn read_maybe_gz<'a>(path: &Path, raw: &'a [u8], limit: usize) -> Result<Cow<'a, [u8]>> {
     if is_gzip(raw) {
         let mut out = Vec::new();
-        GzDecoder::new(raw)
+        MultiGzDecoder::new(raw)
             .take(limit as u64)
             .read_to_end(&mut out)
             .map_err(|e| ModelError::Malformed {
@@ -262,8 +280,21 @@ pub fn read(path: &Path) -> Result<LabelVolume> {
             format!("vox_offset {vox_offset} is invalid"),
         ));
     }
+    // Extensions before the voxels are held in memory with them: bounded, so that a small
+    // `.nii.gz` cannot claim an offset that inflates gigabytes before it is found short.
+    if vox_offset > MAX_SKIP as f64 {
+        return Err(malformed(
+            path,
+            format!("vox_offset {vox_offset} is past the {MAX_SKIP} bytes allowed for extensions"),
+        ));
+    }
+    // As nifti1_io: a non-finite or zero slope means no scaling, a non-finite intercept 0
+    // (nibabel writes NaN for both in unscaled images).
     let slope = r.f32(112);
     let inter = r.f32(116);
+    let slope = if slope.is_finite() { slope } else { 0.0 };
+    let inter = if inter.is_finite() { inter } else { 0.0 };
+    let to_mm = units_to_mm(path, bytes[123])?;
     let qform_code = r.i16(252);
     let sform_code = r.i16(254);
     let affine = if sform_code > 0 {
@@ -275,8 +306,17 @@ pub fn read(path: &Path) -> Result<LabelVolume> {
         }
         m
     } else if qform_code > 0 {
-        let (b, c, d) = (r.f32(256), r.f32(260), r.f32(264));
-        let a = (1.0 - (b * b + c * c + d * d)).max(0.0).sqrt();
+        let (mut b, mut c, mut d) = (r.f32(256), r.f32(260), r.f32(264));
+        // As nifti1_io: a quaternion whose (b, c, d) is a unit vector or longer is a
+        // 180-degree rotation, normalised (else the rotation would scale the axes).
+        let rest = 1.0 - (b * b + c * c + d * d);
+        let a = if rest < 1e-7 {
+            let n = (b * b + c * c + d * d).sqrt();
+            (b, c, d) = (b / n, c / n, d / n);
+            0.0
+        } else {
+            rest.sqrt()
+        };
         let rot = Matrix3::new(
             a * a + b * b - c * c - d * d,
             2.0 * (b * c - a * d),
@@ -313,7 +353,7 @@ pub fn read(path: &Path) -> Result<LabelVolume> {
         let mut sp = spacing;
         for (a, v) in sp.iter_mut().enumerate() {
             let norm = affine.fixed_view::<3, 1>(0, a).norm();
-            if (norm - *v).abs() > 1e-5 * norm {
+            if !v.is_finite() || (norm - *v).abs() > 1e-5 * norm {
                 *v = norm;
             }
         }
@@ -321,9 +361,15 @@ pub fn read(path: &Path) -> Result<LabelVolume> {
     } else {
         spacing
     };
+    let mut affine = affine;
+    for row in 0..3 {
+        for col in 0..4 {
+            affine[(row, col)] *= to_mm;
+        }
+    }
     let grid = Grid {
         dims,
-        spacing,
+        spacing: spacing.map(|s| s * to_mm),
         affine,
     };
     grid.validate().map_err(|e| malformed(path, e))?;
@@ -609,5 +655,138 @@ mod tests {
             (w[0] - 5.0).abs() < 1e-6 && (w[1] - 2.0).abs() < 1e-6,
             "{w:?}"
         );
+    }
+
+    /// The header of `sample()` as written, for edits.
+    fn sample_bytes(dir: &Path) -> Vec<u8> {
+        let p = dir.join("sample.nii");
+        write(&p, &sample()).unwrap();
+        std::fs::read(&p).unwrap()
+    }
+
+    fn read_bytes(dir: &Path, name: &str, bytes: &[u8]) -> Result<LabelVolume> {
+        let p = dir.join(name);
+        std::fs::write(&p, bytes).unwrap();
+        read(&p)
+    }
+
+    /// nibabel writes NaN for `scl_slope` and `scl_inter` of unscaled images: as in
+    /// nifti1_io, a non-finite slope means no scaling and a non-finite intercept 0.
+    #[test]
+    fn non_finite_scaling_means_none() {
+        let dir = test_dir("nan-slope");
+        let base = sample_bytes(&dir);
+        for (slope, inter) in [(f32::NAN, f32::NAN), (f32::INFINITY, 3.0), (0.0, f32::NAN)] {
+            let mut b = base.clone();
+            b[112..116].copy_from_slice(&slope.to_le_bytes());
+            b[116..120].copy_from_slice(&inter.to_le_bytes());
+            assert_eq!(
+                read_bytes(&dir, "s.nii", &b).unwrap(),
+                sample(),
+                "{slope} {inter}"
+            );
+        }
+        // A finite slope with a NaN intercept scales with intercept 0.
+        let mut b = base.clone();
+        b[112..116].copy_from_slice(&2f32.to_le_bytes());
+        b[116..120].copy_from_slice(&f32::NAN.to_le_bytes());
+        let v = read_bytes(&dir, "s.nii", &b).unwrap();
+        assert_eq!(
+            v.labels,
+            sample().labels.iter().map(|l| 2 * l).collect::<Vec<_>>()
+        );
+    }
+
+    /// Spatial units (`xyzt_units`, low three bits) are converted to mm; unknown is mm.
+    #[test]
+    fn spatial_units_are_converted_to_mm() {
+        let dir = test_dir("units");
+        let base = sample_bytes(&dir);
+        for (code, per_mm) in [(1u8, 1e-3), (3, 1e3), (0, 1.0), (2 | 8, 1.0)] {
+            let mut b = base.clone();
+            b[123] = code;
+            let scale = |b: &mut Vec<u8>, o: usize| {
+                let v = f32::from_le_bytes(b[o..o + 4].try_into().unwrap());
+                b[o..o + 4].copy_from_slice(&((f64::from(v) * per_mm) as f32).to_le_bytes());
+            };
+            for a in 0..3 {
+                scale(&mut b, 80 + 4 * a);
+            }
+            for o in (280..328).step_by(4) {
+                scale(&mut b, o);
+            }
+            for o in [268, 272, 276] {
+                scale(&mut b, o);
+            }
+            let v = read_bytes(&dir, "u.nii", &b).unwrap();
+            let want = sample();
+            for a in 0..3 {
+                assert!(
+                    (v.grid.spacing[a] - want.grid.spacing[a]).abs() < 1e-6,
+                    "{code}: {:?}",
+                    v.grid.spacing
+                );
+            }
+            let (w, x) = (
+                v.grid.to_world([1.0, 2.0, 1.0]),
+                want.grid.to_world([1.0, 2.0, 1.0]),
+            );
+            assert!(
+                (0..3).all(|i| (w[i] - x[i]).abs() < 1e-5),
+                "{code}: {w:?} {x:?}"
+            );
+            assert_eq!(v.labels, want.labels);
+        }
+        // Metres read as millimetres would be 1000x too small: had the conversion been
+        // missing, the spacing bound would refuse it.
+        let mut b = base.clone();
+        b[123] = 5;
+        let e = read_bytes(&dir, "u.nii", &b).unwrap_err().to_string();
+        assert!(e.contains("spatial code 5"), "{e}");
+    }
+
+    /// A qform quaternion whose (b, c, d) is longer than a unit vector is normalised, as in
+    /// nifti1_io, so the axes keep pixdim's lengths.
+    #[test]
+    fn long_quaternions_are_normalised() {
+        let dir = test_dir("quat");
+        let mut b = sample_bytes(&dir);
+        b[254..256].copy_from_slice(&0i16.to_le_bytes()); // no sform
+        b[252..254].copy_from_slice(&1i16.to_le_bytes());
+        for o in [256, 260, 264] {
+            b[o..o + 4].copy_from_slice(&0.6f32.to_le_bytes());
+        }
+        let v = read_bytes(&dir, "q.nii", &b).unwrap();
+        let lin = v.grid.affine.fixed_view::<3, 3>(0, 0);
+        for a in 0..3 {
+            assert!(
+                (lin.column(a).norm() - v.grid.spacing[a]).abs() < 1e-6,
+                "{lin}"
+            );
+        }
+        // (b, c, d) = (1, 1, 1) / sqrt 3, a = 0: a 180-degree turn about the diagonal.
+        let w = v.grid.to_world([1.0, 0.0, 0.0]);
+        let o = v.grid.to_world([0.0, 0.0, 0.0]);
+        let d = [w[0] - o[0], w[1] - o[1], w[2] - o[2]];
+        let want = [-1.0 / 6.0, 1.0 / 3.0, 1.0 / 3.0];
+        assert!((0..3).all(|i| (d[i] - want[i]).abs() < 1e-6), "{d:?}");
+    }
+
+    /// An offset past the extension limit is refused before anything is inflated; streams of
+    /// several gzip members (bgzip, parallel writers) are read whole.
+    #[test]
+    fn offsets_are_bounded_and_gzip_members_concatenate() {
+        let dir = test_dir("offset");
+        let base = sample_bytes(&dir);
+        let mut b = base.clone();
+        b[108..112].copy_from_slice(&1e18f32.to_le_bytes());
+        let e = read_bytes(&dir, "o.nii.gz", &gzip(&b))
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("extensions"), "{e}");
+        let (head, tail) = base.split_at(400);
+        let mut z = gzip(head);
+        z.extend(gzip(tail));
+        assert_eq!(read_bytes(&dir, "m.nii.gz", &z).unwrap(), sample());
     }
 }

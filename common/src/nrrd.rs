@@ -7,11 +7,11 @@
 use std::io::Read;
 use std::path::Path;
 
-use flate2::read::GzDecoder;
+use flate2::read::MultiGzDecoder;
 use nalgebra::Matrix4;
 
 use crate::error::{ModelError, Result};
-use crate::nifti::{GZIP_SLACK, ValueType, decode_values, float_label, gzip};
+use crate::nifti::{GZIP_SLACK, MAX_SKIP, ValueType, decode_values, float_label, gzip};
 use crate::volume::{Grid, LabelVolume};
 
 fn malformed(path: &Path, reason: impl Into<String>) -> ModelError {
@@ -76,6 +76,31 @@ fn parse_vector(path: &Path, s: &str) -> Result<[f64; 3]> {
 }
 
 /// Signs that take a space's axes to RAS.
+/// Millimetres per unit of a `space units` field (one quoted unit per world axis, all the
+/// same); an empty unit is taken as mm.
+fn space_units_to_mm(path: &Path, units: &str) -> Result<f64> {
+    let names: Vec<&str> = units
+        .split('"')
+        .map(str::trim)
+        .filter(|s| !s.is_empty())
+        .collect();
+    let mut to_mm = None;
+    for name in &names {
+        let f = match name.to_ascii_lowercase().as_str() {
+            "mm" | "millimeter" | "millimeters" | "millimetre" | "millimetres" => 1.0,
+            "m" | "meter" | "meters" | "metre" | "metres" => 1000.0,
+            "cm" => 10.0,
+            "um" | "\u{b5}m" | "micron" | "microns" => 1e-3,
+            _ => return Err(unsupported(path, format!("space unit '{name}'"))),
+        };
+        if to_mm.is_some_and(|t| t != f) {
+            return Err(unsupported(path, format!("mixed space units '{units}'")));
+        }
+        to_mm = Some(f);
+    }
+    Ok(to_mm.unwrap_or(1.0))
+}
+
 fn space_to_ras(path: &Path, space: &str) -> Result<[f64; 3]> {
     Ok(match space.trim().to_ascii_lowercase().as_str() {
         "right-anterior-superior" | "ras" | "scanner-xyz" | "3d-right-handed" => [1.0, 1.0, 1.0],
@@ -195,6 +220,15 @@ pub fn read(path: &Path) -> Result<LabelVolume> {
             affine[(r, 3)] = signs[r] * o[r];
         }
     }
+    if let Some(units) = get("space units") {
+        let to_mm = space_units_to_mm(path, units)?;
+        for r in 0..3 {
+            for c in 0..4 {
+                affine[(r, c)] *= to_mm;
+            }
+        }
+        spacing = spacing.map(|s| s * to_mm);
+    }
     let grid = Grid {
         dims,
         spacing,
@@ -218,6 +252,14 @@ pub fn read(path: &Path) -> Result<LabelVolume> {
         .transpose()
         .map_err(|_| malformed(path, "'byte skip' is not an integer"))?
         .unwrap_or(0);
+    // Skipped bytes are inflated and held with the voxels: bounded, so that a small gzip
+    // file cannot claim a skip that inflates gigabytes before the voxels are found short.
+    if skip < -1 || skip > MAX_SKIP as i64 {
+        return Err(malformed(
+            path,
+            format!("'byte skip: {skip}' is not -1 or a count of at most {MAX_SKIP} bytes"),
+        ));
+    }
     // `line skip` lines of the data file come before the data (before decompression, as
     // in teem; `byte skip` applies after it).
     let line_skip: usize = get("line skip")
@@ -248,7 +290,7 @@ pub fn read(path: &Path) -> Result<LabelVolume> {
             // see `GZIP_SLACK`.
             let used = need.saturating_add(skip.max(0) as usize);
             let mut out = Vec::new();
-            GzDecoder::new(raw)
+            MultiGzDecoder::new(raw)
                 .take(used.saturating_add(GZIP_SLACK + 1) as u64)
                 .read_to_end(&mut out)
                 .map_err(|e| malformed(path, format!("corrupt or truncated gzip data: {e}")))?;
@@ -511,6 +553,64 @@ mod tests {
             std::fs::write(&p, text).unwrap();
             let e = read(&p).unwrap_err().to_string();
             assert!(e.contains(want), "case {i}: {e}");
+        }
+    }
+
+    /// A skip past `MAX_SKIP` is refused before anything is inflated; concatenated gzip
+    /// members are read whole.
+    #[test]
+    fn skips_are_bounded_and_gzip_members_concatenate() {
+        let d = dir();
+        let p = d.join("skip.nrrd");
+        let mut f = b"NRRD0004\ntype: uchar\ndimension: 3\nsizes: 1 1 1\nencoding: gzip\nbyte skip: 9000000000000000000\n\n".to_vec();
+        f.extend_from_slice(&gzip(&[0u8; 16]));
+        std::fs::write(&p, &f).unwrap();
+        let e = read(&p).unwrap_err().to_string();
+        assert!(e.contains("byte skip"), "{e}");
+        let mut f =
+            b"NRRD0004\ntype: uchar\ndimension: 3\nsizes: 2 2 1\nencoding: gzip\n\n".to_vec();
+        f.extend_from_slice(&gzip(&[0, 1]));
+        f.extend_from_slice(&gzip(&[2, 3]));
+        std::fs::write(&p, &f).unwrap();
+        assert_eq!(read(&p).unwrap().labels, vec![0, 1, 2, 3]);
+    }
+
+    /// `space units` scale the directions and the origin to mm; unknown units are refused,
+    /// and a sheared `space directions` is refused by the grid's validation.
+    #[test]
+    fn space_units_and_sheared_directions() {
+        let d = dir();
+        let p = d.join("units.nrrd");
+        let head = |extra: &str| {
+            let mut f = format!("NRRD0004\ntype: uchar\ndimension: 3\nspace: RAS\nsizes: 2 2 1\n{extra}encoding: raw\n\n").into_bytes();
+            f.extend_from_slice(&[0, 1, 2, 3]);
+            f
+        };
+        std::fs::write(&p, head("space directions: (0.0005,0,0) (0,0.0005,0) (0,0,0.002)\nspace origin: (0.01,0,0)\nspace units: \"m\" \"m\" \"m\"\n")).unwrap();
+        let v = read(&p).unwrap();
+        assert!(
+            (0..3).all(|a| (v.grid.spacing[a] - [0.5, 0.5, 2.0][a]).abs() < 1e-12),
+            "{:?}",
+            v.grid.spacing
+        );
+        assert!((v.grid.to_world([0.0; 3])[0] - 10.0).abs() < 1e-12);
+        for (extra, want) in [
+            (
+                "space directions: (1,0,0) (0,1,0) (0,0,1)\nspace units: \"furlong\" \"mm\" \"mm\"\n",
+                "furlong",
+            ),
+            (
+                "space directions: (1,0,0) (0,1,0) (0,0,1)\nspace units: \"m\" \"mm\" \"mm\"\n",
+                "mixed",
+            ),
+            (
+                "space directions: (1,0,0) (0.5,1,0) (0,0,1)\n",
+                "not orthogonal",
+            ),
+        ] {
+            std::fs::write(&p, head(extra)).unwrap();
+            let e = read(&p).unwrap_err().to_string();
+            assert!(e.contains(want), "{extra}: {e}");
         }
     }
 }

@@ -22,6 +22,14 @@ pub fn nearest_index(x: f64) -> i64 {
 /// The most voxels a volume may hold (2^31: a 1290^3 scan).
 pub const MAX_VOXELS: usize = 1 << 31;
 
+/// The finest voxel spacing accepted, mm (1 um: anything finer is a units error).
+pub const MIN_SPACING: f64 = 1e-3;
+/// The coarsest voxel spacing accepted, mm.
+pub const MAX_SPACING: f64 = 1e3;
+/// How far an affine's axes may be from orthogonal (cosine) and from the spacing's lengths
+/// (relative): float32 headers round at ~1e-7.
+pub const AXIS_TOLERANCE: f64 = 1e-4;
+
 /// Grid geometry shared by label volumes and derived grids.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct Grid {
@@ -113,12 +121,44 @@ impl Grid {
         if self.spacing.iter().any(|s| !s.is_finite() || *s <= 0.0) {
             return Err(format!("invalid voxel spacing {:?}", self.spacing));
         }
+        if self
+            .spacing
+            .iter()
+            .any(|s| !(MIN_SPACING..=MAX_SPACING).contains(s))
+        {
+            return Err(format!(
+                "voxel spacing {:?} mm is outside {MIN_SPACING} ..= {MAX_SPACING} mm \
+                 (are the file's spatial units right?)",
+                self.spacing
+            ));
+        }
         if self.affine.iter().any(|a| !a.is_finite()) {
             return Err("affine has non-finite entries".into());
         }
         let lin = self.affine.fixed_view::<3, 3>(0, 0);
         if lin.determinant().abs() < 1e-12 {
             return Err("affine is singular".into());
+        }
+        // The distance transforms and the collision grid measure along the index axes with
+        // these spacings, which is right only for orthogonal axes of those lengths: a
+        // sheared (gantry-tilted) grid would overstate clearances.
+        for a in 0..3 {
+            let norm = lin.column(a).norm();
+            if (norm - self.spacing[a]).abs() > AXIS_TOLERANCE * norm {
+                return Err(format!(
+                    "index axis {a} is {norm} mm long in the affine but the spacing says {} mm",
+                    self.spacing[a]
+                ));
+            }
+            for b in a + 1..3 {
+                let cos = lin.column(a).dot(&lin.column(b)) / (norm * lin.column(b).norm());
+                if cos.abs() > AXIS_TOLERANCE {
+                    return Err(format!(
+                        "index axes {a} and {b} are not orthogonal (cosine {cos:.2e}): a sheared \
+                         or gantry-tilted grid; resample it to an orthogonal grid first"
+                    ));
+                }
+            }
         }
         Ok(())
     }
@@ -191,5 +231,68 @@ mod tests {
         }
         assert!(grid([1 << 11, 1 << 11, 1 << 9]).validate().is_ok());
         assert!(grid([0, 5, 5]).validate().unwrap_err().contains("empty"));
+    }
+
+    /// The EDT measures along the index axes with the spacings: only orthogonal axes of those
+    /// lengths, within float32 rounding, and plausible spacings are accepted.
+    #[test]
+    fn validate_refuses_sheared_or_implausible_axes() {
+        let with = |spacing: [f64; 3], cols: [[f64; 3]; 3]| {
+            let mut affine = Matrix4::identity();
+            for (c, col) in cols.iter().enumerate() {
+                for r in 0..3 {
+                    affine[(r, c)] = col[r];
+                }
+            }
+            Grid {
+                dims: [4, 4, 4],
+                spacing,
+                affine,
+            }
+            .validate()
+        };
+        let (c, s) = (0.6f64, 0.8f64);
+        // Rotated, anisotropic, flipped, and float32-rounded axes pass.
+        assert!(
+            with(
+                [0.5, 2.0, 1.0],
+                [
+                    [0.5 * c, 0.5 * s, 0.0],
+                    [-2.0 * s, 2.0 * c, 0.0],
+                    [0.0, 0.0, -1.0]
+                ]
+            )
+            .is_ok()
+        );
+        let r = f64::from(0.7f32);
+        let q = (1.0 - r * r).sqrt();
+        assert!(with([1.0; 3], [[r, q, 0.0], [-q, r, 0.0], [0.0, 0.0, 1.0]]).is_ok());
+        // A gantry-tilted (sheared) grid: 2.449 mm by index, 2.0 mm in the world.
+        let e = with(
+            [1.0, (1.25f64).sqrt(), 1.0],
+            [[1.0, 0.0, 0.0], [0.5, 1.0, 0.0], [0.0, 0.0, 1.0]],
+        )
+        .unwrap_err();
+        assert!(e.contains("not orthogonal"), "{e}");
+        // Axis lengths that disagree with the spacing.
+        let e = with(
+            [1.0; 3],
+            [[1.08, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]],
+        )
+        .unwrap_err();
+        assert!(e.contains("long in the affine"), "{e}");
+        // Spacings out of range (a units mistake) are refused before any loop over them.
+        for sp in [[1e-19, 1e4, 1e4], [0.8e-3, 1.0, 1.0], [1.0, 1.0, 2e3]] {
+            let cols = [[sp[0], 0.0, 0.0], [0.0, sp[1], 0.0], [0.0, 0.0, sp[2]]];
+            let e = with(sp, cols).unwrap_err();
+            assert!(e.contains("outside"), "{sp:?}: {e}");
+        }
+        assert!(
+            with(
+                [1e-3, 1e3, 1.0],
+                [[1e-3, 0.0, 0.0], [0.0, 1e3, 0.0], [0.0, 0.0, 1.0]]
+            )
+            .is_ok()
+        );
     }
 }

@@ -77,6 +77,12 @@ fn synthetic_round_trips_through_nifti_and_nrrd_with_the_same_hash() {
         assert_eq!(imported.hash, direct.hash, "{file}");
         assert_eq!(imported, direct);
     }
+    // Names the manifest could not load are refused before anything is written.
+    for file in ["s.nhdr", "s.gz", "s", "s.NII.GZ"] {
+        let e = synthetic::export(0, &d.join(file)).unwrap_err().to_string();
+        assert!(e.contains(".nii, .nii.gz or .nrrd"), "{file}: {e}");
+        assert!(!d.join(file).exists(), "{file}");
+    }
 }
 
 #[test]
@@ -274,6 +280,28 @@ fn manifests_are_validated_and_a_scope_override_wins() {
         load(&write(&m, "zero.toml")),
         Err(ModelError::BadScopePose { .. })
     ));
+    // A position outside the volume, or in free space the entry does not reach (the body
+    // around the colon), is a frame mistake: refused, not scored 0.
+    let corner = dexopt_common::nifti::read(&d.join("m.nii.gz"))
+        .unwrap()
+        .grid
+        .to_world([0.0; 3]);
+    for (position, want) in [
+        ([1e4, 1e4, 1e4], "outside"),
+        (corner, "not lumen connected"),
+    ] {
+        let mut m = good.clone();
+        m.scope = Some(dexopt_common::anatomy::ScopeOverride {
+            position,
+            direction: dir,
+            x_axis: None,
+        });
+        let e = load(&write(&m, "away.toml")).unwrap_err();
+        assert!(
+            matches!(e, ModelError::BadScopePose { .. }) && e.to_string().contains(want),
+            "{position:?}: {e}"
+        );
+    }
 }
 
 /// Re-encodes a blob with its metadata JSON edited (the voxel stream kept as is).

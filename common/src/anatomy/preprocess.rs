@@ -183,10 +183,13 @@ pub fn preprocess(
     let centerline_world: Vec<[f64; 3]> = path.iter().map(|&i| grid.centre(i)).collect();
 
     let (scope, scope_auto) = match scope_override {
-        Some(o) => (
-            ScopePose::from_direction(o.position, o.direction, o.x_axis)?,
-            false,
-        ),
+        Some(o) => {
+            check_scope_in_lumen(&grid, cls, o.position)?;
+            (
+                ScopePose::from_direction(o.position, o.direction, o.x_axis)?,
+                false,
+            )
+        }
         None => {
             let cp = Vector3::from(grid.centre(central_polyp));
             let pos = choose_scope_position(&grid, cls, &centerline_world, cp, settings)?;
@@ -356,6 +359,34 @@ fn centerline(
     }
     path.reverse();
     path
+}
+
+/// A given scope position must lie in the lumen connected to the entry: one outside the
+/// volume or in tissue is almost always in the wrong frame (voxel indices, LPS), and would
+/// only make both arms collide at their start.
+fn check_scope_in_lumen(grid: &Grid, cls: &[u8], position: [f64; 3]) -> Result<()> {
+    let inv = grid
+        .affine
+        .try_inverse()
+        .ok_or_else(|| ModelError::BadScopePose {
+            reason: "the affine is singular".into(),
+        })?;
+    let f = inv * Vector4::new(position[0], position[1], position[2], 1.0);
+    let voxel = [
+        nearest_index(f[0]),
+        nearest_index(f[1]),
+        nearest_index(f[2]),
+    ];
+    let where_ = format!("position {position:?} mm (RAS world frame) is in voxel {voxel:?}");
+    match grid.checked_index(voxel) {
+        None => Err(ModelError::BadScopePose {
+            reason: format!("{where_}, outside the {:?} volume", grid.dims),
+        }),
+        Some(i) if cls[i] != LUMEN => Err(ModelError::BadScopePose {
+            reason: format!("{where_}, which is not lumen connected to the entry voxel"),
+        }),
+        Some(_) => Ok(()),
+    }
 }
 
 /// The furthest centerline point (not past the polyp) within `scope_max_distance` of the

@@ -17,7 +17,7 @@ use serde::{Deserialize, Serialize};
 
 use super::manifest::Manifest;
 use super::{Anatomy, LabelRule, LabelSpec, PreprocessSettings, classify, preprocess};
-use crate::error::Result;
+use crate::error::{ModelError, Result};
 use crate::rng::Stream;
 use crate::volume::{Grid, LabelVolume};
 
@@ -401,12 +401,21 @@ pub fn build(n: u64) -> Result<Anatomy> {
 /// Writes synthetic anatomy `n` as a label map plus a manifest beside it (same stem,
 /// `.toml`), so that importing the manifest reproduces the same anatomy and hash.
 pub fn export(n: u64, out: &std::path::Path) -> Result<std::path::PathBuf> {
-    let (vol, spec, entry) = SyntheticParams::for_index(n).generate();
     let fname = out
         .file_name()
         .and_then(|f| f.to_str())
-        .unwrap_or("anatomy.nii.gz")
+        .unwrap_or("")
         .to_string();
+    // Only the names the manifest reader takes (`manifest::read_label_file`), so that the
+    // manifest written beside the file loads.
+    if !(fname.ends_with(".nrrd") || fname.ends_with(".nii") || fname.ends_with(".nii.gz")) {
+        return Err(ModelError::Unsupported {
+            format: "label map",
+            path: out.to_path_buf(),
+            reason: "write .nii, .nii.gz or .nrrd".into(),
+        });
+    }
+    let (vol, spec, entry) = SyntheticParams::for_index(n).generate();
     if fname.ends_with(".nrrd") {
         crate::nrrd::write(out, &vol)?;
     } else {

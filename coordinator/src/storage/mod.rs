@@ -5,6 +5,7 @@
 
 mod any;
 mod lock;
+mod migrations;
 mod postgres;
 mod rows;
 mod sql;

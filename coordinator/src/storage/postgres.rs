@@ -5,6 +5,7 @@ use std::time::Duration;
 use sqlx::postgres::{PgPool, PgPoolOptions};
 
 use super::lock::{RunLock, pg_key};
+use super::migrations;
 use super::rows;
 use super::sql::impl_sql_storage;
 use crate::error::{CoordinatorError, Result};
@@ -26,7 +27,7 @@ impl PgStore {
                 url: redact(url),
                 error,
             })?;
-        sqlx::migrate!("../migrations/postgres").run(&pool).await?;
+        migrations::postgres().run(&pool).await?;
         Ok(Self { pool })
     }
 

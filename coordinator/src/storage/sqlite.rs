@@ -13,6 +13,7 @@ use sqlx::sqlite::{
 };
 
 use super::lock::RunLock;
+use super::migrations;
 use super::rows;
 use super::sql::impl_sql_storage;
 use crate::error::{CoordinatorError, Result};
@@ -68,7 +69,7 @@ impl SqliteStore {
             .connect_with(opts)
             .await
             .map_err(err)?;
-        sqlx::migrate!("../migrations/sqlite").run(&pool).await?;
+        migrations::sqlite().run(&pool).await?;
         Ok(Self {
             pool,
             file,
