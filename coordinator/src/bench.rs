@@ -63,7 +63,23 @@ fn fake_result(worker_id: &str, job: &JobSpec) -> pb::SubmitRequest {
     }
 }
 
+/// The longest coordinator bench, seconds (a day).
+pub const MAX_SECONDS: f64 = 86_400.0;
+
 pub async fn run(cfg: &CoordinatorBench) -> Result<BenchReport> {
+    // (Before anything is prepared or stored; `Duration::from_secs_f64` would panic.)
+    if !(cfg.seconds > 0.0 && cfg.seconds <= MAX_SECONDS) {
+        return Err(crate::error::CoordinatorError::InvalidSetting {
+            field: "seconds",
+            reason: format!("{} is not in (0, {MAX_SECONDS}]", cfg.seconds),
+        });
+    }
+    if !(1..=1024).contains(&cfg.workers) {
+        return Err(crate::error::CoordinatorError::InvalidSetting {
+            field: "workers",
+            reason: format!("{} is not in 1 ..= 1024", cfg.workers),
+        });
+    }
     let store = Arc::new(AnyStore::connect(&cfg.db).await?);
     let names: Vec<String> = (0..5)
         .map(dexopt_common::anatomy::synthetic::name)

@@ -21,6 +21,10 @@ pub enum CoordinatorError {
     Sql(#[from] sqlx::Error),
     #[error("database migration: {0}")]
     Migration(#[from] sqlx::migrate::MigrateError),
+    #[error(
+        "the database's schema is at version {version}, newer than this dexopt knows (up to {known}): it was written by a newer dexopt; use that version or newer"
+    )]
+    NewerSchema { version: i64, known: i64 },
     #[error("unsupported database URL '{0}' (expected sqlite://PATH or postgres://...)")]
     DatabaseUrl(String),
     #[error("stored data is corrupt: {0}")]
@@ -75,6 +79,7 @@ impl CoordinatorError {
             Self::Database { .. }
             | Self::Sql(_)
             | Self::Migration(_)
+            | Self::NewerSchema { .. }
             | Self::DatabaseUrl(_)
             | Self::Transport(_)
             | Self::Io { .. }

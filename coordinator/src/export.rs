@@ -11,9 +11,10 @@ pub struct IterationRow {
     /// The candidate evaluated at this iteration.
     pub design: [f64; 3],
     pub accepted: bool,
-    /// The candidate's objective (RVDSA in steradians, or voxel coverage).
-    pub rvdsa_sr: f64,
-    pub best_rvdsa_sr: f64,
+    /// The candidate's objective: RVDSA in steradians, or the voxel-coverage fraction in a
+    /// run with the voxel objective (the summary's `objective` says which).
+    pub objective: f64,
+    pub best_objective: f64,
     pub best_design: [f64; 3],
     pub current_design: [f64; 3],
     pub budget: u64,
@@ -33,6 +34,8 @@ pub struct EvaluationRow {
     pub voxel_coverage: f64,
     pub left_rvdsa_sr: f64,
     pub right_rvdsa_sr: f64,
+    pub left_voxel_coverage: f64,
+    pub right_voxel_coverage: f64,
     pub speculative: bool,
     pub worker: String,
     pub elapsed_s: f64,
@@ -47,9 +50,13 @@ pub struct RunSummary {
     pub iterations_done: u64,
     pub evaluations: u64,
     pub speculative: u64,
+    /// What the optimiser maximises: `rvdsa` (steradians) or `voxel` (a fraction).
+    pub objective: String,
     pub best_objective: f64,
     pub best_design: [f64; 3],
-    pub best_cone_angle_deg: f64,
+    /// The equivalent cone angle of the best RVDSA; `None` for the voxel objective, whose
+    /// values are not solid angles.
+    pub best_cone_angle_deg: Option<f64>,
     pub settings: serde_json::Value,
 }
 
@@ -84,6 +91,12 @@ pub async fn export<S: Storage>(store: &S, name: &str) -> Result<RunExport> {
         .unwrap_or_default();
     let last = its.last();
     let best = last.map_or(0.0, |l| l.best_objective);
+    // (Settings written by this version always name it; `rvdsa` is the serde default.)
+    let objective = settings["objective"]
+        .as_str()
+        .unwrap_or("rvdsa")
+        .to_ascii_lowercase();
+    let cone = (objective == "rvdsa").then(|| dexopt_common::coverage::cone_angle_deg(best));
     Ok(RunExport {
         summary: RunSummary {
             run: run.name.clone(),
@@ -93,9 +106,10 @@ pub async fn export<S: Storage>(store: &S, name: &str) -> Result<RunExport> {
             iterations_done: last.map_or(0, |l| l.iteration),
             evaluations: evs.len() as u64,
             speculative: evs.iter().filter(|e| e.speculative).count() as u64,
+            objective,
             best_objective: best,
             best_design: last.map_or([0.0; 3], |l| l.best),
-            best_cone_angle_deg: dexopt_common::coverage::cone_angle_deg(best),
+            best_cone_angle_deg: cone,
             settings,
         },
         iterations: its
@@ -104,8 +118,8 @@ pub async fn export<S: Storage>(store: &S, name: &str) -> Result<RunExport> {
                 iteration: i.iteration,
                 design: i.candidate,
                 accepted: i.accepted,
-                rvdsa_sr: i.objective,
-                best_rvdsa_sr: i.best_objective,
+                objective: i.objective,
+                best_objective: i.best_objective,
                 best_design: i.best,
                 current_design: i.current,
                 budget: i.budget,
@@ -129,6 +143,8 @@ pub async fn export<S: Storage>(store: &S, name: &str) -> Result<RunExport> {
                 voxel_coverage: e.voxel_coverage,
                 left_rvdsa_sr: e.left_rvdsa_sr,
                 right_rvdsa_sr: e.right_rvdsa_sr,
+                left_voxel_coverage: e.left_voxel,
+                right_voxel_coverage: e.right_voxel,
                 speculative: e.speculative,
                 worker: e.worker.clone(),
                 elapsed_s: e.elapsed_s,

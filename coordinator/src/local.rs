@@ -10,7 +10,7 @@ use tracing::warn;
 
 use crate::asa::AsaState;
 use crate::driver::drive;
-use crate::error::Result;
+use crate::error::{CoordinatorError, Result};
 use crate::hub::ProgressFn;
 use crate::run::{Timing, open_run};
 use crate::server::{ServerOptions, serve};
@@ -64,7 +64,7 @@ pub async fn optimize<S: Storage>(
     )
     .await?;
     let (stop_tx, stop_rx) = watch::channel(false);
-    let mut workers = Vec::new();
+    let mut workers = tokio::task::JoinSet::new();
     for i in 0..opts.workers.max(1) {
         let cfg = WorkerConfig {
             coordinator: format!("http://{}", server.addr),
@@ -77,13 +77,39 @@ pub async fn optimize<S: Storage>(
             alive_file: None,
         };
         let rx = stop_rx.clone();
-        workers.push(tokio::spawn(async move { run_worker(cfg, rx).await }));
+        workers.spawn(async move { run_worker(cfg, rx).await });
     }
-    // (A failed run's status is written by the driver, under the run's lock.)
-    let result = drive(hub.clone(), store.clone(), events, on_progress).await;
+    // (A failed run's status is written by the driver, under the run's lock.) The workers are
+    // watched beside the driver: should every one of them fail (a thread pool that cannot be
+    // built, say), no result would ever come, and the driver would wait forever.
+    let driver = drive(hub.clone(), store.clone(), events, on_progress);
+    tokio::pin!(driver);
+    let mut failure: Option<CoordinatorError> = None;
+    let result = loop {
+        tokio::select! {
+            r = &mut driver => break r,
+            Some(joined) = workers.join_next(), if !workers.is_empty() => {
+                let error = match joined {
+                    Ok(Ok(_)) => None,
+                    Ok(Err(e)) => Some(CoordinatorError::Worker(e)),
+                    Err(e) => Some(CoordinatorError::Transport(format!("local worker panicked: {e}"))),
+                };
+                if let Some(e) = error {
+                    warn!(error = %e, "local worker ended with an error");
+                    failure = Some(e);
+                }
+                if workers.is_empty()
+                    && let Some(e) = failure.take()
+                {
+                    // The run stays resumable: nothing is marked, the lock goes with the hub.
+                    break Err(e);
+                }
+            }
+        }
+    };
     let _ = stop_tx.send(true);
-    for w in workers {
-        match w.await {
+    while let Some(joined) = workers.join_next().await {
+        match joined {
             Ok(Err(e)) => warn!(error = %e, "local worker ended with an error"),
             Err(e) => warn!(error = %e, "local worker panicked"),
             Ok(Ok(_)) => {}

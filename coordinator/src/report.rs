@@ -446,7 +446,7 @@ pub fn run_report(r: &RunExport) -> Files {
                     points: it
                         .iter()
                         .filter(|i| !i.accepted)
-                        .map(|i| (x(i), i.rvdsa_sr))
+                        .map(|i| (x(i), i.objective))
                         .collect(),
                     color: "#9e9e9e",
                     dots: true,
@@ -456,14 +456,14 @@ pub fn run_report(r: &RunExport) -> Files {
                     points: it
                         .iter()
                         .filter(|i| i.accepted)
-                        .map(|i| (x(i), i.rvdsa_sr))
+                        .map(|i| (x(i), i.objective))
                         .collect(),
                     color: "#1f77b4",
                     dots: true,
                 },
                 Series {
                     label: "best so far".into(),
-                    points: it.iter().map(|i| (x(i), i.best_rvdsa_sr)).collect(),
+                    points: it.iter().map(|i| (x(i), i.best_objective)).collect(),
                     color: "#d62728",
                     dots: false,
                 },
@@ -519,9 +519,9 @@ pub fn run_report(r: &RunExport) -> Files {
             i.design[0],
             i.design[1],
             i.design[2],
-            i.rvdsa_sr,
+            i.objective,
             i.accepted,
-            i.best_rvdsa_sr,
+            i.best_objective,
             i.best_design[0],
             i.best_design[1],
             i.best_design[2],
@@ -669,8 +669,8 @@ mod tests {
                 iteration: i,
                 design: [i as f64, 10.0, 20.0],
                 accepted: i % 2 == 0,
-                rvdsa_sr: 0.1 * i as f64,
-                best_rvdsa_sr: 0.1 * i as f64,
+                objective: 0.1 * i as f64,
+                best_objective: 0.1 * i as f64,
                 best_design: [i as f64, 10.0, 20.0],
                 current_design: [i as f64, 10.0, 20.0],
                 budget: 1000 + 10 * i,
@@ -687,9 +687,10 @@ mod tests {
                 iterations_done: 7,
                 evaluations: 7,
                 speculative: 0,
+                objective: "voxel".into(),
                 best_objective: 0.6,
                 best_design: [6.0, 10.0, 20.0],
-                best_cone_angle_deg: 1.0,
+                best_cone_angle_deg: None,
                 settings: serde_json::json!({"objective": "voxel"}),
             },
             iterations,

@@ -149,6 +149,27 @@ pub async fn open_run<S: Storage>(
             detail,
         });
     }
+    if settings.iterations < stored.iterations {
+        // Fewer iterations than before: refused below what is already decided, which the
+        // driver would otherwise take for a finished run (and tell the workers so).
+        let decided = store
+            .iterations(rec.id)
+            .await?
+            .iter()
+            .map(|r| r.iteration)
+            .max()
+            .unwrap_or(0);
+        if settings.iterations < decided {
+            return Err(CoordinatorError::SettingsConflict {
+                run: name.to_string(),
+                detail: format!(
+                    "iterations: {decided} are already decided, so the run cannot end at {} \
+                     (it was started with {}; ask for at least {decided})",
+                    settings.iterations, stored.iterations
+                ),
+            });
+        }
+    }
     if stored.iterations != settings.iterations {
         // A resume with another iteration count (the identity matched): the report and a
         // later resume read the count from here.

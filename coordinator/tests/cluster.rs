@@ -244,7 +244,7 @@ async fn trajectory<S: Storage>(store: &S) -> Vec<([f64; 3], f64, bool)> {
         .unwrap()
         .iterations
         .iter()
-        .map(|i| (i.design, i.rvdsa_sr, i.accepted))
+        .map(|i| (i.design, i.objective, i.accepted))
         .collect()
 }
 
@@ -261,7 +261,7 @@ async fn no_evaluation_missing_or_duplicated<S: Storage>(store: &S) {
         assert_eq!(mine.len(), ANATOMIES.len(), "iteration {}", it.iteration);
         assert!(mine.iter().all(|v| v.design == it.design));
         let mean = mine.iter().map(|v| v.rvdsa_sr).sum::<f64>() / mine.len() as f64;
-        assert_eq!(mean, it.rvdsa_sr);
+        assert_eq!(mean, it.objective);
     }
     let mut keys: Vec<_> = e
         .evaluations
@@ -506,6 +506,94 @@ async fn open_run_refuses_a_live_run_and_waits_for_a_released_one() {
     assert!(!next.is_finished(), "the run was taken while still locked");
     drop(hub);
     next.await.unwrap().unwrap();
+}
+
+/// A resume may ask for more iterations, or fewer down to those already decided; below
+/// that it is refused (the driver would take the run for finished and tell the workers so),
+/// and the stored count is left as it was.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_resume_cannot_end_a_run_before_its_decided_iterations() {
+    let (store, _) = common::sqlite().await;
+    let timing = Timing::default();
+    let (s, blobs) = settings(5);
+    let (hub, _events) = open_run(&store, "t", s, blobs.clone(), timing)
+        .await
+        .unwrap();
+    for iteration in 0..=3 {
+        store
+            .insert_iteration(&dexopt_coordinator::storage::IterationRecord {
+                run_id: hub.run_id,
+                iteration,
+                candidate: [1.0; 3],
+                objective: 0.5,
+                accepted: true,
+                current: [1.0; 3],
+                current_objective: 0.5,
+                best: [1.0; 3],
+                best_objective: 0.5,
+                budget: 100,
+                temperature: 1.0,
+                acceptance_temperature: 1.0,
+                state: "{}".into(),
+                created_ms: 0,
+            })
+            .await
+            .unwrap();
+    }
+    drop(hub);
+    let stored_iterations = |store: SqliteStore| async move {
+        let rec = store.get_run("t").await.unwrap().unwrap();
+        serde_json::from_str::<RunSettings>(&rec.settings)
+            .unwrap()
+            .iterations
+    };
+    let err = open_run(&store, "t", settings(2).0, blobs.clone(), timing)
+        .await
+        .err()
+        .expect("ending before decided iterations");
+    assert!(
+        matches!(
+            err,
+            dexopt_coordinator::CoordinatorError::SettingsConflict { .. }
+        ) && err.to_string().contains("3 are already decided"),
+        "{err}"
+    );
+    assert_eq!(stored_iterations(store.clone()).await, 5);
+    for (ask, then) in [(3, 3), (9, 9)] {
+        let (hub, _events) = open_run(&store, "t", settings(ask).0, blobs.clone(), timing)
+            .await
+            .unwrap();
+        drop(hub);
+        assert_eq!(stored_iterations(store.clone()).await, then);
+    }
+}
+
+/// `dexopt optimize`'s library face ends with its workers' error when all of them fail
+/// (here: a thread count the pools refuse), instead of waiting for results forever.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn local_optimisation_ends_when_every_worker_fails() {
+    let (store, _) = common::sqlite().await;
+    let (s, blobs) = settings(2);
+    let opts = dexopt_coordinator::local::LocalOptions {
+        run: "t".into(),
+        settings: s,
+        blobs,
+        workers: 2,
+        threads_per_worker: 5000,
+        timing: Timing::default(),
+    };
+    let err = tokio::time::timeout(
+        Duration::from_secs(60),
+        dexopt_coordinator::local::optimize(Arc::new(store), opts, None),
+    )
+    .await
+    .expect("the run ended")
+    .expect_err("an error");
+    assert!(
+        matches!(err, dexopt_coordinator::CoordinatorError::Worker(_))
+            && err.to_string().contains("threads"),
+        "{err}"
+    );
 }
 
 /// A coordinator whose run lock is taken from under it (here: the SQLite lock directory

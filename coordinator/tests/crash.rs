@@ -108,7 +108,7 @@ fn trajectory(e: &serde_json::Value) -> Vec<(Vec<f64>, u64, bool)> {
         .map(|i| {
             (
                 serde_json::from_value(i["design"].clone()).unwrap(),
-                i["rvdsa_sr"].as_f64().unwrap().to_bits(),
+                i["objective"].as_f64().unwrap().to_bits(),
                 i["accepted"].as_bool().unwrap(),
             )
         })

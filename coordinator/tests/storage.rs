@@ -238,6 +238,66 @@ async fn sqlite_survives_reopening() {
     assert_eq!(s.evaluations(r.id).await.unwrap().len(), 1);
 }
 
+/// A database that a newer dexopt migrated further is refused with a message that says so
+/// (sqlx alone says "migration 999 was previously applied but is missing"), on both.
+async fn newer_schema_is_named(url: &str, insert: &str) {
+    use dexopt_coordinator::CoordinatorError;
+    if url.starts_with("sqlite") {
+        let pool = sqlx::SqlitePool::connect(url).await.unwrap();
+        sqlx::query(sqlx::AssertSqlSafe(insert.to_string()))
+            .execute(&pool)
+            .await
+            .unwrap();
+        pool.close().await;
+    } else {
+        let pool = sqlx::PgPool::connect(url).await.unwrap();
+        sqlx::query(sqlx::AssertSqlSafe(insert.to_string()))
+            .execute(&pool)
+            .await
+            .unwrap();
+        pool.close().await;
+    }
+    let err = dexopt_coordinator::storage::AnyStore::connect(url)
+        .await
+        .expect_err("a newer schema");
+    assert!(
+        matches!(
+            err,
+            CoordinatorError::NewerSchema {
+                version: 999,
+                known: 1
+            }
+        ),
+        "{err}"
+    );
+    assert!(err.to_string().contains("newer dexopt"), "{err}");
+}
+
+#[tokio::test]
+async fn sqlite_newer_schema_is_named() {
+    let (s, url) = common::sqlite().await;
+    drop(s);
+    newer_schema_is_named(
+        &url,
+        "INSERT INTO _sqlx_migrations (version, description, success, checksum, execution_time) \
+         VALUES (999, 'future', 1, x'00', 0)",
+    )
+    .await;
+}
+
+#[tokio::test]
+async fn postgres_newer_schema_is_named() {
+    if let Some((s, url)) = common::postgres().await {
+        drop(s);
+        newer_schema_is_named(
+            &url,
+            "INSERT INTO _sqlx_migrations (version, description, success, checksum, execution_time) \
+             VALUES (999, 'future', true, '\\x00'::bytea, 0)",
+        )
+        .await;
+    }
+}
+
 /// Run locks: `a` and `b` are two handles on one database, as two coordinators would hold.
 async fn locks<S: Storage>(a: S, b: S) {
     let r1 = a.get_or_create_run("locked", "{}").await.unwrap();
@@ -275,6 +335,22 @@ async fn locks<S: Storage>(a: S, b: S) {
 async fn sqlite_run_locks() {
     let (a, url) = common::sqlite().await;
     let b = dexopt_coordinator::storage::SqliteStore::connect(&url)
+        .await
+        .unwrap();
+    locks(a, b).await;
+}
+
+/// Two names of one database file (here a symlink beside it) share its locks: they live
+/// beside the real path (without that, `other.db.locks/` and `test.db.locks/` differ).
+#[cfg(unix)]
+#[tokio::test]
+async fn sqlite_run_locks_through_a_symlink() {
+    let (a, url) = common::sqlite().await;
+    let path = std::path::PathBuf::from(url.trim_start_matches("sqlite://"));
+    let link = path.with_file_name("other.db");
+    std::os::unix::fs::symlink(&path, &link).unwrap();
+    let other = format!("sqlite://{}", link.display());
+    let b = dexopt_coordinator::storage::SqliteStore::connect(&other)
         .await
         .unwrap();
     locks(a, b).await;

@@ -2,6 +2,9 @@
 # dexopt on a SLURM cluster: the coordinator on the first node of the allocation, one worker
 # per allocated node (srun), the SQLite database on shared storage. Requeue-safe: a requeued
 # (or resubmitted) job runs the same command, which resumes the run where the database says.
+# Only the coordinator's node opens the database (SQLite's WAL does not work across hosts):
+# inspect a live run from that node (`srun --overlap --jobid=...`), or use Postgres
+# (DEXOPT_DB=postgres://...) to query it from elsewhere.
 #
 #   sbatch --nodes=8 deploy/slurm/dexopt.sbatch
 #
@@ -52,4 +55,4 @@ WORKERS=$!
 # The coordinator exits 0 when the run is over; then the workers exit too.
 wait $COORD
 wait $WORKERS || true
-echo "dexopt: run $DEXOPT_RUN finished; inspect with: $BIN runs show $DEXOPT_RUN --db $DEXOPT_DB"
+echo "dexopt: run $DEXOPT_RUN finished; inspect with: DEXOPT_DB=... $BIN runs show $DEXOPT_RUN (the database URL is not printed: it may hold a password)"

@@ -26,7 +26,7 @@ use tracing::{debug, info, warn};
 
 use crate::convert::{JobSpec, submit_request};
 use crate::error::{Result, WorkerError};
-use crate::evaluate::{EvalOptions, evaluate, thread_pool};
+use crate::evaluate::{EvalOptions, MAX_THREADS, evaluate, thread_pool};
 
 /// How a worker connects and how much it runs at once.
 #[derive(Clone, Debug)]
@@ -45,6 +45,44 @@ pub struct WorkerConfig {
     pub exit_when_finished: bool,
     /// Touched at every heartbeat tick, for liveness probes (`dexopt health --file`).
     pub alive_file: Option<std::path::PathBuf>,
+}
+
+impl WorkerConfig {
+    /// The checks the coordinator would make at registration, and the pools' limits, made
+    /// before any thread is started: `threads` in `1 ..= MAX_THREADS`, `slots` in
+    /// `1 ..= min(threads, MAX_JOBS)` (each job needs a thread of its own), and a name of 1
+    /// to 200 printable characters without spaces.
+    pub fn validate(&self) -> Result<()> {
+        let bad = |field, reason: String| Err(WorkerError::InvalidSetting { field, reason });
+        if !(1..=MAX_THREADS).contains(&self.threads) {
+            return bad(
+                "threads",
+                format!("{} is not in 1 ..= {MAX_THREADS}", self.threads),
+            );
+        }
+        if !(1..=MAX_JOBS).contains(&self.slots) {
+            return bad("jobs", format!("{} is not in 1 ..= {MAX_JOBS}", self.slots));
+        }
+        if self.slots > self.threads {
+            return bad(
+                "jobs",
+                format!(
+                    "{} jobs on {} threads: each job needs a thread of its own",
+                    self.slots, self.threads
+                ),
+            );
+        }
+        if self.name.is_empty()
+            || self.name.len() > 200
+            || !self.name.chars().all(|c| c.is_ascii_graphic())
+        {
+            return bad(
+                "name",
+                format!("'{}': 1 to 200 printable characters, no spaces", self.name),
+            );
+        }
+        Ok(())
+    }
 }
 
 /// Adds `authorization: Bearer <token>` to every request.
@@ -241,7 +279,8 @@ pub async fn run_worker(
     cfg: WorkerConfig,
     mut shutdown: watch::Receiver<bool>,
 ) -> Result<WorkerSummary> {
-    let slots = cfg.slots.max(1);
+    cfg.validate()?;
+    let slots = cfg.slots;
     let pools = pool_sizes(cfg.threads, slots)
         .into_iter()
         .map(|n| thread_pool(n).map(Arc::new))

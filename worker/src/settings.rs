@@ -93,6 +93,11 @@ impl FromStr for Objective {
     }
 }
 
+/// The largest step size (`alpha_ik`, `alpha_null`).
+pub const MAX_ALPHA: f64 = 100.0;
+/// The largest metric weight (`w_rot`, `w_k`), mm.
+pub const MAX_WEIGHT_MM: f64 = 1e4;
+
 /// The largest batch validation accepts: 32 times 2048 (16 samples per thread at 128 threads).
 pub const MAX_BATCH_SIZE: u32 = 1 << 16;
 
@@ -199,14 +204,16 @@ impl PlannerSettings {
                 ),
             );
         }
-        for (f, v) in [
-            ("alpha_ik", self.alpha_ik),
-            ("alpha_null", self.alpha_null),
-            ("w_rot", self.w_rot),
-            ("w_k", self.w_k),
+        // Upper bounds far above any useful value (steps of 1 are already large: the sweep
+        // tops out near 1), so that a step cannot overflow to infinity and wrap to NaN.
+        for (f, v, max) in [
+            ("alpha_ik", self.alpha_ik, MAX_ALPHA),
+            ("alpha_null", self.alpha_null, MAX_ALPHA),
+            ("w_rot", self.w_rot, MAX_WEIGHT_MM),
+            ("w_k", self.w_k, MAX_WEIGHT_MM),
         ] {
-            if !pos(v) {
-                return bad(f, "must be a positive number");
+            if !pos(v) || v > max {
+                return bad(f, &format!("must be a positive number of at most {max}"));
             }
         }
         // Finer than 0.01 mm an edge would take millions of checks; coarser than 10 mm (20

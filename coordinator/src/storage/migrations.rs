@@ -9,7 +9,9 @@
 //! `migrations/`, so a migration added there and not here fails it.
 
 use sqlx::SqlSafeStr;
-use sqlx::migrate::{Migration, MigrationType, Migrator};
+use sqlx::migrate::{MigrateError, Migration, MigrationType, Migrator};
+
+use crate::error::{CoordinatorError, Result};
 
 /// One migration file: version, description (the file name's after the version, `_` as
 /// space, without `.sql`), and its text.
@@ -44,6 +46,22 @@ fn migrator(sources: &[Source]) -> Migrator {
             })
             .collect(),
     )
+}
+
+/// Runs `migrator` on `pool`; a database that holds a version this build does not know
+/// (written by a newer dexopt) is a clear error, not sqlx's "previously applied but missing".
+pub(crate) async fn run<'a, A>(migrator: &Migrator, pool: A) -> Result<()>
+where
+    A: sqlx::Acquire<'a>,
+    <A::Connection as std::ops::Deref>::Target: sqlx::migrate::Migrate,
+{
+    let known = migrator.iter().map(|m| m.version).max().unwrap_or(0);
+    migrator.run(pool).await.map_err(|e| match e {
+        MigrateError::VersionMissing(version) if version > known => {
+            CoordinatorError::NewerSchema { version, known }
+        }
+        e => CoordinatorError::Migration(e),
+    })
 }
 
 /// The SQLite dialect's migrator.

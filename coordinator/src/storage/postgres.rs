@@ -27,7 +27,7 @@ impl PgStore {
                 url: redact(url),
                 error,
             })?;
-        migrations::postgres().run(&pool).await?;
+        migrations::run(&migrations::postgres(), &pool).await?;
         Ok(Self { pool })
     }
 

@@ -63,13 +63,23 @@ impl SqliteStore {
                 path: path.display().to_string(),
             });
         }
-        let pool = SqlitePoolOptions::new()
+        let mut pool = SqlitePoolOptions::new()
             .max_connections(1)
-            .acquire_timeout(Duration::from_secs(120))
-            .connect_with(opts)
-            .await
-            .map_err(err)?;
-        migrations::sqlite().run(&pool).await?;
+            .acquire_timeout(Duration::from_secs(120));
+        if in_memory {
+            // An in-memory database lives only while a connection to it is open: the pool
+            // must never close its one connection (sqlx closes idle ones after 10 minutes
+            // and every one after 30 by default, and the next would open an empty database).
+            pool = pool
+                .idle_timeout(None)
+                .max_lifetime(None)
+                .min_connections(1);
+        }
+        let pool = pool.connect_with(opts).await.map_err(err)?;
+        migrations::run(&migrations::sqlite(), &pool).await?;
+        // The run locks live beside the database's real path, so that two spellings of one
+        // file (a symlink, `./x.db` and `x.db` from elsewhere) share them; it exists now.
+        let file = file.map(|p| p.canonicalize().unwrap_or(p));
         Ok(Self {
             pool,
             file,
@@ -87,3 +97,28 @@ impl SqliteStore {
 }
 
 impl_sql_storage!(SqliteStore, |s: &str| s.to_string());
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// An in-memory database vanishes with its last connection: its pool never closes one.
+    #[tokio::test]
+    async fn in_memory_pools_keep_their_connection() {
+        let s = SqliteStore::connect("sqlite::memory:").await.unwrap();
+        let o = s.pool.options();
+        assert_eq!(
+            (
+                o.get_idle_timeout(),
+                o.get_max_lifetime(),
+                o.get_min_connections()
+            ),
+            (None, None, 1)
+        );
+        let dir = std::env::temp_dir().join(format!("dexopt-pool-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let url = format!("sqlite://{}", dir.join("f.db").display());
+        let f = SqliteStore::connect(&url).await.unwrap();
+        assert!(f.pool.options().get_idle_timeout().is_some());
+    }
+}

@@ -139,14 +139,19 @@ pub fn runtime() -> Result<tokio::runtime::Runtime> {
 }
 
 pub fn run_optimize(a: OptimizeArgs) -> Result<()> {
-    let (settings, blobs) = a.run.settings()?;
+    // (Checked before the anatomies are prepared, which takes a while.)
+    let max = dexopt_worker::evaluate::MAX_THREADS;
     let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
     let workers = a.local_workers.unwrap_or(cores);
-    anyhow::ensure!(workers > 0, "--local-workers must be at least 1");
     anyhow::ensure!(
-        a.threads_per_worker > 0,
-        "--threads-per-worker must be at least 1"
+        (1..=max).contains(&workers),
+        "--local-workers must be in 1 ..= {max}"
     );
+    anyhow::ensure!(
+        (1..=max).contains(&a.threads_per_worker),
+        "--threads-per-worker must be in 1 ..= {max}"
+    );
+    let (settings, blobs) = a.run.settings()?;
     let iterations = settings.iterations;
     let objective = settings.objective;
     let bar = (!a.quiet).then(|| {
@@ -214,14 +219,14 @@ pub fn run_optimize(a: OptimizeArgs) -> Result<()> {
             b[0], b[1], b[2], state.best_value
         ),
     }
-    println!("database: {}", redact(&a.run.db));
+    // (Redacted: a Postgres URL may hold a password, and this reaches logs.)
+    let db = redact(&a.run.db);
+    println!("database: {db}");
     println!(
-        "resume or extend: the same command (e.g. with --iterations {}); inspect: dexopt runs show {} --db {}; export: dexopt runs export {} --db {} --json",
-        state.iteration * 2,
+        "resume or extend: the same command (e.g. with --iterations {}); inspect: dexopt runs show {} --db {db}; export: dexopt runs export {} --db {db} --json",
+        (state.iteration * 2).max(1),
         a.run.run,
-        a.run.db,
         a.run.run,
-        a.run.db
     );
     Ok(())
 }
@@ -270,7 +275,10 @@ pub struct CoordinatorArgs {
 pub fn run_coordinator(a: CoordinatorArgs) -> Result<()> {
     let token = token(&a.token_file)?;
     let tls = match (&a.tls_cert, &a.tls_key) {
-        (Some(c), Some(k)) => Some((std::fs::read(c)?, std::fs::read(k)?)),
+        (Some(c), Some(k)) => Some((
+            std::fs::read(c).with_context(|| format!("--tls-cert {}", c.display()))?,
+            std::fs::read(k).with_context(|| format!("--tls-key {}", k.display()))?,
+        )),
         (None, None) => None,
         _ => bail!("--tls-cert and --tls-key go together"),
     };
@@ -382,7 +390,11 @@ pub fn run_worker_cmd(a: WorkerArgs) -> Result<()> {
             .map(|s| s.trim().to_string())
             .unwrap_or_else(|_| "worker".into())
     });
-    let tls_ca = a.tls_ca.as_ref().map(std::fs::read).transpose()?;
+    let tls_ca = a
+        .tls_ca
+        .as_ref()
+        .map(|p| std::fs::read(p).with_context(|| format!("--tls-ca {}", p.display())))
+        .transpose()?;
     let cfg = WorkerConfig {
         coordinator: a.coordinator.clone(),
         token,
@@ -418,7 +430,7 @@ pub fn run_worker_cmd(a: WorkerArgs) -> Result<()> {
 pub enum RunsCmd {
     /// All runs in a database.
     List {
-        #[arg(long, default_value = "dexopt.db")]
+        #[arg(long, default_value = "dexopt.db", env = "DEXOPT_DB")]
         db: String,
         #[arg(long)]
         json: bool,
@@ -426,7 +438,7 @@ pub enum RunsCmd {
     /// One run: settings, progress, best design.
     Show {
         name: String,
-        #[arg(long, default_value = "dexopt.db")]
+        #[arg(long, default_value = "dexopt.db", env = "DEXOPT_DB")]
         db: String,
         #[arg(long)]
         json: bool,
@@ -434,7 +446,7 @@ pub enum RunsCmd {
     /// Every iteration and every evaluation of a run (JSON, or CSV of the iterations).
     Export {
         name: String,
-        #[arg(long, default_value = "dexopt.db")]
+        #[arg(long, default_value = "dexopt.db", env = "DEXOPT_DB")]
         db: String,
         #[arg(long)]
         json: bool,
@@ -452,7 +464,15 @@ pub fn run_runs(cmd: RunsCmd) -> Result<()> {
                 } else {
                     println!("{:<24} {:<10} {:>10}", "run", "status", "iterations");
                     for r in runs {
-                        let n = store.iterations(r.id).await?.len();
+                        // The last decided iteration, as `runs show` counts (iteration 0 is
+                        // the initial design's evaluation, not a design iteration).
+                        let n = store
+                            .iterations(r.id)
+                            .await?
+                            .iter()
+                            .map(|i| i.iteration)
+                            .max()
+                            .unwrap_or(0);
                         println!("{:<24} {:<10} {:>10}", r.name, r.status, n);
                     }
                 }
@@ -470,13 +490,13 @@ pub fn run_runs(cmd: RunsCmd) -> Result<()> {
                         "evaluations  {} ({} speculative)",
                         s.evaluations, s.speculative
                     );
+                    let cone = s
+                        .best_cone_angle_deg
+                        .map(|c| format!(" sr, cone angle {c:.1} degrees"))
+                        .unwrap_or_else(|| " of the goal voxels (voxel coverage)".into());
                     println!(
-                        "best         {:.4} at ({:.3}, {:.3}, {:.3}), cone angle {:.1} degrees",
-                        s.best_objective,
-                        s.best_design[0],
-                        s.best_design[1],
-                        s.best_design[2],
-                        s.best_cone_angle_deg
+                        "best         {:.4}{cone} at ({:.3}, {:.3}, {:.3})",
+                        s.best_objective, s.best_design[0], s.best_design[1], s.best_design[2],
                     );
                     println!("settings     {}", s.settings);
                 }
@@ -497,9 +517,9 @@ pub fn run_runs(cmd: RunsCmd) -> Result<()> {
                             it.design[0],
                             it.design[1],
                             it.design[2],
-                            it.rvdsa_sr,
+                            it.objective,
                             it.accepted,
-                            it.best_rvdsa_sr,
+                            it.best_objective,
                             it.budget,
                             it.temperature
                         );
@@ -542,7 +562,8 @@ pub fn run_health(a: HealthArgs) -> Result<()> {
         );
     }
     if let Some(url) = a.url.clone() {
-        let mut ep = tonic::transport::Endpoint::from_shared(url.clone())?
+        let mut ep = tonic::transport::Endpoint::from_shared(url.clone())
+            .with_context(|| format!("--url '{url}'"))?
             .connect_timeout(std::time::Duration::from_secs(3))
             .timeout(std::time::Duration::from_secs(3));
         if url.starts_with("https://") {

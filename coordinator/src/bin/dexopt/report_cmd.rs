@@ -24,7 +24,7 @@ pub enum ReportCmd {
     /// The optimiser's trajectory (objective, designs, budget per iteration) of a stored run.
     Run {
         name: String,
-        #[arg(long, default_value = "dexopt.db")]
+        #[arg(long, default_value = "dexopt.db", env = "DEXOPT_DB")]
         db: String,
         #[arg(long, default_value = "report")]
         out: PathBuf,
