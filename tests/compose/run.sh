@@ -81,7 +81,7 @@ fi
 python3 - "$WORK/compose.json" "$WORK/ref.json" "$WORK/before.json" <<'PY'
 import json, sys
 got, ref, before = (json.load(open(p)) for p in sys.argv[1:4])
-traj = lambda e: [(i["iteration"], i["design"], i["rvdsa_sr"], i["accepted"]) for i in e["iterations"]]
+traj = lambda e: [(i["iteration"], i["design"], i["objective"], i["accepted"]) for i in e["iterations"]]
 assert len(ref["iterations"]) == 31, len(ref["iterations"])
 assert traj(got) == traj(ref), "trajectories differ"
 evs = got["evaluations"]
