@@ -75,7 +75,6 @@ fn parse_vector(path: &Path, s: &str) -> Result<[f64; 3]> {
     Ok([parts[0], parts[1], parts[2]])
 }
 
-/// Signs that take a space's axes to RAS.
 /// Millimetres per unit of a `space units` field (one quoted unit per world axis, all the
 /// same); an empty unit is taken as mm.
 fn space_units_to_mm(path: &Path, units: &str) -> Result<f64> {
@@ -101,6 +100,7 @@ fn space_units_to_mm(path: &Path, units: &str) -> Result<f64> {
     Ok(to_mm.unwrap_or(1.0))
 }
 
+/// Signs that take a space's axes to RAS.
 fn space_to_ras(path: &Path, space: &str) -> Result<[f64; 3]> {
     Ok(match space.trim().to_ascii_lowercase().as_str() {
         "right-anterior-superior" | "ras" | "scanner-xyz" | "3d-right-handed" => [1.0, 1.0, 1.0],

@@ -24,8 +24,9 @@ pub const MAX_VOXELS: usize = 1 << 31;
 
 /// The finest voxel spacing accepted, mm (1 um: anything finer is a units error).
 pub const MIN_SPACING: f64 = 1e-3;
-/// The coarsest voxel spacing accepted, mm.
-pub const MAX_SPACING: f64 = 1e3;
+/// The coarsest voxel spacing accepted, mm: coarser voxels could not hold a colon (its lumen
+/// is some 20-60 mm across), and a scan in mm mislabelled as metres lands above it.
+pub const MAX_SPACING: f64 = 50.0;
 /// How far an affine's axes may be from orthogonal (cosine) and from the spacing's lengths
 /// (relative): float32 headers round at ~1e-7.
 pub const AXIS_TOLERANCE: f64 = 1e-4;
@@ -282,15 +283,15 @@ mod tests {
         .unwrap_err();
         assert!(e.contains("long in the affine"), "{e}");
         // Spacings out of range (a units mistake) are refused before any loop over them.
-        for sp in [[1e-19, 1e4, 1e4], [0.8e-3, 1.0, 1.0], [1.0, 1.0, 2e3]] {
+        for sp in [[1e-19, 1e4, 1e4], [0.8e-3, 1.0, 1.0], [1.0, 1.0, 800.0]] {
             let cols = [[sp[0], 0.0, 0.0], [0.0, sp[1], 0.0], [0.0, 0.0, sp[2]]];
             let e = with(sp, cols).unwrap_err();
             assert!(e.contains("outside"), "{sp:?}: {e}");
         }
         assert!(
             with(
-                [1e-3, 1e3, 1.0],
-                [[1e-3, 0.0, 0.0], [0.0, 1e3, 0.0], [0.0, 0.0, 1.0]]
+                [1e-3, 50.0, 1.0],
+                [[1e-3, 0.0, 0.0], [0.0, 50.0, 0.0], [0.0, 0.0, 1.0]]
             )
             .is_ok()
         );

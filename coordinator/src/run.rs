@@ -103,6 +103,18 @@ async fn lock_run<S: Storage>(store: &S, run_id: i64, name: &str, wait_ms: u64) 
     }
 }
 
+/// The last decided iteration of run `run_id` (0 also before any decision: iteration 0 is the
+/// initial design's evaluation, not a design iteration).
+pub async fn last_decided<S: Storage>(store: &S, run_id: i64) -> Result<u64> {
+    Ok(store
+        .iterations(run_id)
+        .await?
+        .iter()
+        .map(|r| r.iteration)
+        .max()
+        .unwrap_or(0))
+}
+
 /// Creates or resumes the run `name`; returns its hub and the driver's event receiver.
 pub async fn open_run<S: Storage>(
     store: &S,
@@ -152,13 +164,7 @@ pub async fn open_run<S: Storage>(
     if settings.iterations < stored.iterations {
         // Fewer iterations than before: refused below what is already decided, which the
         // driver would otherwise take for a finished run (and tell the workers so).
-        let decided = store
-            .iterations(rec.id)
-            .await?
-            .iter()
-            .map(|r| r.iteration)
-            .max()
-            .unwrap_or(0);
+        let decided = last_decided(store, rec.id).await?;
         if settings.iterations < decided {
             return Err(CoordinatorError::SettingsConflict {
                 run: name.to_string(),

@@ -464,15 +464,8 @@ pub fn run_runs(cmd: RunsCmd) -> Result<()> {
                 } else {
                     println!("{:<24} {:<10} {:>10}", "run", "status", "iterations");
                     for r in runs {
-                        // The last decided iteration, as `runs show` counts (iteration 0 is
-                        // the initial design's evaluation, not a design iteration).
-                        let n = store
-                            .iterations(r.id)
-                            .await?
-                            .iter()
-                            .map(|i| i.iteration)
-                            .max()
-                            .unwrap_or(0);
+                        // (As `runs show` counts.)
+                        let n = dexopt_coordinator::run::last_decided(&store, r.id).await?;
                         println!("{:<24} {:<10} {:>10}", r.name, r.status, n);
                     }
                 }
