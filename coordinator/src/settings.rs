@@ -14,7 +14,8 @@ pub struct AsaSettings {
     pub t0: f64,
     /// Generating temperatures reach `t0 * final_ratio` at iteration `anneal_iterations`.
     pub final_ratio: f64,
-    /// Initial acceptance temperature (objective units: steradians for RVDSA).
+    /// Initial acceptance temperature, in objective units (steradians for RVDSA, a fraction
+    /// of goal voxels for voxel coverage): [`AsaSettings::for_objective`] scales it.
     pub acceptance_t0: f64,
     /// Acceptance temperature reaches `acceptance_t0 * acceptance_final_ratio` at
     /// `anneal_iterations`.
@@ -34,11 +35,37 @@ impl Default for AsaSettings {
         Self {
             t0: 1.0,
             final_ratio: 1e-4,
-            acceptance_t0: 0.2,
+            acceptance_t0: RVDSA_ACCEPTANCE_T0,
             acceptance_final_ratio: 1e-3,
             anneal_iterations: 4000,
             uniform_probability: 0.02,
             reanneal_interval: 0,
+        }
+    }
+}
+
+/// The default initial acceptance temperature of an RVDSA run, steradians.
+pub const RVDSA_ACCEPTANCE_T0: f64 = 0.2;
+
+/// The default initial acceptance temperature of a voxel-coverage run. The two objectives
+/// differ in scale: over 24 random designs on the five synthetic anatomies at the default
+/// initial budget (20,000 nodes per arm, seed 1), voxel coverage spread 4.5 times as widely
+/// as RVDSA (standard deviations 0.205 and 0.0455), and between 12 of them and neighbours
+/// 2 mm away it moved 4.2 times as far (mean |difference| 0.0306 against 0.0072). With
+/// 0.2 for both, a voxel run would accept a typical worse move as if it were 4 to 5 times
+/// colder, and the paper's comparison of the two objectives would compare two different
+/// annealing schedules (docs/MODEL.md, "Optimiser").
+pub const VOXEL_ACCEPTANCE_T0: f64 = 0.9;
+
+impl AsaSettings {
+    /// The defaults for `objective`: the acceptance temperature in that objective's units.
+    pub fn for_objective(objective: Objective) -> Self {
+        Self {
+            acceptance_t0: match objective {
+                Objective::Rvdsa => RVDSA_ACCEPTANCE_T0,
+                Objective::Voxel => VOXEL_ACCEPTANCE_T0,
+            },
+            ..Self::default()
         }
     }
 }
@@ -147,12 +174,18 @@ impl RunSettings {
         self.planner.validate()?;
         let a = &self.asa;
         let pos = |v: f64| v.is_finite() && v > 0.0;
-        if !pos(a.t0) || !pos(a.acceptance_t0) {
-            return bad("asa", "temperatures must be positive");
+        if !pos(a.t0) {
+            return bad("generating_t0", "must be positive and finite");
+        }
+        if !pos(a.acceptance_t0) {
+            return bad("acceptance_t0", "must be positive and finite");
         }
         let ratio = |r: f64| pos(r) && r < 1.0;
-        if !ratio(a.final_ratio) || !ratio(a.acceptance_final_ratio) {
-            return bad("asa", "final ratios must be in (0, 1)");
+        if !ratio(a.final_ratio) {
+            return bad("generating_final_ratio", "must be in (0, 1)");
+        }
+        if !ratio(a.acceptance_final_ratio) {
+            return bad("acceptance_final_ratio", "must be in (0, 1)");
         }
         if a.anneal_iterations == 0 {
             return bad("anneal_iterations", "must be at least 1");

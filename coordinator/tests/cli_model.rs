@@ -504,3 +504,83 @@ fn evaluate_measures_work_and_span_on_one_thread() {
     assert!(table.contains("critical path"), "{table}");
     assert!(table.contains("128 threads"), "{table}");
 }
+
+/// The annealing settings are flags: the acceptance temperature defaults to the objective's
+/// units, a bad value is refused naming the setting, and a resume with another value is a
+/// settings conflict.
+#[test]
+fn annealing_settings_are_flags_and_part_of_the_run() {
+    let dir = tmp("asa");
+    let db = dir.join("asa.db");
+    let db = db.to_str().unwrap();
+    let run = |run: &str, extra: &[&str]| {
+        let mut args = vec![
+            "optimize",
+            "--db",
+            db,
+            "--run",
+            run,
+            "--anatomies",
+            "synthetic-1",
+            "--iterations",
+            "1",
+            "--initial-budget",
+            "200",
+            "--budget-step",
+            "0",
+            "--batch-size",
+            "16",
+            "--local-workers",
+            "1",
+            "--quiet",
+        ];
+        args.extend_from_slice(extra);
+        dexopt(&args)
+    };
+    let stored = |run: &str| {
+        let (code, out, err) = dexopt(&["runs", "export", run, "--db", db, "--json"]);
+        assert_eq!(code, 0, "{err}");
+        let v: serde_json::Value = serde_json::from_str(&out).unwrap();
+        v["summary"]["settings"]["asa"].clone()
+    };
+    let (code, _, err) = run("voxel", &["--objective", "voxel"]);
+    assert_eq!(code, 0, "{err}");
+    assert_eq!(stored("voxel")["acceptance_t0"], 0.9);
+    let (code, _, err) = run(
+        "rvdsa",
+        &[
+            "--generating-t0",
+            "0.5",
+            "--generating-final-ratio",
+            "0.01",
+            "--acceptance-final-ratio",
+            "0.05",
+            "--uniform-probability",
+            "0.1",
+        ],
+    );
+    assert_eq!(code, 0, "{err}");
+    let asa = stored("rvdsa");
+    assert_eq!(asa["acceptance_t0"], 0.2);
+    assert_eq!(asa["t0"], 0.5);
+    assert_eq!(asa["final_ratio"], 0.01);
+    assert_eq!(asa["acceptance_final_ratio"], 0.05);
+    assert_eq!(asa["uniform_probability"], 0.1);
+    // A resume with another acceptance temperature is refused and names it.
+    let (code, _, err) = run("voxel", &["--objective", "voxel", "--acceptance-t0", "0.2"]);
+    assert_ne!(code, 0);
+    assert!(err.contains("asa") && err.contains("0.9"), "{err}");
+    for (flag, value, field) in [
+        ("--acceptance-t0", "-1", "acceptance_t0"),
+        ("--acceptance-t0", "NaN", "acceptance_t0"),
+        ("--generating-t0", "0", "generating_t0"),
+        ("--generating-final-ratio", "1", "generating_final_ratio"),
+        ("--acceptance-final-ratio", "0", "acceptance_final_ratio"),
+        ("--uniform-probability", "1.5", "uniform_probability"),
+    ] {
+        let (code, _, err) = run("bad", &[flag, value]);
+        assert_ne!(code, 0, "{flag} {value}");
+        assert!(err.contains(field), "{flag} {value}: {err}");
+        assert_eq!(err.trim().lines().count(), 1, "{flag} {value}: {err}");
+    }
+}

@@ -222,8 +222,10 @@ impl PlannerSettings {
         if !(lo..=hi).contains(&self.edge_resolution) {
             return bad("edge_resolution", &format!("must be in {lo} ..= {hi} mm"));
         }
-        if !(self.damping.is_finite() && self.damping >= 0.0) {
-            return bad("damping", "must be a non-negative number");
+        // Undamped (0), `J J^T` is singular wherever `J` loses rank, the straight start
+        // configuration included, and the step would be NaN or infinite.
+        if !pos(self.damping) {
+            return bad("damping", "must be positive and finite");
         }
         if self.max_neighbours == 0 || self.max_neighbours as usize > crate::forest::MAX_K {
             return bad("max_neighbours", "must be in 1 ..= 64");

@@ -351,6 +351,15 @@ fn bad_requests_are_refused() {
     let mut r = ok.clone();
     r.planner.edge_resolution = 10.0;
     assert!(eval(&r).is_ok());
+    // Undamped steps are singular at the straight start configuration.
+    for damping in [0.0, -1.0, f64::NAN, f64::INFINITY] {
+        let mut r = ok.clone();
+        r.planner.damping = damping;
+        assert!(
+            eval(&r).unwrap_err().to_string().contains("damping"),
+            "{damping}"
+        );
+    }
     assert!(thread_pool(0).is_err());
 }
 

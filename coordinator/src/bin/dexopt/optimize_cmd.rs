@@ -57,6 +57,23 @@ pub struct RunArgs {
     /// Re-anneal every N iterations (0: off).
     #[arg(long, default_value_t = 0, env = "DEXOPT_REANNEAL")]
     pub reanneal: u64,
+    /// Initial generating temperature of each design dimension (a fraction of the design box).
+    #[arg(long, default_value_t = AsaSettings::default().t0, env = "DEXOPT_GENERATING_T0")]
+    pub generating_t0: f64,
+    /// Generating temperatures reach this fraction of their start at --anneal-iterations.
+    #[arg(long, default_value_t = AsaSettings::default().final_ratio, env = "DEXOPT_GENERATING_FINAL_RATIO")]
+    pub generating_final_ratio: f64,
+    /// Initial acceptance temperature in objective units [default: 0.2 for rvdsa (sr), 0.9 for
+    /// voxel (a fraction of goal voxels), scaled by the objectives' measured spread]
+    #[arg(long, env = "DEXOPT_ACCEPTANCE_T0")]
+    pub acceptance_t0: Option<f64>,
+    /// The acceptance temperature reaches this fraction of its start at --anneal-iterations.
+    #[arg(long, default_value_t = AsaSettings::default().acceptance_final_ratio, env = "DEXOPT_ACCEPTANCE_FINAL_RATIO")]
+    pub acceptance_final_ratio: f64,
+    /// Probability of a candidate drawn uniformly from the whole design box (SPEC section 6's
+    /// asymptotic guarantee needs it above 0).
+    #[arg(long, default_value_t = AsaSettings::default().uniform_probability, env = "DEXOPT_UNIFORM_PROBABILITY")]
+    pub uniform_probability: f64,
 }
 
 impl RunArgs {
@@ -73,10 +90,17 @@ impl RunArgs {
             },
             planner: self.planner.settings(),
             objective: self.objective,
-            asa: AsaSettings {
-                anneal_iterations: self.anneal_iterations,
-                reanneal_interval: self.reanneal,
-                ..AsaSettings::default()
+            asa: {
+                let d = AsaSettings::for_objective(self.objective);
+                AsaSettings {
+                    t0: self.generating_t0,
+                    final_ratio: self.generating_final_ratio,
+                    acceptance_t0: self.acceptance_t0.unwrap_or(d.acceptance_t0),
+                    acceptance_final_ratio: self.acceptance_final_ratio,
+                    anneal_iterations: self.anneal_iterations,
+                    uniform_probability: self.uniform_probability,
+                    reanneal_interval: self.reanneal,
+                }
             },
             evaluator: dexopt_worker::EVALUATOR_REVISION,
         };
