@@ -39,6 +39,10 @@ pub struct EvaluationRow {
     pub speculative: bool,
     pub worker: String,
     pub elapsed_s: f64,
+    /// The worker's whole result (both arms' figures, coverage maps, convergence curves), as
+    /// `dexopt evaluate --json` prints it; only with `runs export --results`.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub result: Option<serde_json::Value>,
 }
 
 #[derive(Clone, Debug, PartialEq, Serialize)]
@@ -67,13 +71,25 @@ pub struct RunExport {
     pub evaluations: Vec<EvaluationRow>,
 }
 
-pub async fn export<S: Storage>(store: &S, name: &str) -> Result<RunExport> {
+/// What [`export`] reads of the evaluations.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Results {
+    /// The scores only.
+    Omit,
+    /// Each evaluation's whole stored result too.
+    Include,
+}
+
+pub async fn export<S: Storage>(store: &S, name: &str, results: Results) -> Result<RunExport> {
     let run = store
         .get_run(name)
         .await?
         .ok_or_else(|| CoordinatorError::UnknownRun(name.to_string()))?;
     let its = store.iterations(run.id).await?;
-    let evs = store.evaluations(run.id).await?;
+    let evs = match results {
+        Results::Omit => store.evaluations(run.id).await?,
+        Results::Include => store.evaluations_with_results(run.id).await?,
+    };
     let settings: serde_json::Value = serde_json::from_str(&run.settings)
         .map_err(|e| CoordinatorError::Corrupt(e.to_string()))?;
     let names: std::collections::HashMap<String, String> = settings["anatomies"]
@@ -129,26 +145,39 @@ pub async fn export<S: Storage>(store: &S, name: &str) -> Result<RunExport> {
             .collect(),
         evaluations: evs
             .iter()
-            .map(|e| EvaluationRow {
-                iteration: e.iteration,
-                candidate: e.candidate,
-                anatomy: names
-                    .get(&e.anatomy_hash)
-                    .cloned()
-                    .unwrap_or_else(|| e.anatomy_hash.clone()),
-                budget: e.budget,
-                seed: e.seed,
-                design: e.design,
-                rvdsa_sr: e.rvdsa_sr,
-                voxel_coverage: e.voxel_coverage,
-                left_rvdsa_sr: e.left_rvdsa_sr,
-                right_rvdsa_sr: e.right_rvdsa_sr,
-                left_voxel_coverage: e.left_voxel,
-                right_voxel_coverage: e.right_voxel,
-                speculative: e.speculative,
-                worker: e.worker.clone(),
-                elapsed_s: e.elapsed_s,
+            .map(|e| {
+                Ok(EvaluationRow {
+                    iteration: e.iteration,
+                    candidate: e.candidate,
+                    anatomy: names
+                        .get(&e.anatomy_hash)
+                        .cloned()
+                        .unwrap_or_else(|| e.anatomy_hash.clone()),
+                    budget: e.budget,
+                    seed: e.seed,
+                    design: e.design,
+                    rvdsa_sr: e.rvdsa_sr,
+                    voxel_coverage: e.voxel_coverage,
+                    left_rvdsa_sr: e.left_rvdsa_sr,
+                    right_rvdsa_sr: e.right_rvdsa_sr,
+                    left_voxel_coverage: e.left_voxel,
+                    right_voxel_coverage: e.right_voxel,
+                    speculative: e.speculative,
+                    worker: e.worker.clone(),
+                    elapsed_s: e.elapsed_s,
+                    result: match results {
+                        Results::Omit => None,
+                        Results::Include => {
+                            Some(serde_json::from_str(&e.result).map_err(|err| {
+                                CoordinatorError::Corrupt(format!(
+                                    "the stored result of iteration {} candidate {} on {}: {err}",
+                                    e.iteration, e.candidate, e.anatomy_hash
+                                ))
+                            })?)
+                        }
+                    },
+                })
             })
-            .collect(),
+            .collect::<Result<_>>()?,
     })
 }

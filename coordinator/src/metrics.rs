@@ -102,11 +102,16 @@ pub fn render(hub: &Hub) -> String {
         "gauge",
         &[(String::new(), p.iteration as f64)],
     );
+    // Labelled by objective: a voxel run's best is a fraction, not steradians, and one
+    // series must not mix the two.
     gauge(
-        "dexopt_best_rvdsa_sr",
-        "Best objective so far (RVDSA, sr, or voxel coverage).",
+        "dexopt_best_objective",
+        "Best objective so far (objective=\"rvdsa\": RVDSA in sr; \"voxel\": voxel coverage).",
         "gauge",
-        &[(String::new(), p.best_objective)],
+        &[(
+            format!(",objective=\"{}\"", hub.settings.objective),
+            p.best_objective,
+        )],
     );
     gauge(
         "dexopt_run_finished",

@@ -566,6 +566,19 @@ fn annealing_settings_are_flags_and_part_of_the_run() {
     assert_eq!(asa["final_ratio"], 0.01);
     assert_eq!(asa["acceptance_final_ratio"], 0.05);
     assert_eq!(asa["uniform_probability"], 0.1);
+    // Exports leave each evaluation's stored result out unless asked for.
+    let (code, out, err) = dexopt(&["runs", "export", "voxel", "--db", db, "--json"]);
+    assert_eq!(code, 0, "{err}");
+    let v: serde_json::Value = serde_json::from_str(&out).unwrap();
+    assert!(v["evaluations"][0].get("result").is_none());
+    let (code, out, err) = dexopt(&["runs", "export", "voxel", "--db", db, "--json", "--results"]);
+    assert_eq!(code, 0, "{err}");
+    let v: serde_json::Value = serde_json::from_str(&out).unwrap();
+    let e = &v["evaluations"][0];
+    assert_eq!(e["result"]["arms"].as_array().unwrap().len(), 2);
+    assert_eq!(e["result"]["voxel_coverage"], e["voxel_coverage"]);
+    let (code, _, _) = dexopt(&["runs", "export", "voxel", "--db", db, "--results"]);
+    assert_ne!(code, 0, "--results needs --json");
     // A resume with another acceptance temperature is refused and names it.
     let (code, _, err) = run("voxel", &["--objective", "voxel", "--acceptance-t0", "0.2"]);
     assert_ne!(code, 0);

@@ -12,7 +12,7 @@ use dexopt_common::environment::Environment;
 use dexopt_common::robot::RobotModel;
 use dexopt_coordinator::asa::{Asa, evaluation_seed};
 use dexopt_coordinator::driver::drive;
-use dexopt_coordinator::export::export;
+use dexopt_coordinator::export::{Results, export};
 use dexopt_coordinator::run::{Timing, open_run, resolve_anatomies};
 use dexopt_coordinator::server::{ServerHandle, ServerOptions, serve};
 use dexopt_coordinator::settings::{AsaSettings, BudgetSchedule, RunSettings};
@@ -357,7 +357,7 @@ async fn a_cancelled_job_is_dropped_not_finished() {
     assert_eq!(summary.jobs_cancelled, 1, "{summary:?}");
     assert_eq!(summary.jobs_done, 0, "{summary:?}");
     c.driver.abort();
-    let e = export(&*c.store, "t").await.unwrap();
+    let e = export(&*c.store, "t", Results::Include).await.unwrap();
     assert!(e.evaluations.is_empty(), "a cancelled job was stored");
 }
 
@@ -405,6 +405,16 @@ async fn workers_exit_when_the_coordinator_stops_after_the_run() {
     );
     assert_eq!(p.accepted, state.accepted);
     assert!(p.evaluations >= 5, "{p:?}");
+    // And so do its metrics, the best labelled with the run's objective.
+    let text = dexopt_coordinator::metrics::render(&hub);
+    assert!(text.contains("dexopt_iteration{run=\"t\"} 4\n"), "{text}");
+    assert!(
+        text.contains(&format!(
+            "dexopt_best_objective{{run=\"t\",objective=\"rvdsa\"}} {}\n",
+            state.best_value
+        )),
+        "{text}"
+    );
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 4)]

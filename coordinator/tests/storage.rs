@@ -136,6 +136,21 @@ async fn suite<S: Storage>(s: S) {
     );
     let all = s.evaluations(r.id).await.unwrap();
     assert_eq!(all.len(), 4);
+    // The listing leaves the result JSON out; the full read has it, the rest equal.
+    let full = s.evaluations_with_results(r.id).await.unwrap();
+    assert_eq!(full.len(), 4);
+    for (a, f) in all.iter().zip(&full) {
+        assert!(a.result.is_empty());
+        assert!(!f.result.is_empty());
+        assert_eq!(
+            *a,
+            EvaluationRecord {
+                result: String::new(),
+                ..f.clone()
+            }
+        );
+    }
+    assert_eq!(full[0], e);
     assert_eq!(all[0].seed, u64::MAX - 1);
     assert_eq!(all[0].rvdsa_sr.to_bits(), 0.1234567890123456_f64.to_bits());
     assert_eq!(all[0].design.map(f64::to_bits), d.map(f64::to_bits));

@@ -76,6 +76,9 @@ impl Storage for AnyStore {
     async fn evaluations(&self, run_id: i64) -> Result<Vec<EvaluationRecord>> {
         dispatch!(self, s => s.evaluations(run_id).await)
     }
+    async fn evaluations_with_results(&self, run_id: i64) -> Result<Vec<EvaluationRecord>> {
+        dispatch!(self, s => s.evaluations_with_results(run_id).await)
+    }
     async fn insert_iteration(&self, rec: &IterationRecord) -> Result<()> {
         dispatch!(self, s => s.insert_iteration(rec).await)
     }

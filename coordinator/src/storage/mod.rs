@@ -53,7 +53,7 @@ pub struct EvaluationRecord {
     pub speculative: bool,
     pub worker: String,
     pub elapsed_s: f64,
-    /// The full evaluation as JSON.
+    /// The full evaluation as JSON (empty where read by [`Storage::evaluations`]).
     pub result: String,
     pub created_ms: i64,
 }
@@ -191,7 +191,15 @@ pub trait Storage: Send + Sync + 'static {
         &self,
         rec: &EvaluationRecord,
     ) -> impl Future<Output = Result<Inserted>> + Send;
+    /// A run's evaluations in (iteration, candidate, anatomy) order, each with its `result`
+    /// left empty (what resume, exports and counts need; see
+    /// [`Storage::evaluations_with_results`]).
     fn evaluations(
+        &self,
+        run_id: i64,
+    ) -> impl Future<Output = Result<Vec<EvaluationRecord>>> + Send;
+    /// As [`Storage::evaluations`], with each evaluation's full result JSON.
+    fn evaluations_with_results(
         &self,
         run_id: i64,
     ) -> impl Future<Output = Result<Vec<EvaluationRecord>>> + Send;

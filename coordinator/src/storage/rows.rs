@@ -98,7 +98,10 @@ pub fn dollar(sql: &str) -> String {
 
 pub const INSERT_EVALUATION: &str = "INSERT INTO evaluations (run_id, iteration, candidate, design_key, anatomy_hash, budget, seed, d1, d2, d3, rvdsa_sr, voxel_coverage, left_rvdsa_sr, right_rvdsa_sr, left_voxel, right_voxel, speculative, worker, elapsed_s, result, created_ms) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?) ON CONFLICT (run_id, iteration, design_key, anatomy_hash) DO NOTHING";
 pub const SELECT_EVALUATION: &str = "SELECT * FROM evaluations WHERE run_id = ? AND iteration = ? AND design_key = ? AND anatomy_hash = ?";
-pub const SELECT_EVALUATIONS: &str =
+/// Every column but `result`, which comes back empty: a row's result is ~15 KB of JSON, and a
+/// resume of a 4,000-iteration run would read hundreds of megabytes of it to use none.
+pub const SELECT_EVALUATIONS: &str = "SELECT run_id, iteration, candidate, anatomy_hash, budget, seed, d1, d2, d3, rvdsa_sr, voxel_coverage, left_rvdsa_sr, right_rvdsa_sr, left_voxel, right_voxel, speculative, worker, elapsed_s, '' AS result, created_ms FROM evaluations WHERE run_id = ? ORDER BY iteration, candidate, anatomy_hash, id";
+pub const SELECT_EVALUATIONS_WITH_RESULTS: &str =
     "SELECT * FROM evaluations WHERE run_id = ? ORDER BY iteration, candidate, anatomy_hash, id";
 pub const INSERT_ITERATION: &str = "INSERT INTO iterations (run_id, iteration, c1, c2, c3, objective, accepted, x1, x2, x3, current_objective, b1, b2, b3, best_objective, budget, temperature, acceptance_temperature, state, created_ms) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?) ON CONFLICT (run_id, iteration) DO NOTHING";
 pub const MARK_SPECULATIVE: &str =

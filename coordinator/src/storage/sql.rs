@@ -157,6 +157,19 @@ macro_rules! impl_sql_storage {
                 rs.iter().map(rows::evaluation).collect()
             }
 
+            async fn evaluations_with_results(
+                &self,
+                run_id: i64,
+            ) -> $crate::error::Result<Vec<$crate::storage::EvaluationRecord>> {
+                let rs = sqlx::query(sqlx::AssertSqlSafe($sql(
+                    rows::SELECT_EVALUATIONS_WITH_RESULTS,
+                )))
+                .bind(run_id)
+                .fetch_all(&self.pool)
+                .await?;
+                rs.iter().map(rows::evaluation).collect()
+            }
+
             async fn insert_iteration(
                 &self,
                 it: &$crate::storage::IterationRecord,

@@ -8,6 +8,7 @@ use anyhow::{Context, Result, bail};
 use clap::Args;
 use dexopt_common::coverage::cone_angle_deg;
 use dexopt_coordinator::driver::drive;
+use dexopt_coordinator::export::Results;
 use dexopt_coordinator::local::{LocalOptions, optimize};
 use dexopt_coordinator::run::{Timing, open_run, resolve_anatomies};
 use dexopt_coordinator::server::{ServerOptions, serve};
@@ -474,6 +475,10 @@ pub enum RunsCmd {
         db: String,
         #[arg(long)]
         json: bool,
+        /// With --json: each evaluation's whole stored result too (both arms' figures,
+        /// per-triangle coverage, convergence curves; ~15 KB each).
+        #[arg(long, requires = "json")]
+        results: bool,
     },
 }
 
@@ -496,7 +501,8 @@ pub fn run_runs(cmd: RunsCmd) -> Result<()> {
             }
             RunsCmd::Show { name, db, json } => {
                 let store = AnyStore::connect_existing(&db).await?;
-                let export = dexopt_coordinator::export::export(&store, &name).await?;
+                let export =
+                    dexopt_coordinator::export::export(&store, &name, Results::Omit).await?;
                 if json {
                     println!("{}", serde_json::to_string(&export.summary)?);
                 } else {
@@ -518,9 +524,19 @@ pub fn run_runs(cmd: RunsCmd) -> Result<()> {
                     println!("settings     {}", s.settings);
                 }
             }
-            RunsCmd::Export { name, db, json } => {
+            RunsCmd::Export {
+                name,
+                db,
+                json,
+                results,
+            } => {
                 let store = AnyStore::connect_existing(&db).await?;
-                let export = dexopt_coordinator::export::export(&store, &name).await?;
+                let results = if results {
+                    Results::Include
+                } else {
+                    Results::Omit
+                };
+                let export = dexopt_coordinator::export::export(&store, &name, results).await?;
                 if json {
                     println!("{}", serde_json::to_string(&export)?);
                 } else {

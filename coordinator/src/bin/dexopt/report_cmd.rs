@@ -57,7 +57,12 @@ pub fn run(cmd: ReportCmd) -> Result<()> {
         ReportCmd::Run { name, db, out } => {
             let export = runtime()?.block_on(async {
                 let store = AnyStore::connect_existing(&db).await?;
-                dexopt_coordinator::export::export(&store, &name).await
+                dexopt_coordinator::export::export(
+                    &store,
+                    &name,
+                    dexopt_coordinator::export::Results::Omit,
+                )
+                .await
             })?;
             (run_report(&export), out)
         }
