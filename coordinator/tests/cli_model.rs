@@ -543,8 +543,10 @@ fn annealing_settings_are_flags_and_part_of_the_run() {
         let v: serde_json::Value = serde_json::from_str(&out).unwrap();
         v["summary"]["settings"]["asa"].clone()
     };
-    let (code, _, err) = run("voxel", &["--objective", "voxel"]);
+    let (code, out, err) = run("voxel", &["--objective", "voxel"]);
     assert_eq!(code, 0, "{err}");
+    // One iteration of a 4,000-iteration schedule: the summary says the annealing is unfinished.
+    assert!(out.contains("annealing: unfinished"), "{out}");
     assert_eq!(stored("voxel")["acceptance_t0"], 0.9);
     let (code, _, err) = run(
         "rvdsa",

@@ -179,6 +179,7 @@ pub fn run_optimize(a: OptimizeArgs) -> Result<()> {
     let (settings, blobs) = a.run.settings()?;
     let iterations = settings.iterations;
     let objective = settings.objective;
+    let asa = settings.asa;
     let bar = (!a.quiet).then(|| {
         let b = indicatif::ProgressBar::new(iterations + 1);
         b.set_style(
@@ -243,6 +244,20 @@ pub fn run_optimize(a: OptimizeArgs) -> Result<()> {
             "best design ({:.3}, {:.3}, {:.3}) mm: voxel coverage {:.4}",
             b[0], b[1], b[2], state.best_value
         ),
+    }
+    if state.iteration < asa.anneal_iterations {
+        // A short run ends while the schedule is still hot: say so, so that its best is not
+        // read as a converged optimisation.
+        let asa_model = dexopt_coordinator::asa::Asa::new(asa, a.run.seed);
+        println!(
+            "annealing: unfinished (the schedule spans {} iterations; at iteration {} the \
+             acceptance temperature is {:.3e}, {:.1}% of its start); a study sets --iterations \
+             near --anneal-iterations",
+            asa.anneal_iterations,
+            state.iteration,
+            asa_model.acceptance_temperature(state.iteration),
+            100.0 * asa_model.acceptance_temperature(state.iteration) / asa.acceptance_t0,
+        );
     }
     // (Redacted: a Postgres URL may hold a password, and this reaches logs.)
     let db = redact(&a.run.db);
