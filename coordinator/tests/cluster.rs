@@ -239,7 +239,7 @@ fn spawn_worker(
 }
 
 async fn trajectory<S: Storage>(store: &S) -> Vec<([f64; 3], f64, bool)> {
-    export(store, "t")
+    export(store, "t", Results::Omit)
         .await
         .unwrap()
         .iterations
@@ -251,7 +251,7 @@ async fn trajectory<S: Storage>(store: &S) -> Vec<([f64; 3], f64, bool)> {
 /// Every decided iteration has exactly one non-speculative evaluation per anatomy, and it
 /// is the decided candidate's.
 async fn no_evaluation_missing_or_duplicated<S: Storage>(store: &S) {
-    let e = export(store, "t").await.unwrap();
+    let e = export(store, "t", Results::Omit).await.unwrap();
     for it in &e.iterations {
         let mine: Vec<_> = e
             .evaluations
