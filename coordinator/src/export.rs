@@ -22,7 +22,7 @@ pub struct IterationRow {
     pub acceptance_temperature: f64,
 }
 
-#[derive(Clone, Debug, PartialEq, Serialize)]
+#[derive(Clone, Debug, Serialize)]
 pub struct EvaluationRow {
     pub iteration: u64,
     pub candidate: u64,
@@ -39,10 +39,12 @@ pub struct EvaluationRow {
     pub speculative: bool,
     pub worker: String,
     pub elapsed_s: f64,
-    /// The worker's whole result (both arms' figures, coverage maps, convergence curves), as
-    /// `dexopt evaluate --json` prints it; only with `runs export --results`.
+    /// The result the worker stored for audit (both arms' figures, timings and convergence
+    /// curves, the planner settings: what `dexopt evaluate --json` prints less the
+    /// per-triangle maps), verbatim; only with `runs export --results`. A stored text that is
+    /// not JSON (submissions are checked since session 28) comes out as a JSON string.
     #[serde(skip_serializing_if = "Option::is_none")]
-    pub result: Option<serde_json::Value>,
+    pub result: Option<Box<serde_json::value::RawValue>>,
 }
 
 #[derive(Clone, Debug, PartialEq, Serialize)]
@@ -64,7 +66,7 @@ pub struct RunSummary {
     pub settings: serde_json::Value,
 }
 
-#[derive(Clone, Debug, PartialEq, Serialize)]
+#[derive(Clone, Debug, Serialize)]
 pub struct RunExport {
     pub summary: RunSummary,
     pub iterations: Vec<IterationRow>,
@@ -167,14 +169,18 @@ pub async fn export<S: Storage>(store: &S, name: &str, results: Results) -> Resu
                     elapsed_s: e.elapsed_s,
                     result: match results {
                         Results::Omit => None,
-                        Results::Include => {
-                            Some(serde_json::from_str(&e.result).map_err(|err| {
-                                CoordinatorError::Corrupt(format!(
-                                    "the stored result of iteration {} candidate {} on {}: {err}",
-                                    e.iteration, e.candidate, e.anatomy_hash
-                                ))
-                            })?)
-                        }
+                        // Kept as text, not parsed into a tree: a long run holds tens of
+                        // thousands.
+                        Results::Include => Some(
+                            serde_json::value::RawValue::from_string(e.result.clone())
+                                .or_else(|_| serde_json::value::to_raw_value(&e.result))
+                                .map_err(|err| {
+                                    CoordinatorError::Corrupt(format!(
+                                        "the stored result of iteration {} on {}: {err}",
+                                        e.iteration, e.anatomy_hash
+                                    ))
+                                })?,
+                        ),
                     },
                 })
             })

@@ -191,6 +191,19 @@ async fn bad_and_unauthenticated_requests_are_refused() {
     let foreign_job = dexopt_coordinator::hub::job_id("r000000000000", 0, 0, &key);
     assert_ne!(foreign_job, good.job_id);
     let variants: Vec<(Mutation, Code)> = vec![
+        // The stored result must be a JSON object (exports parse it).
+        (
+            Box::new(|r| r.result_json = "x".into()),
+            Code::InvalidArgument,
+        ),
+        (
+            Box::new(|r| r.result_json = "[1]".into()),
+            Code::InvalidArgument,
+        ),
+        (
+            Box::new(|r| r.result_json = String::new()),
+            Code::InvalidArgument,
+        ),
         (
             Box::new(|r| r.design.as_mut().unwrap().d1 = f64::NAN),
             Code::InvalidArgument,

@@ -253,6 +253,13 @@ impl TryFrom<pb::SubmitRequest> for SubmittedResult {
         if r.result_json.len() > MAX_RESULT_JSON {
             return Err(invalid("result_json", "too large"));
         }
+        // Stored for audit and exported parsed (`runs export --results`): one row that is not
+        // a JSON object would fail the whole export.
+        if !r.result_json.trim_start().starts_with('{')
+            || serde_json::from_str::<serde::de::IgnoredAny>(&r.result_json).is_err()
+        {
+            return Err(invalid("result_json", "is not a JSON object"));
+        }
         // Postgres text cannot hold NUL (SQLite can): refused here, so both backends store
         // the same rows and a client is told why instead of retrying a storage error.
         for (field, v) in [

@@ -106,6 +106,9 @@ pub const MAX_BATCH_SIZE: u32 = 1 << 16;
 /// 65,536 walks of 16, a million steps, took 1.5 GB).
 pub const MAX_BATCH_STEPS: u64 = 1 << 18;
 
+/// The range of [`PlannerSettings::damping`] that validation accepts (the paper: 1).
+pub const DAMPING: (f64, f64) = (1e-6, 1e6);
+
 /// The range of [`PlannerSettings::edge_resolution`] (mm) that validation accepts.
 pub const EDGE_RESOLUTION_MM: (f64, f64) = (0.01, 10.0);
 
@@ -222,10 +225,14 @@ impl PlannerSettings {
         if !(lo..=hi).contains(&self.edge_resolution) {
             return bad("edge_resolution", &format!("must be in {lo} ..= {hi} mm"));
         }
-        // Undamped (0), `J J^T` is singular wherever `J` loses rank, the straight start
-        // configuration included, and the step would be NaN or infinite.
-        if !pos(self.damping) {
-            return bad("damping", "must be positive and finite");
+        // Undamped (0, or so small that its square underflows), the step's matrix is singular
+        // wherever `J` loses rank, the straight start configuration included, and the step
+        // would be NaN or infinite.
+        if !(DAMPING.0..=DAMPING.1).contains(&self.damping) {
+            return bad(
+                "damping",
+                &format!("must be in [{:e}, {:e}]", DAMPING.0, DAMPING.1),
+            );
         }
         if self.max_neighbours == 0 || self.max_neighbours as usize > crate::forest::MAX_K {
             return bad("max_neighbours", "must be in 1 ..= 64");

@@ -352,7 +352,7 @@ fn bad_requests_are_refused() {
     r.planner.edge_resolution = 10.0;
     assert!(eval(&r).is_ok());
     // Undamped steps are singular at the straight start configuration.
-    for damping in [0.0, -1.0, f64::NAN, f64::INFINITY] {
+    for damping in [0.0, 1e-200, -1.0, 2e6, f64::NAN, f64::INFINITY] {
         let mut r = ok.clone();
         r.planner.damping = damping;
         assert!(

@@ -490,8 +490,8 @@ pub enum RunsCmd {
         db: String,
         #[arg(long)]
         json: bool,
-        /// With --json: each evaluation's whole stored result too (both arms' figures,
-        /// per-triangle coverage, convergence curves; ~15 KB each).
+        /// With --json: each evaluation's stored result too (both arms' figures, timings and
+        /// convergence curves; a few KB each).
         #[arg(long, requires = "json")]
         results: bool,
     },
@@ -553,7 +553,12 @@ pub fn run_runs(cmd: RunsCmd) -> Result<()> {
                 };
                 let export = dexopt_coordinator::export::export(&store, &name, results).await?;
                 if json {
-                    println!("{}", serde_json::to_string(&export)?);
+                    // Written as it is serialised: with --results the text is large.
+                    use std::io::Write;
+                    let mut out = std::io::BufWriter::new(std::io::stdout().lock());
+                    serde_json::to_writer(&mut out, &export)?;
+                    writeln!(out)?;
+                    out.flush()?;
                 } else {
                     println!(
                         "iteration,d1,d2,d3,objective,accepted,best_objective,budget,temperature"
