@@ -64,9 +64,20 @@ pub fn ticks(lo: f64, hi: f64) -> (Vec<f64>, f64) {
     ((first..=last).map(|i| i as f64 * step).collect(), step)
 }
 
+/// The colour bar's top: three significant digits (a coverage fraction such as 289/671 has no
+/// short exact decimal, and the label has ~50 px beside the bar).
+fn format_scale(v: f64) -> String {
+    if v >= 1.0 {
+        format!("{v:.2}")
+    } else {
+        format!("{v:.3}")
+    }
+}
+
 /// A tick label with as many decimals as the spacing needs (integers plainly, however large).
 fn fmt_tick(v: f64, step: f64) -> String {
-    let decimals = if step >= 1.0 {
+    // A whole spacing needs no decimals; 2.5 (from `ticks`' 2.5 x 10^n) needs one.
+    let decimals = if step >= 1.0 && step.fract() == 0.0 {
         0
     } else {
         // 0.25 -> 2, 0.2 -> 1, 0.00025 -> 5.
@@ -336,7 +347,7 @@ pub fn coverage_map(title: &str, subtitle: &str, coverage: &[f64]) -> String {
     let _ = writeln!(
         o,
         r#"<text x="546" y="470">0</text><text x="546" y="127">{}</text><text x="530" y="105" text-anchor="middle">fraction of goal voxels</text>"#,
-        fmt_tick(scale, scale / 1000.0)
+        format_scale(scale)
     );
     o.push_str("</svg>\n");
     o
@@ -556,6 +567,13 @@ mod tests {
             ["100000", "120000", "140000", "160000", "180000", "200000"]
         );
         assert_eq!(fmt_tick(0.00125, 0.00025), "0.00125");
+        // A spacing of 2.5 keeps its half (12 iterations: 0, 2.5, 5, 7.5, 10).
+        let (t, step) = ticks(0.0, 12.0);
+        assert_eq!(step, 2.5);
+        let labels: Vec<String> = t.iter().map(|v| fmt_tick(*v, step)).collect();
+        assert_eq!(labels, ["0.0", "2.5", "5.0", "7.5", "10.0"]);
+        assert_eq!(fmt_tick(25.0, 25.0), "25");
+        assert_eq!(format_scale(289.0 / 671.0), "0.431");
         assert_eq!(fmt_tick(-0.0, 0.5), "0.0");
         // Degenerate ranges give one tick, never a runaway list.
         assert_eq!(ticks(3.0, 3.0).0, vec![3.0]);

@@ -370,7 +370,7 @@ pub fn evaluate_table(cfg: &EvaluateBench, out: &mut dyn Write) -> std::io::Resu
     )?;
     write!(out, "{:<12} {:<9}", "anatomy", "run")?;
     for t in &cfg.threads {
-        write!(out, " {:>16}", format!("{t} thr nodes/s/thr"))?;
+        write!(out, " {:>18}", format!("{t} thr nodes/s/thr"))?;
     }
     writeln!(out, " {:>11}", "efficiency")?;
     let mut csv = String::from(
@@ -423,7 +423,7 @@ pub fn evaluate_table(cfg: &EvaluateBench, out: &mut dyn Write) -> std::io::Resu
                 }
                 last_eff = per / base;
                 rates_all[kind][ti].push(per);
-                write!(out, " {per:>16.0}")?;
+                write!(out, " {per:>18.0}")?;
                 csv += &format!(
                     "{},{label},{t},{rate:.0},{per:.0},{last_eff:.4}\n",
                     env.name
@@ -436,7 +436,7 @@ pub fn evaluate_table(cfg: &EvaluateBench, out: &mut dyn Write) -> std::io::Resu
         let rates = &rates_all[kind];
         write!(out, "{:<12} {:<9}", "mean", label)?;
         for r in rates {
-            write!(out, " {:>16.0}", r.iter().sum::<f64>() / r.len() as f64)?;
+            write!(out, " {:>18.0}", r.iter().sum::<f64>() / r.len() as f64)?;
         }
         let eff = rates.last().unwrap().iter().sum::<f64>() / rates[0].iter().sum::<f64>();
         writeln!(out, " {:>10.1}%", 100.0 * eff)?;
@@ -555,7 +555,9 @@ pub fn evaluate_table(cfg: &EvaluateBench, out: &mut dyn Write) -> std::io::Resu
         write!(out, " {:>9}", b)?;
     }
     writeln!(out, " {:>8} {:>9}", "voxels", "MB peak")?;
-    let mut csv = String::from("anatomy,strategy,budget,rvdsa_sr,voxel_coverage,roadmap_nodes\n");
+    // (Scores are the arms' mean; the roadmap column is both arms' nodes together.)
+    let mut csv =
+        String::from("anatomy,strategy,budget,rvdsa_sr,voxel_coverage,roadmap_nodes_both_arms\n");
     let mut means: Vec<(Strategy, Vec<f64>)> = Vec::new();
     let mut largest_roadmap = (0u64, 0usize);
     for strategy in Strategy::ALL {
@@ -610,7 +612,8 @@ pub fn evaluate_table(cfg: &EvaluateBench, out: &mut dyn Write) -> std::io::Resu
     }
     writeln!(
         out,
-        "largest roadmap: {} nodes, {:.0} MB estimated (target: 1e6 nodes in < 512 MB); peak RSS {:.0} MB\n",
+        "(MB peak: the process's peak resident memory up to that row, not the row's own)\n\
+         largest roadmap: {} nodes, {:.0} MB estimated (target: 1e6 nodes in < 512 MB); peak RSS {:.0} MB\n",
         largest_roadmap.0,
         largest_roadmap.1 as f64 / 1e6,
         peak_rss_mb().unwrap_or(f64::NAN)

@@ -206,7 +206,7 @@ pub fn run(a: EvaluateArgs) -> Result<()> {
         "cone deg",
         "vox cov",
         "cells",
-        "nodes",
+        "roadmap",
         "in start",
         "components",
         "edges"
