@@ -64,7 +64,7 @@ pub fn ticks(lo: f64, hi: f64) -> (Vec<f64>, f64) {
     ((first..=last).map(|i| i as f64 * step).collect(), step)
 }
 
-/// The colour bar's top: three significant digits (a coverage fraction such as 289/671 has no
+/// The colour bar's top to three decimals (a coverage fraction such as 289/671 has no
 /// short exact decimal, and the label has ~50 px beside the bar).
 fn format_scale(v: f64) -> String {
     if v >= 1.0 {
