@@ -26,7 +26,7 @@ use std::time::Instant;
 use crate::forest::Neighbours;
 
 /// Points per leaf at most (32 measured best for the 8D embedding, against 8, 16 and 64).
-const LEAF: usize = 32;
+pub(crate) const LEAF: usize = 32;
 
 /// Subtrees at least this large are built on two rayon tasks; the recursion is the same
 /// either way, so they are the same trees. A 4,096-point subtree takes ~0.5 ms, far above a
@@ -35,7 +35,7 @@ const LEAF: usize = 32;
 pub(crate) const PARALLEL_BUILD: usize = 4_096;
 
 /// Marks a leaf in [`Node::dim`].
-const IS_LEAF: u32 = u32::MAX;
+pub(crate) const IS_LEAF: u32 = u32::MAX;
 
 /// The squared Euclidean distance, summed in dimension order. Everything that compares
 /// neighbour distances uses this one function, so equal inputs give equal bits.
@@ -105,7 +105,7 @@ const E32: f64 = 1.0 / 16_777_216.0;
 /// result is rounded up to an `f32`. Infinite when `worst` is, or for coordinates so large
 /// that `f32` could overflow.
 #[inline]
-fn screen_bound<const K: usize>(worst: f64, c: f64) -> f32 {
+pub(crate) fn screen_bound<const K: usize>(worst: f64, c: f64) -> f32 {
     // (Beyond 1e15 a square could overflow f32: no screen.)
     if !worst.is_finite() || c > 1e15 {
         return f32::INFINITY;
@@ -128,7 +128,7 @@ fn screen_bound<const K: usize>(worst: f64, c: f64) -> f32 {
 /// (no point is known nearer) when the rounding could be as large as the distance, or the
 /// distance is small enough for `f32` underflow.
 #[inline]
-fn screen_floor<const K: usize>(least: f64, c: f64) -> f32 {
+pub(crate) fn screen_floor<const K: usize>(least: f64, c: f64) -> f32 {
     // (Below 1e-30 the `f32` squares could be subnormal, whose rounding is not relative.)
     if !least.is_finite() || least < 1e-30 || c > 1e15 {
         return 0.0;
@@ -149,7 +149,7 @@ fn screen_floor<const K: usize>(least: f64, c: f64) -> f32 {
 
 /// The squared distance from `q` to the box `b`, summed in dimension order like [`sq_dist`].
 #[inline]
-fn box_dist<const K: usize>(q: &[f64; K], b: &[[f64; K]; 2]) -> f64 {
+pub(crate) fn box_dist<const K: usize>(q: &[f64; K], b: &[[f64; K]; 2]) -> f64 {
     let mut s = 0.0;
     for i in 0..K {
         let d = (b[0][i] - q[i]).max(q[i] - b[1][i]).max(0.0);
@@ -238,14 +238,7 @@ impl<const K: usize> KdTree<K> {
             return;
         }
         if box_dist(q, &self.boxes[0]) <= nb.worst(k) {
-            let mut q32 = [0.0f32; K];
-            let mut c = self.max_abs;
-            for (a, &x) in q32.iter_mut().zip(q) {
-                *a = x as f32;
-                c = c.max(x.abs());
-            }
-            let query = Query { q, q32, c };
-            self.search(0, &query, k, nb);
+            self.search(0, &Query::new(q, self.max_abs), k, nb);
         }
     }
 
@@ -253,38 +246,9 @@ impl<const K: usize> KdTree<K> {
         let q = query.q;
         let node = self.nodes[n];
         if node.dim == IS_LEAF {
-            let mut worst = nb.worst(k);
-            // A screen in f32 over the whole leaf (vectorised: one column per dimension),
-            // conservative by `screen_bound`: only points it keeps get the exact distance, so
-            // the answer is the exact one (most leaf points are farther than the k-th).
-            let bound = screen_bound::<K>(worst, query.c);
-            let d32 = self.leaf_d32(&node, &query.q32);
+            let cols = &self.lanes[node.right as usize * K..][..K];
             let pts = &self.entries[node.start as usize..node.end as usize];
-            for ((id, p), &d32) in pts.iter().zip(&d32) {
-                if d32 > bound {
-                    continue;
-                }
-                // The first half of the sum already exceeds the k-th distance for most points;
-                // the rest is added in the same order, so `d` has the bits of `sq_dist`.
-                let mut d = 0.0;
-                for i in 0..K / 2 {
-                    let t = q[i] - p[i];
-                    d += t * t;
-                }
-                if d > worst {
-                    continue;
-                }
-                for i in K / 2..K {
-                    let t = q[i] - p[i];
-                    d += t * t;
-                }
-                debug_assert_eq!(d.to_bits(), sq_dist(q, p).to_bits());
-                // (A point at exactly the k-th distance may still win its tie by id.)
-                if d <= worst {
-                    nb.offer(k, (d, *id));
-                    worst = nb.worst(k);
-                }
-            }
+            knn_leaf(pts, cols, query, k, nb);
             return;
         }
         let (near, far, diff) = node.sides(n, q);
@@ -301,23 +265,90 @@ impl<const K: usize> KdTree<K> {
     }
 }
 
-impl<const K: usize> KdTree<K> {
-    /// The `f32` squared distances from `q32` to a leaf's points (its columns, one per
-    /// dimension, so the loop vectorises; lanes past the leaf's points are padding).
-    #[inline]
-    fn leaf_d32(&self, leaf: &Node, q32: &[f32; K]) -> [f32; LEAF] {
-        let cols = &self.lanes[leaf.right as usize * K..][..K];
-        let mut d32 = [0.0f32; LEAF];
-        for d in 0..K {
-            let (col, qd) = (&cols[d], q32[d]);
-            for i in 0..LEAF {
-                let t = col[i] - qd;
-                d32[i] += t * t;
+/// The `f32` squared distances from `q32` to a leaf's points, given its columns (one per
+/// dimension, so the loop vectorises; lanes past the leaf's points are padding).
+#[inline]
+pub(crate) fn leaf_d32<const K: usize>(cols: &[[f32; LEAF]], q32: &[f32; K]) -> [f32; LEAF] {
+    let mut d32 = [0.0f32; LEAF];
+    for (col, &qd) in cols[..K].iter().zip(q32) {
+        for i in 0..LEAF {
+            let t = col[i] - qd;
+            d32[i] += t * t;
+        }
+    }
+    d32
+}
+
+/// Offers every point of one leaf (`pts`, with `f32` columns `cols`) that can enter `nb`.
+/// A screen in `f32` over the whole leaf, conservative by [`screen_bound`]: only points it
+/// keeps get the exact distance, so the answer is the exact one (most leaf points are
+/// farther than the k-th).
+#[inline]
+pub(crate) fn knn_leaf<const K: usize>(
+    pts: &[(u32, [f64; K])],
+    cols: &[[f32; LEAF]],
+    query: &Query<'_, K>,
+    k: usize,
+    nb: &mut Neighbours,
+) {
+    let q = query.q;
+    let mut worst = nb.worst(k);
+    let bound = screen_bound::<K>(worst, query.c);
+    let d32 = leaf_d32(cols, &query.q32);
+    for ((id, p), &d32) in pts.iter().zip(&d32) {
+        if d32 > bound {
+            continue;
+        }
+        // The first half of the sum already exceeds the k-th distance for most points; the
+        // rest is added in the same order, so `d` has the bits of `sq_dist`.
+        let mut d = 0.0;
+        for i in 0..K / 2 {
+            let t = q[i] - p[i];
+            d += t * t;
+        }
+        if d > worst {
+            continue;
+        }
+        for i in K / 2..K {
+            let t = q[i] - p[i];
+            d += t * t;
+        }
+        debug_assert_eq!(d.to_bits(), sq_dist(q, p).to_bits());
+        // (A point at exactly the k-th distance may still win its tie by id.)
+        if d <= worst {
+            nb.offer(k, (d, *id));
+            worst = nb.worst(k);
+        }
+    }
+}
+
+/// Adds to `count` the points of one leaf whose `(distance, id)` is better than `key`,
+/// stopping at `cap`: the `f32` screen settles most points both ways ([`screen_floor`]).
+#[inline]
+pub(crate) fn count_leaf<const K: usize>(
+    pts: &[(u32, [f64; K])],
+    cols: &[[f32; LEAF]],
+    q: &[f64; K],
+    key: (f64, u32),
+    screen: &Screen<K>,
+    cap: usize,
+    count: &mut usize,
+) {
+    let d32 = leaf_d32(cols, &screen.q32);
+    for ((id, p), &d32) in pts.iter().zip(&d32) {
+        if d32 > screen.above {
+            continue;
+        }
+        if d32 < screen.below || Neighbours::better((sq_dist(q, p), *id), key) {
+            *count += 1;
+            if *count >= cap {
+                return;
             }
         }
-        d32
     }
+}
 
+impl<const K: usize> KdTree<K> {
     /// Adds to `count` the points whose `(distance, id)` to `q` is better than `key` (in
     /// [`Neighbours::better`]'s order), stopping once `count` reaches `cap`: whether a point
     /// with key `key` is among the `cap` nearest, without finding them (the planner's
@@ -328,20 +359,7 @@ impl<const K: usize> KdTree<K> {
         if self.entries.is_empty() || *count >= cap || box_dist(q, &self.boxes[0]) > key.0 {
             return;
         }
-        let mut q32 = [0.0f32; K];
-        let mut c = self.max_abs;
-        for (a, &x) in q32.iter_mut().zip(q) {
-            *a = x as f32;
-            c = c.max(x.abs());
-        }
-        // Leaves are screened in `f32` on both sides: only points whose `f32` distance falls
-        // between the two bounds get the exact one.
-        let screen = Screen {
-            q32,
-            above: screen_bound::<K>(key.0, c),
-            below: screen_floor::<K>(key.0, c),
-        };
-        self.count_rec(0, q, key, &screen, cap, count);
+        self.count_rec(0, q, key, &Screen::new(q, key, self.max_abs), cap, count);
     }
 
     fn count_rec(
@@ -355,19 +373,9 @@ impl<const K: usize> KdTree<K> {
     ) {
         let node = self.nodes[n];
         if node.dim == IS_LEAF {
-            let d32 = self.leaf_d32(&node, &screen.q32);
+            let cols = &self.lanes[node.right as usize * K..][..K];
             let pts = &self.entries[node.start as usize..node.end as usize];
-            for ((id, p), &d32) in pts.iter().zip(&d32) {
-                if d32 > screen.above {
-                    continue;
-                }
-                if d32 < screen.below || Neighbours::better((sq_dist(q, p), *id), key) {
-                    *count += 1;
-                    if *count >= cap {
-                        return;
-                    }
-                }
-            }
+            count_leaf(pts, cols, q, key, screen, cap, count);
             return;
         }
         let (near, far, diff) = node.sides(n, q);
@@ -379,17 +387,51 @@ impl<const K: usize> KdTree<K> {
 }
 
 /// The `f32` query and the two bounds of [`KdTree::count_better`]'s screen.
-struct Screen<const K: usize> {
+pub(crate) struct Screen<const K: usize> {
     q32: [f32; K],
     above: f32,
     below: f32,
 }
 
+impl<const K: usize> Screen<K> {
+    /// Leaves are screened in `f32` on both sides of `key`'s distance: only points whose
+    /// `f32` distance falls between the two bounds get the exact one. `max_abs` bounds the
+    /// tree's coordinates.
+    #[inline]
+    pub(crate) fn new(q: &[f64; K], key: (f64, u32), max_abs: f64) -> Self {
+        let query = Query::new(q, max_abs);
+        Self {
+            q32: query.q32,
+            above: screen_bound::<K>(key.0, query.c),
+            below: screen_floor::<K>(key.0, query.c),
+        }
+    }
+}
+
 /// A query point, with its `f32` rounding and the coordinate bound of the screen.
-struct Query<'a, const K: usize> {
+pub(crate) struct Query<'a, const K: usize> {
     q: &'a [f64; K],
     q32: [f32; K],
     c: f64,
+}
+
+impl<'a, const K: usize> Query<'a, K> {
+    /// `max_abs` bounds the tree's coordinates.
+    #[inline]
+    pub(crate) fn new(q: &'a [f64; K], max_abs: f64) -> Self {
+        let mut q32 = [0.0f32; K];
+        let mut c = max_abs;
+        for (a, &x) in q32.iter_mut().zip(q) {
+            *a = x as f32;
+            c = c.max(x.abs());
+        }
+        Self { q, q32, c }
+    }
+
+    #[inline]
+    pub(crate) fn point(&self) -> &'a [f64; K] {
+        self.q
+    }
 }
 
 /// Builds the subtree over `e` (points `offset..offset + e.len()` of the tree) into

@@ -17,6 +17,7 @@ pub mod error;
 pub mod evaluate;
 pub mod forest;
 pub mod goals;
+pub mod growtree;
 pub mod job_loop;
 pub mod kdtree;
 pub mod planner;

@@ -37,8 +37,9 @@ use dexopt_common::robot::Config;
 use rayon::prelude::*;
 
 use crate::edge::{EdgeChecker, EdgeStats};
-use crate::forest::{ConfigForest, MAX_K, Neighbours, sq_dist};
+use crate::forest::{MAX_K, Neighbours, sq_dist};
 use crate::goals::NearestToGoals;
+use crate::growtree::GrowTree;
 use crate::result::{ArmResult, ConvergencePoint, PhaseTimes, Witness};
 use crate::roadmap::{Roadmap, START};
 use crate::settings::{PlannerSettings, Strategy};
@@ -54,9 +55,6 @@ pub(crate) const BATCH: u32 = 1 << 31;
 /// most frozen nodes outside it for which that is done (docs/MODEL.md, "Neighbour search").
 const NEIGHBOUR_PREFIX: usize = 1;
 const OUTSIDE_MAX: usize = 256;
-
-/// Points kept in a forest's linear buffer before they become a tree.
-const FOREST_BUFFER: usize = 128;
 
 /// One evaluated configuration.
 #[derive(Clone, Copy)]
@@ -241,7 +239,7 @@ pub fn run_arm(
     let walk = settings.walk_length as usize;
     let mut roadmap = Roadmap::new(goals, 0, opts.witnesses);
     roadmap.add(q0, s0.tip.into(), env.cell_of(&s0));
-    let mut forest8 = ConfigForest::new(FOREST_BUFFER);
+    let mut forest8 = GrowTree::<8>::new();
     let goal_points: Vec<[f64; 3]> = env.goals.iter().map(|g| [g.x, g.y, g.z]).collect();
     let mut nearest = NearestToGoals::new(&goal_points);
     forest8.insert(&[(START, embed(&q0, settings.w_rot, settings.w_k))]);
@@ -807,7 +805,7 @@ pub fn run_arm(
                 .collect()
         })
         .unwrap_or_default();
-    let memory = roadmap.heap_bytes() + forest_bytes(roadmap.len()) + nearest.heap_bytes();
+    let memory = roadmap.heap_bytes() + forest8.heap_bytes() + nearest.heap_bytes();
     // Upper bound: the cells of every collision-free node, connected or not.
     let mut sampled = dexopt_common::coverage::Coverage::new(goals);
     for &c in &roadmap.cell {
@@ -1003,12 +1001,6 @@ struct PrecheckScratch {
     todo: Vec<(u32, bool)>,
     /// Each such node's `(checked, passed)` masks and edge counters.
     verdicts: Vec<(u64, u64, EdgeStats)>,
-}
-
-/// Rough heap use of the configuration kd-forest (points, ids, nodes with their boxes, the
-/// leaves' f32 copy of the points, and the copy a merge makes).
-fn forest_bytes(n: usize) -> usize {
-    n * (8 * 8 + 4 + 8 + 16 + 8 * 4 + 32)
 }
 
 /// What every sample and walk of one arm's run reads.
