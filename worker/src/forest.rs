@@ -10,12 +10,14 @@
 //! by `(distance, id)`; distances equal a linear scan's.
 //!
 //! Forests use our [`KdTree`], whose bounded depth-first search is exact (ties by lowest id),
-//! allocation-free and carries one neighbour list through all trees. The planner keeps one:
-//! the configuration embedding ([`ConfigForest`], 8D, k-NN queries for roadmap neighbours;
-//! kiddo's allocation-free radius visits were 2-3x slower in 8D: `docs/MODEL.md`, "Neighbour
-//! search"). [`TipForest`] (3D, nearest-one queries) held the end-effector positions until
-//! session 9; walks now read their origin from [`crate::goals::NearestToGoals`] (the same
-//! answers for about a quarter of the work); the type stays for tests and benchmarks.
+//! allocation-free and carries one neighbour list through all trees. Until session 29 the
+//! planner kept the configuration embedding in one ([`ConfigForest`], 8D, k-NN queries for
+//! roadmap neighbours; kiddo's allocation-free radius visits were 2-3x slower in 8D:
+//! `docs/MODEL.md`, "Neighbour search"); it now grows one tree in place
+//! ([`crate::growtree::GrowTree`]: the same answers without the rebuilds). [`TipForest`] (3D,
+//! nearest-one queries) held the end-effector positions until session 9; walks now read their
+//! origin from [`crate::goals::NearestToGoals`]. Both types stay for tests and benchmarks, and
+//! as the static reference the grown tree is compared with.
 
 use std::time::Instant;
 

@@ -179,18 +179,33 @@ struct Subtree<'a> {
     points: &'a [[f64; 3]],
 }
 
+/// The squared distance from `tip` to a node's box, summed like [`sq_dist`].
+#[inline]
+fn box_off(node: &Node, tip: &[f64; 3]) -> f64 {
+    let mut off = 0.0;
+    for d in 0..3 {
+        let o = (node.lo[d] - tip[d]).max(tip[d] - node.hi[d]).max(0.0);
+        off += o * o;
+    }
+    off
+}
+
 impl Subtree<'_> {
-    /// Updates the goals below node `n`; returns its new largest stored distance.
+    /// Updates the goals below node `n`; returns its new largest stored distance. The box
+    /// test is made before the call (most tips are pruned at the subtree roots, and a test
+    /// is far cheaper than a call).
+    #[inline]
     fn visit(&mut self, n: usize, id: u32, tip: &[f64; 3]) -> f64 {
-        let node = self.nodes[n - self.node0];
-        let mut off = 0.0;
-        for d in 0..3 {
-            let o = (node.lo[d] - tip[d]).max(tip[d] - node.hi[d]).max(0.0);
-            off += o * o;
-        }
-        if off > node.worst {
+        let node = &self.nodes[n - self.node0];
+        if box_off(node, tip) > node.worst {
             return node.worst;
         }
+        self.visit_inside(n, id, tip)
+    }
+
+    /// [`Self::visit`] for a node whose box test passed.
+    fn visit_inside(&mut self, n: usize, id: u32, tip: &[f64; 3]) -> f64 {
+        let node = self.nodes[n - self.node0];
         let worst = if node.right == 0 {
             let mut worst = 0.0f64;
             for i in node.start as usize..node.end as usize {

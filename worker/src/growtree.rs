@@ -100,7 +100,7 @@ struct Buckets<const K: usize> {
 
 impl<const K: usize> Buckets<K> {
     fn push(&mut self, b: Bucket<K>) -> usize {
-        if self.len % CHUNK == 0 {
+        if self.len.is_multiple_of(CHUNK) {
             self.chunks.push(Vec::with_capacity(CHUNK));
         }
         self.chunks.last_mut().expect("a chunk").push(b);
@@ -184,12 +184,15 @@ fn widest<const K: usize>(b: &[[f64; K]; 2]) -> usize {
     dim
 }
 
+/// Points with their ids.
+type Entries<const K: usize> = [(u32, [f64; K])];
+
 /// Splits `e` at its median along `dim` in `(coordinate, id)` order: the halves and the
 /// split coordinate (left coordinates at or below it, right ones at or above it).
 fn halve<const K: usize>(
-    e: &mut [(u32, [f64; K])],
+    e: &mut Entries<K>,
     dim: usize,
-) -> (&mut [(u32, [f64; K])], &mut [(u32, [f64; K])], f64) {
+) -> (&mut Entries<K>, &mut Entries<K>, f64) {
     let mid = e.len() / 2;
     e.select_nth_unstable_by(mid, |a, b| {
         a.1[dim].total_cmp(&b.1[dim]).then(a.0.cmp(&b.0))

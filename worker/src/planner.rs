@@ -18,8 +18,8 @@
 //!    (`precheck_deferred`);
 //! 4. *apply* (sequential, in sample order): nodes and unions, stopping at exactly the budget;
 //! 5. *index*: the new nodes enter the goal table (during phase 3, on a task of its own: the
-//!    apply's ids are known in advance) and the configuration forest (during the next batch's
-//!    phase 1, which does not read it).
+//!    apply's ids are known in advance) and the configuration index, a kd-tree grown in
+//!    place (during the next batch's phase 1, which does not read it).
 //!
 //! Nothing depends on the thread count, and a run with a larger budget applies the same events
 //! in the same order past a smaller one's end, so scores never drop as the budget grows.
@@ -322,10 +322,10 @@ pub fn run_arm(
             let roadmap = &roadmap;
             let nearest = &nearest;
             let (forest8, new8) = (&mut forest8, &new8);
-            // The previous batch's nodes join the configuration forest while this batch
-            // samples: nothing in this phase reads the forest, and the insertion (a tree
-            // build in most batches) is the largest serial step of a batch. One task builds,
-            // the other threads sample, and the builder joins them when done.
+            // The previous batch's nodes join the configuration index while this batch
+            // samples: nothing in this phase reads it, and the insertion is serial (it was a
+            // tree build in most batches, the largest serial step, until session 29). One
+            // task inserts, the other threads sample, and the inserter joins them when done.
             let ((build_ns, build_span_ns), ()) = rayon::join(
                 || {
                     let t = Instant::now();
@@ -489,7 +489,11 @@ pub fn run_arm(
                         let earlier = &free_emb[..free_base[n] as usize];
                         let offer_earlier = |cands: &mut Neighbours, k: usize| {
                             for (m, e) in earlier.iter().enumerate() {
-                                cands.offer(k, (sq_dist(e, me), BATCH | m as u32));
+                                // (Most are farther than the k-th: skip the call.)
+                                let d = sq_dist(e, me);
+                                if d <= cands.worst(k) {
+                                    cands.offer(k, (d, BATCH | m as u32));
+                                }
                             }
                         };
                         // The k nearest are visited in order, and once the node has joined
@@ -1115,8 +1119,11 @@ fn refresh_origins(
     for pass in 0..=slots.len() {
         collect_batch_tips(slots, tips, |_| true);
         let first = pass == 0;
+        // By x, for the range scan below (ties in any order: the scan takes a minimum).
+        tips.sort_unstable_by(|a, b| a.2[0].total_cmp(&b.2[0]));
         if !first {
             collect_batch_tips(slots, changed_tips, |j| rerun[j]);
+            changed_tips.sort_unstable_by(|a, b| a.2[0].total_cmp(&b.2[0]));
         }
         {
             let slots = &*slots;
@@ -1147,9 +1154,17 @@ fn refresh_origins(
                             } else {
                                 (best.0, best.1, changed_tips)
                             };
-                            for &(sj, k, t) in scan {
+                            // The tips are sorted by x, and a tip whose x offset alone
+                            // squares to more than `bd` is farther (its distance is that
+                            // square plus non-negative terms, and rounded addition is
+                            // monotone): only the x range around the goal can win. The
+                            // minimum does not depend on the scan order.
+                            let dx2 = |t: &[f64; 3]| (t[0] - g.x) * (t[0] - g.x);
+                            let lo = scan.partition_point(|(_, _, t)| t[0] < g.x && dx2(t) > bd);
+                            let hi = scan.partition_point(|(_, _, t)| t[0] <= g.x || dx2(t) <= bd);
+                            for &(sj, k, t) in &scan[lo..hi] {
                                 if sj as usize >= i {
-                                    break;
+                                    continue;
                                 }
                                 let d = (t[0] - g.x) * (t[0] - g.x)
                                     + (t[1] - g.y) * (t[1] - g.y)

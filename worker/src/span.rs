@@ -7,9 +7,10 @@
 //! (Brent's bound), so the parallel efficiency `W / (P T_P)` lies between `1 / (1 + P S / W)`
 //! and `min(1, W / (P S))`. Both bounds leave out the hand-over between threads at each
 //! region (tens of microseconds on the development machine, docs/MODEL.md), which is why
-//! [`Span::regions`] is reported too. A task that itself splits over rayon tasks (a large
-//! kd-tree build) reports its own critical path, not its wall time
-//! ([`crate::kdtree::KdTree::build_span_ns`]).
+//! [`Span::regions`] is reported too. A task that itself splits over rayon tasks reports its
+//! own critical path, not its wall time (until session 29 a large kd-tree build,
+//! [`crate::kdtree::KdTree::build_span_ns`]; the grown tree's insertion is serial, so its
+//! span is its time).
 
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::time::Instant;

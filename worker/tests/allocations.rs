@@ -121,4 +121,23 @@ fn kd_forest_queries() {
         batch < 100,
         "{batch} allocations for 1000 neighbour queries"
     );
+    // The planner's index: queries allocate nothing, insertions only per chunk of buckets.
+    let mut g = dexopt_worker::growtree::GrowTree::<8>::new();
+    let pts: Vec<(u32, [f64; 8])> = (0..20_000u32)
+        .map(|i| (i, std::array::from_fn(|_| rng.uniform())))
+        .collect();
+    g.insert(&pts[..10_000]);
+    let before = ALLOCATIONS.load(Ordering::Relaxed);
+    g.insert(&pts[10_000..]);
+    let inserts = ALLOCATIONS.load(Ordering::Relaxed) - before;
+    let before = ALLOCATIONS.load(Ordering::Relaxed);
+    let mut n = Neighbours::default();
+    for q in &qs {
+        g.nearest_n(q, 32, &mut n);
+        std::hint::black_box(g.count_better(q, n.items[10], 32));
+    }
+    let queries = ALLOCATIONS.load(Ordering::Relaxed) - before;
+    println!("grown tree: {inserts} allocations for 10,000 insertions, {queries} for 1000 queries");
+    assert_eq!(queries, 0);
+    assert!(inserts < 20, "{inserts} allocations for 10,000 insertions");
 }
