@@ -529,7 +529,7 @@ pub fn evaluate_table(cfg: &EvaluateBench, out: &mut dyn Write) -> std::io::Resu
     }
     writeln!(
         out,
-        "(W: wall time on one thread; S: its serial steps (\"serial\") plus each parallel region's longest\n task, a forest rebuild by its own critical path; two arms side by side: S and serial of the longer arm)\n"
+        "(W: wall time on one thread; S: its serial steps (\"serial\") plus each parallel region's longest\n task; two arms side by side: S and serial of the longer arm)\n"
     )?;
     std::fs::write(cfg.out_dir.join("span.csv"), csv)?;
 
