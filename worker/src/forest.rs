@@ -244,13 +244,13 @@ impl<const K: usize> Forest<K, KdTree<K>> {
 }
 
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     use super::*;
     use crate::kdtree::linear;
     use dexopt_common::rng::Stream;
 
     /// Points with heavy duplication and clamped coordinates, as joint limits produce.
-    fn clamped_points<const K: usize>(
+    pub(crate) fn clamped_points<const K: usize>(
         rng: &mut Stream,
         n: usize,
         first_id: u32,
@@ -274,7 +274,7 @@ mod tests {
     }
 
     /// A query: one of the points (`own`), or uniform over a box a little larger than theirs.
-    fn query_point(rng: &mut Stream, all: &[(u32, [f64; 8])], own: bool) -> [f64; 8] {
+    pub(crate) fn query_point(rng: &mut Stream, all: &[(u32, [f64; 8])], own: bool) -> [f64; 8] {
         if own {
             return all[rng.below(all.len() as u64) as usize].1;
         }

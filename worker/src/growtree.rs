@@ -454,39 +454,9 @@ impl<const K: usize> GrowTree<K> {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::forest::tests::{clamped_points, query_point};
     use crate::kdtree::{linear, sq_dist};
     use dexopt_common::rng::Stream;
-
-    /// Points with heavy duplication and clamped coordinates, as joint limits produce.
-    fn clamped_points(rng: &mut Stream, n: usize, first_id: u32) -> Vec<(u32, [f64; 8])> {
-        (0..n)
-            .map(|i| {
-                let mut p = [0.0; 8];
-                for c in p.iter_mut() {
-                    *c = match rng.below(4) {
-                        0 => 0.0,
-                        1 => 28.0,
-                        _ => (rng.range(-5.0, 33.0)).clamp(0.0, 28.0),
-                    };
-                }
-                if i % 7 == 0 {
-                    p = [0.0; 8];
-                }
-                (first_id + i as u32, p)
-            })
-            .collect()
-    }
-
-    fn query_point(rng: &mut Stream, all: &[(u32, [f64; 8])], own: bool) -> [f64; 8] {
-        if own {
-            return all[rng.below(all.len() as u64) as usize].1;
-        }
-        let mut q = [0.0; 8];
-        for c in q.iter_mut() {
-            *c = rng.range(-2.0, 30.0);
-        }
-        q
-    }
 
     /// The tree's answers are a linear scan's, and `count_better` counts as a linear scan.
     fn assert_exact(t: &GrowTree<8>, all: &[(u32, [f64; 8])], q: &[f64; 8], ctx: &str) {
@@ -522,7 +492,7 @@ mod tests {
         let mut all = Vec::new();
         for batch in 0..30 {
             let count = 1 + rng.below(300) as usize;
-            let pts = clamped_points(&mut rng, count, all.len() as u32);
+            let pts = clamped_points::<8>(&mut rng, count, all.len() as u32);
             t.insert(&pts);
             all.extend_from_slice(&pts);
             assert_eq!(t.len(), all.len());
