@@ -9,6 +9,7 @@ use nalgebra::{Matrix3, Matrix3x6, Vector3};
 use serde::Serialize;
 
 use crate::robot::{Arm, ArmParams, Config, Design, JointLimits, RobotModel};
+use crate::trig::sincos;
 
 /// Exposed lengths of the three segments, and which of them move with `q1` / `q4`.
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -91,7 +92,7 @@ fn planar(k: f64, t: f64) -> (f64, f64) {
         // Series; the neglected terms are below 1e-18 relative.
         (0.5 * k * t * t, t)
     } else {
-        let (sh, ch) = libm::sincos(0.5 * theta);
+        let (sh, ch) = sincos(0.5 * theta);
         (2.0 * sh * sh / k, 2.0 * sh * ch / k)
     }
 }
@@ -107,8 +108,8 @@ fn arc_points(
     map: impl Fn(Vector3<f64>) -> Vector3<f64>,
 ) {
     let k = arc.k;
-    let (mut sh, mut ch) = libm::sincos(0.5 * k * t0);
-    let (ds, dc) = libm::sincos(0.5 * k * h);
+    let (mut sh, mut ch) = sincos(0.5 * k * t0);
+    let (ds, dc) = sincos(0.5 * k * h);
     // (These points need not have `point_at`'s bits: a product for the two quotients.)
     let two_over_k = 2.0 / k;
     for (i, o) in out.iter_mut().enumerate() {
@@ -132,7 +133,7 @@ fn bend(theta: f64) -> (f64, f64, f64) {
     if theta.abs() < 1e-9 {
         (0.5 * theta * theta, theta, 1.0 - 0.5 * theta * theta)
     } else {
-        let (sh, ch) = libm::sincos(0.5 * theta);
+        let (sh, ch) = sincos(0.5 * theta);
         let v = 2.0 * sh * sh;
         (v, 2.0 * sh * ch, 1.0 - v)
     }
@@ -150,7 +151,7 @@ pub struct Arc {
 impl Arc {
     #[inline]
     fn new(k: f64, phi: f64, len: f64) -> Self {
-        let (sin_phi, cos_phi) = libm::sincos(phi);
+        let (sin_phi, cos_phi) = sincos(phi);
         Self {
             k,
             cos_phi,
@@ -174,7 +175,7 @@ impl Arc {
         let (x, z, s, c) = if theta.abs() < 1e-9 {
             (0.5 * theta * t, t, theta, 1.0 - 0.5 * theta * theta)
         } else {
-            let (sh, ch) = libm::sincos(0.5 * theta);
+            let (sh, ch) = sincos(0.5 * theta);
             let v = 2.0 * sh * sh;
             let w = 2.0 * sh * ch;
             (v / self.k, w / self.k, w, 1.0 - v)
@@ -202,7 +203,7 @@ impl Arc {
                 1.0 - 0.5 * theta * theta,
             )
         } else {
-            let (sh, ch) = libm::sincos(0.5 * theta);
+            let (sh, ch) = sincos(0.5 * theta);
             let v = 2.0 * sh * sh;
             (
                 2.0 * sh * sh / k,
@@ -286,7 +287,7 @@ fn dk_series(t: f64) -> (f64, f64) {
 
 #[inline]
 fn dk_closed(t: f64) -> (f64, f64) {
-    let (s, c) = libm::sincos(t);
+    let (s, c) = sincos(t);
     ((t * s - 1.0 + c) / (t * t), (t * c - s) / (t * t))
 }
 
@@ -430,7 +431,7 @@ impl ArmShape {
 
     /// The centerline point at arc length `s` from the scope face, for `0 <= s < L`. The tip
     /// (`s = L`) is [`ArmShape::tip`]: it is computed once, by the chain of transforms.
-    #[inline]
+    #[inline(always)]
     pub fn point_at(&self, s: f64) -> Vector3<f64> {
         let la = self.len.a;
         let lab = la + self.len.b;

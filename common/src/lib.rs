@@ -8,6 +8,7 @@
 //! * [`coverage`], [`environment`]: RVDSA bookkeeping and an anatomy prepared for evaluation.
 //! * [`icosphere`]: the 320-triangle direction discretisation of SPEC section 3.
 //! * [`rng`]: counter-based random streams, identical on every platform.
+//! * [`trig`]: `libm::sincos` bit for bit, its common case inlined for the hot paths.
 //!
 //! Nothing here knows about transport, storage or async runtimes.
 
@@ -24,6 +25,7 @@ pub mod nrrd;
 pub mod nullspace;
 pub mod rng;
 pub mod robot;
+pub mod trig;
 pub mod volume;
 
 pub use error::{ModelError, Result};

@@ -280,9 +280,15 @@ impl<const K: usize> GrowTree<K> {
         let (mut n, mut depth) = (0usize, 0usize);
         loop {
             let b = &mut self.boxes[n];
+            // (Compare-and-select rather than `f64::min`/`max`, whose NaN handling costs
+            // three instructions each: the points are finite.)
             for d in 0..K {
-                b[0][d] = b[0][d].min(p[d]);
-                b[1][d] = b[1][d].max(p[d]);
+                if p[d] < b[0][d] {
+                    b[0][d] = p[d];
+                }
+                if p[d] > b[1][d] {
+                    b[1][d] = p[d];
+                }
             }
             let node = self.nodes[n];
             if node.dim == IS_LEAF {

@@ -144,8 +144,33 @@ impl Default for Accepted {
 /// The chordal embedding of a configuration for the neighbour index.
 #[inline]
 pub fn embed(q: &Config, w_rot: f64, w_k: f64) -> [f64; 8] {
-    let (s2, c2) = libm::sincos(q[1]);
-    let (s5, c5) = libm::sincos(q[4]);
+    embed_with(q, libm::sincos(q[1]), libm::sincos(q[4]), w_rot, w_k)
+}
+
+/// [`embed`] from the rotations' sines and cosines that the configuration's shape has
+/// already computed (its arcs' `sin_phi`, `cos_phi`: `libm::sincos` of the same angles).
+#[inline]
+pub fn embed_shape(q: &Config, shape: &ArmShape, w_rot: f64, w_k: f64) -> [f64; 8] {
+    let (a, c) = (&shape.arc_a, &shape.arc_c);
+    let e = embed_with(
+        q,
+        (a.sin_phi, a.cos_phi),
+        (c.sin_phi, c.cos_phi),
+        w_rot,
+        w_k,
+    );
+    debug_assert_eq!(e.map(f64::to_bits), embed(q, w_rot, w_k).map(f64::to_bits));
+    e
+}
+
+#[inline]
+fn embed_with(
+    q: &Config,
+    (s2, c2): (f64, f64),
+    (s5, c5): (f64, f64),
+    w_rot: f64,
+    w_k: f64,
+) -> [f64; 8] {
     [
         q[0],
         w_rot * c2,
@@ -424,7 +449,7 @@ pub fn run_arm(
         for &(si, j) in &free_index {
             let slot = &slots[si as usize];
             let st = &slot.steps[j as usize];
-            free_emb.push(embed(&st.q, settings.w_rot, settings.w_k));
+            free_emb.push(embed_shape(&st.q, &st.shape, settings.w_rot, settings.w_k));
             free_in_start
                 .push(slot.origin_in_start && slot.steps[..=j as usize].iter().all(|s| s.linked));
         }
@@ -583,25 +608,19 @@ pub fn run_arm(
                                     // prefix that fewer than k candidates beat.
                                     let t = Instant::now();
                                     let last = cands.items[prefix - 1];
-                                    let mut rest = Neighbours::default();
                                     let room = k - prefix;
-                                    for (id, e) in outside {
-                                        let key = (sq_dist(e, me), *id);
-                                        if Neighbours::better(last, key) {
-                                            rest.offer(room, key);
-                                        }
-                                    }
                                     let ms = batch_out
                                         .partition_point(|&m| (m as usize) < earlier.len());
-                                    for &m in &batch_out[..ms] {
-                                        let e = &free_emb[m as usize];
-                                        let key = (sq_dist(e, me), BATCH | m);
-                                        if Neighbours::better(last, key) {
-                                            rest.offer(room, key);
-                                        }
-                                    }
+                                    let keys = outside
+                                        .iter()
+                                        .map(|(id, e)| (sq_dist(e, me), *id))
+                                        .chain(batch_out[..ms].iter().map(|&m| {
+                                            (sq_dist(&free_emb[m as usize], me), BATCH | m)
+                                        }))
+                                        .filter(|&key| Neighbours::better(last, key));
+                                    let mut rest = LazyAscending::new(keys, room);
                                     nb_ns += t.elapsed().as_nanos() as u64;
-                                    for &key in rest.as_slice() {
+                                    while let Some(key) = rest.next() {
                                         let t = Instant::now();
                                         let mut better = forest8.count_better(me, key, k);
                                         for (m, e) in earlier.iter().enumerate() {
@@ -829,6 +848,79 @@ pub fn run_arm(
         witnesses,
         memory,
     )
+}
+
+/// The `room` smallest of a set of keys, in ascending order, selected as they are consumed.
+///
+/// The outsiders past a node's nearest neighbour are tested in ascending order only until the
+/// first whose rank reaches `k`, usually after one or two, so sorting all of them (up to
+/// `k - 1` kept of a few hundred offered) is wasted: the keys are buffered unsorted and each
+/// step takes the smallest left. The order and the cut at `room` are those of a sorted list of
+/// the `room` smallest ([`Neighbours::offer`]), keys being distinct (their ids are). More keys
+/// than the buffer holds fall back to that list.
+struct LazyAscending {
+    keys: [(f64, u32); LAZY_KEYS],
+    len: usize,
+    /// Keys still to yield (at most `room`).
+    left: usize,
+    /// The fallback: `keys[..len]` is the sorted list, yielded from `next_sorted` on.
+    sorted: bool,
+    next_sorted: usize,
+}
+
+/// Keys [`LazyAscending`] selects from without sorting.
+const LAZY_KEYS: usize = 256;
+const _: () = assert!(MAX_K <= LAZY_KEYS);
+
+impl LazyAscending {
+    fn new(keys: impl Iterator<Item = (f64, u32)> + Clone, room: usize) -> Self {
+        let mut lazy = Self {
+            keys: [(0.0, 0u32); LAZY_KEYS],
+            len: 0,
+            left: room,
+            sorted: false,
+            next_sorted: 0,
+        };
+        for key in keys.clone() {
+            if lazy.len == LAZY_KEYS {
+                let mut list = Neighbours::default();
+                for key in keys {
+                    list.offer(room, key);
+                }
+                let sorted = list.as_slice();
+                lazy.keys[..sorted.len()].copy_from_slice(sorted);
+                lazy.len = sorted.len();
+                lazy.sorted = true;
+                return lazy;
+            }
+            lazy.keys[lazy.len] = key;
+            lazy.len += 1;
+        }
+        lazy
+    }
+
+    fn next(&mut self) -> Option<(f64, u32)> {
+        if self.sorted {
+            let key = self.keys[..self.len].get(self.next_sorted).copied();
+            self.next_sorted += 1;
+            return key;
+        }
+        if self.len == 0 || self.left == 0 {
+            return None;
+        }
+        let keys = &mut self.keys[..self.len];
+        let mut best = 0;
+        for i in 1..keys.len() {
+            if Neighbours::better(keys[i], keys[best]) {
+                best = i;
+            }
+        }
+        let key = keys[best];
+        self.len -= 1;
+        self.keys[best] = self.keys[self.len];
+        self.left -= 1;
+        Some(key)
+    }
 }
 
 /// What [`precheck_deferred`] reads of the batch.
@@ -1366,5 +1458,69 @@ fn walk(cx: &WalkContext<'_>, mut q: Config, mut shape: ArmShape, slot: &mut Slo
         }
         q = qn;
         shape = sn;
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The oracle: a sorted list of the `room` smallest keys, as the edges phase kept it.
+    fn sorted(keys: &[(f64, u32)], room: usize) -> Vec<(f64, u32)> {
+        let mut list = Neighbours::default();
+        for &key in keys {
+            list.offer(room, key);
+        }
+        list.as_slice().to_vec()
+    }
+
+    #[test]
+    fn lazy_selection_yields_the_sorted_list() {
+        let seed = 91u64;
+        let mut rng = Stream::new(&[seed]);
+        for trial in 0..400 {
+            // Buffered and (past LAZY_KEYS) fallback sizes, coarse distances for ties.
+            let n = match trial % 4 {
+                0 => rng.below(8) as usize,
+                1 => rng.below(LAZY_KEYS as u64 + 1) as usize,
+                2 => LAZY_KEYS + 1 + rng.below(300) as usize,
+                _ => LAZY_KEYS,
+            };
+            let keys: Vec<(f64, u32)> = (0..n as u32)
+                .map(|id| (rng.below(50) as f64 * 0.25, 3 * id + 7))
+                .collect();
+            let room = 1 + rng.below(MAX_K as u64) as usize;
+            let mut lazy = LazyAscending::new(keys.iter().copied(), room);
+            let mut got = Vec::new();
+            while let Some(key) = lazy.next() {
+                got.push(key);
+            }
+            assert_eq!(
+                got,
+                sorted(&keys, room),
+                "seed {seed} trial {trial}: n {n} room {room}"
+            );
+        }
+    }
+
+    #[test]
+    fn embedding_from_the_shape_has_the_bits_of_embed() {
+        use dexopt_common::robot::{Arm, Design, RobotModel};
+        let seed = 92u64;
+        let mut rng = Stream::new(&[seed]);
+        let model = RobotModel::default();
+        let design = Design::new([20.0, 30.0, 40.0]).unwrap();
+        for arm in [Arm::Left, Arm::Right] {
+            let kin = ArmKinematics::new(&model, arm, design);
+            for _ in 0..2000 {
+                let q = kin.limits.sample(&mut rng);
+                let s = kin.shape(&q);
+                assert_eq!(
+                    embed_shape(&q, &s, 3.0, 5.0).map(f64::to_bits),
+                    embed(&q, 3.0, 5.0).map(f64::to_bits),
+                    "seed {seed}: q {q:?}"
+                );
+            }
+        }
     }
 }
