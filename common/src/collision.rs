@@ -172,6 +172,7 @@ impl ClearanceGrid {
 
     /// The crop voxel nearest to a scope-frame point, if inside the grid.
     #[inline]
+    #[allow(unsafe_code)]
     pub fn voxel(&self, p: &Vector3<f64>) -> Option<usize> {
         let f = self.m * p + self.t;
         // `nearest_index` and the bounds test in one: `x + 0.5` in `[0, dims)` is exactly an
@@ -182,8 +183,16 @@ impl ClearanceGrid {
         if !(x >= 0.0 && x < d[0] && y >= 0.0 && y < d[1] && z >= 0.0 && z < d[2]) {
             return None;
         }
-        // (Through i64: a float-to-u64 cast costs more instructions on x86-64.)
-        let (x, y, z) = (x as i64 as usize, y as i64 as usize, z as i64 as usize);
+        // SAFETY: each coordinate is in `[0, dims)` (tested above: not NaN, and far below
+        // `i64::MAX`), where `to_int_unchecked` truncates exactly as `as i64` does, without
+        // `as`'s saturation fix-ups (a few instructions per axis on this hottest path).
+        let (x, y, z) = unsafe {
+            (
+                x.to_int_unchecked::<i64>() as usize,
+                y.to_int_unchecked::<i64>() as usize,
+                z.to_int_unchecked::<i64>() as usize,
+            )
+        };
         Some(x + self.dims[0] * (y + self.dims[1] * z))
     }
 
