@@ -80,6 +80,16 @@ const REACH_PER_STEP: f64 = 64.0;
 impl ClearanceGrid {
     pub fn new(anatomy: &Anatomy) -> Self {
         let g = &anatomy.crop.grid;
+        // `voxel` relies on this (its unchecked conversion): volumes are validated to at most
+        // `MAX_VOXELS` when read or made, but an `Anatomy`'s fields are public.
+        assert!(
+            g.dims
+                .iter()
+                .try_fold(1usize, |n, &d| n.checked_mul(d))
+                .is_some_and(|n| n <= crate::volume::MAX_VOXELS),
+            "crop of {:?} voxels is too large",
+            g.dims
+        );
         let tissue: Vec<bool> = anatomy.crop.classes.iter().map(|&c| c != LUMEN).collect();
         let edt = squared_edt(g.dims, g.spacing, &tissue, true)
             .into_iter()
@@ -183,8 +193,9 @@ impl ClearanceGrid {
         if !(x >= 0.0 && x < d[0] && y >= 0.0 && y < d[1] && z >= 0.0 && z < d[2]) {
             return None;
         }
-        // SAFETY: each coordinate is in `[0, dims)` (tested above: not NaN, and far below
-        // `i64::MAX`), where `to_int_unchecked` truncates exactly as `as i64` does, without
+        // SAFETY: each coordinate is in `[0, dims)` (tested above, which NaN fails), and every
+        // dimension is at most `MAX_VOXELS` = 2^31 (asserted in `new`), so its truncation fits
+        // an `i64`: there `to_int_unchecked` truncates exactly as `as i64` does, without
         // `as`'s saturation fix-ups (a few instructions per axis on this hottest path).
         let (x, y, z) = unsafe {
             (

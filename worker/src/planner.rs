@@ -148,7 +148,8 @@ pub fn embed(q: &Config, w_rot: f64, w_k: f64) -> [f64; 8] {
 }
 
 /// [`embed`] from the rotations' sines and cosines that the configuration's shape has
-/// already computed (its arcs' `sin_phi`, `cos_phi`: `libm::sincos` of the same angles).
+/// already computed (its arcs' `sin_phi`, `cos_phi`: `common::trig::sincos`, which has
+/// `libm::sincos`'s bits, of the same angles).
 #[inline]
 pub fn embed_shape(q: &Config, shape: &ArmShape, w_rot: f64, w_k: f64) -> [f64; 8] {
     let (a, c) = (&shape.arc_a, &shape.arc_c);
@@ -264,10 +265,10 @@ pub fn run_arm(
     let walk = settings.walk_length as usize;
     let mut roadmap = Roadmap::new(goals, 0, opts.witnesses);
     roadmap.add(q0, s0.tip.into(), env.cell_of(&s0));
-    let mut forest8 = GrowTree::<8>::new();
+    let mut config_index = GrowTree::<8>::new();
     let goal_points: Vec<[f64; 3]> = env.goals.iter().map(|g| [g.x, g.y, g.z]).collect();
     let mut nearest = NearestToGoals::new(&goal_points);
-    forest8.insert(&[(START, embed(&q0, settings.w_rot, settings.w_k))]);
+    config_index.insert(&[(START, embed(&q0, settings.w_rot, settings.w_k))]);
     nearest.insert(START, &s0.tip.into());
 
     // A batch never needs more samples than the budget has candidates left (each sample is
@@ -305,7 +306,7 @@ pub fn run_arm(
     let mut free_emb: Vec<[f64; 8]> = Vec::with_capacity(max_new);
     let mut free_in_start: Vec<bool> = Vec::with_capacity(max_new);
     let mut accepted: Vec<Accepted> = vec![Accepted::default(); max_new];
-    // A batch's new nodes, inserted into `forest8` during the next batch's sampling.
+    // A batch's new nodes, inserted into `config_index` during the next batch's sampling.
     let mut new8: Vec<(u32, [f64; 8])> = Vec::with_capacity(max_new);
     let mut outside: Vec<(u32, [f64; 8])> = Vec::new();
     let mut batch_out: Vec<u32> = Vec::with_capacity(max_new);
@@ -346,7 +347,7 @@ pub fn run_arm(
             let cx = &cx;
             let roadmap = &roadmap;
             let nearest = &nearest;
-            let (forest8, new8) = (&mut forest8, &new8);
+            let (config_index, new8) = (&mut config_index, &new8);
             // The previous batch's nodes join the configuration index while this batch
             // samples: nothing in this phase reads it, and the insertion is serial (it was a
             // tree build in most batches, the largest serial step, until session 29). One
@@ -354,7 +355,7 @@ pub fn run_arm(
             let ((build_ns, build_span_ns), ()) = rayon::join(
                 || {
                     let t = Instant::now();
-                    let span = forest8.insert(new8);
+                    let span = config_index.insert(new8);
                     (t.elapsed().as_nanos() as u64, span)
                 },
                 || {
@@ -471,7 +472,7 @@ pub fn run_arm(
             let free_index = &free_index;
             let queried = &queried;
             let free_base = &free_base;
-            let forest8 = &forest8;
+            let config_index = &config_index;
             let free_emb = &free_emb;
             let free_in_start = &free_in_start;
             let eager_batch_edges = opts.eager_batch_edges;
@@ -530,7 +531,7 @@ pub fn run_arm(
                             k
                         };
                         let mut cands = Neighbours::default();
-                        forest8.nearest_n(me, prefix, &mut cands);
+                        config_index.nearest_n(me, prefix, &mut cands);
                         offer_earlier(&mut cands, prefix);
                         let mut nb_ns = t.elapsed().as_nanos() as u64;
                         // Roots of the components the node has joined.
@@ -620,9 +621,13 @@ pub fn run_arm(
                                         .filter(|&key| Neighbours::better(last, key));
                                     let mut rest = LazyAscending::new(keys, room);
                                     nb_ns += t.elapsed().as_nanos() as u64;
-                                    while let Some(key) = rest.next() {
+                                    loop {
+                                        // (The selection is neighbour-search time too.)
                                         let t = Instant::now();
-                                        let mut better = forest8.count_better(me, key, k);
+                                        let Some(key) = rest.next() else {
+                                            break;
+                                        };
+                                        let mut better = config_index.count_better(me, key, k);
                                         for (m, e) in earlier.iter().enumerate() {
                                             if better >= k {
                                                 break;
@@ -639,7 +644,7 @@ pub fn run_arm(
                                 }
                                 _ => {
                                     let t = Instant::now();
-                                    forest8.nearest_n(me, k, &mut cands);
+                                    config_index.nearest_n(me, k, &mut cands);
                                     offer_earlier(&mut cands, k);
                                     nb_ns += t.elapsed().as_nanos() as u64;
                                     for &(_, nb) in &cands.as_slice()[prefix..] {
@@ -828,7 +833,7 @@ pub fn run_arm(
                 .collect()
         })
         .unwrap_or_default();
-    let memory = roadmap.heap_bytes() + forest8.heap_bytes() + nearest.heap_bytes();
+    let memory = roadmap.heap_bytes() + config_index.heap_bytes() + nearest.heap_bytes();
     // Upper bound: the cells of every collision-free node, connected or not.
     let mut sampled = dexopt_common::coverage::Coverage::new(goals);
     for &c in &roadmap.cell {
