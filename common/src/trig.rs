@@ -4,11 +4,11 @@
 //! `pi / 4`) for every sample point it places, millions of times per evaluation. `libm`'s
 //! `sincos` is an out-of-line call whose kernels `k_sin` and `k_cos` each square the argument
 //! again; where its high-word test puts `|x|` between about `2^-27 sqrt 2` and `pi / 4` it
-//! needs no argument reduction and is those two polynomials alone. This module evaluates that case inline with `libm`'s coefficients and
-//! exactly its operations in its order (Rust never contracts `a * b + c` into a fused
-//! multiply-add), so the result has the same bits, and calls `libm::sincos` for every other
-//! argument. `matches_libm_bit_for_bit` checks the equality on the whole range and at
-//! the branch boundaries.
+//! needs no argument reduction and is those two polynomials alone. This module evaluates that
+//! case inline with `libm`'s coefficients and exactly its operations in its order (Rust never
+//! contracts `a * b + c` into a fused multiply-add), so the result has the same bits, and
+//! calls `libm::sincos` for every other argument. `matches_libm_bit_for_bit` checks the
+//! equality on the whole range and at the branch boundaries.
 
 // libm's k_sin.rs and k_cos.rs (FreeBSD msun, Sun Microsystems: "Permission to use, copy,
 // modify, and distribute this software is freely granted, provided that this notice is
