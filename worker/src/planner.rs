@@ -862,15 +862,12 @@ pub fn run_arm(
 /// `k - 1` kept of a few hundred offered) is wasted: the keys are buffered unsorted and each
 /// step takes the smallest left. The order and the cut at `room` are those of a sorted list of
 /// the `room` smallest ([`Neighbours::offer`]), keys being distinct (their ids are). More keys
-/// than the buffer holds fall back to that list.
+/// than the buffer holds are cut to that list first.
 struct LazyAscending {
     keys: [(f64, u32); LAZY_KEYS],
     len: usize,
     /// Keys still to yield (at most `room`).
     left: usize,
-    /// The fallback: `keys[..len]` is the sorted list, yielded from `next_sorted` on.
-    sorted: bool,
-    next_sorted: usize,
 }
 
 /// Keys [`LazyAscending`] selects from without sorting.
@@ -883,8 +880,6 @@ impl LazyAscending {
             keys: [(0.0, 0u32); LAZY_KEYS],
             len: 0,
             left: room,
-            sorted: false,
-            next_sorted: 0,
         };
         for key in keys.clone() {
             if lazy.len == LAZY_KEYS {
@@ -892,10 +887,10 @@ impl LazyAscending {
                 for key in keys {
                     list.offer(room, key);
                 }
-                let sorted = list.as_slice();
-                lazy.keys[..sorted.len()].copy_from_slice(sorted);
-                lazy.len = sorted.len();
-                lazy.sorted = true;
+                // The `room` smallest, which the selection below yields in order.
+                let kept = list.as_slice();
+                lazy.keys[..kept.len()].copy_from_slice(kept);
+                lazy.len = kept.len();
                 return lazy;
             }
             lazy.keys[lazy.len] = key;
@@ -905,11 +900,6 @@ impl LazyAscending {
     }
 
     fn next(&mut self) -> Option<(f64, u32)> {
-        if self.sorted {
-            let key = self.keys[..self.len].get(self.next_sorted).copied();
-            self.next_sorted += 1;
-            return key;
-        }
         if self.len == 0 || self.left == 0 {
             return None;
         }
