@@ -137,17 +137,38 @@ impl Hub {
     /// reply (busy workers learn of their cancelled jobs at their next heartbeat, stop within
     /// one planner batch and then poll), or until `max` has passed. A worker that never hears
     /// it would wait for a coordinator that is gone.
-    pub async fn wait_until_workers_told(&self, max: std::time::Duration) {
-        let start = tokio::time::Instant::now();
-        while !self
-            .scheduler
-            .lock()
-            .unwrap()
-            .all_told_finished(std::time::Instant::now())
-            && start.elapsed() < max
-        {
+    ///
+    /// Two workers must not be missed. One that has not called yet: a coordinator restarted
+    /// on a run whose remaining evaluations were all stored can finish before its workers,
+    /// backing off, call again; so the wait lasts at least the reconnect window
+    /// ([`dexopt_worker::job_loop::reconnect_window`]) from `serving_since`, when the server
+    /// began to listen. And one that is slow: a worker counts as live for the lease timeout
+    /// plus that window since it was last heard from, not the lease timeout alone, because
+    /// on a loaded machine a live worker's heartbeats can come late.
+    pub async fn wait_until_workers_told(
+        &self,
+        serving_since: std::time::Instant,
+        max: std::time::Duration,
+    ) {
+        let window = self.reconnect_window();
+        let live = window + self.scheduler.lock().unwrap().lease_timeout();
+        let start = std::time::Instant::now();
+        loop {
+            let now = std::time::Instant::now();
+            let told = now.duration_since(serving_since) >= window
+                && self.scheduler.lock().unwrap().all_told_finished(now, live);
+            if told || start.elapsed() >= max {
+                return;
+            }
             tokio::time::sleep(std::time::Duration::from_millis(20)).await;
         }
+    }
+
+    /// [`dexopt_worker::job_loop::reconnect_window`] for this run's heartbeat interval.
+    pub fn reconnect_window(&self) -> std::time::Duration {
+        dexopt_worker::job_loop::reconnect_window(std::time::Duration::from_millis(
+            self.heartbeat_ms,
+        ))
     }
 
     /// The job that evaluates `design` on anatomy `pos` for `iteration`.

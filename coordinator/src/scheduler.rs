@@ -173,13 +173,17 @@ impl Scheduler {
         }
     }
 
-    /// Whether every worker seen within the lease timeout before `now` has been told the run
-    /// is over.
-    pub fn all_told_finished(&self, now: Instant) -> bool {
+    /// Whether every worker seen within `window` before `now` has been told the run is over.
+    pub fn all_told_finished(&self, now: Instant, window: Duration) -> bool {
         self.workers
             .values()
-            .filter(|w| now.duration_since(w.last_seen) <= self.lease_timeout)
+            .filter(|w| now.duration_since(w.last_seen) <= window)
             .all(|w| w.told_finished)
+    }
+
+    /// A lease not heartbeaten for this long is re-queued.
+    pub fn lease_timeout(&self) -> Duration {
+        self.lease_timeout
     }
 
     /// Adds a job; one that exists only loses its cancellation. (A failed one stays failed:
@@ -647,20 +651,29 @@ mod tests {
             vec!["leased".to_string()]
         );
         assert!(!s.complete("done"), "a done job stays done");
-        assert!(!s.all_told_finished(Instant::now()));
+        let window = Duration::from_secs(60);
+        assert!(!s.all_told_finished(Instant::now(), window));
         s.told_finished(&a);
-        assert!(!s.all_told_finished(Instant::now()), "b was not told");
+        assert!(
+            !s.all_told_finished(Instant::now(), window),
+            "b was not told"
+        );
         s.told_finished(&b);
         s.told_finished("unknown");
-        assert!(s.all_told_finished(Instant::now()));
+        assert!(s.all_told_finished(Instant::now(), window));
     }
 
     #[test]
-    fn workers_not_seen_within_the_lease_timeout_need_not_be_told() {
+    fn workers_not_seen_within_the_window_need_not_be_told() {
         let mut s = Scheduler::new(Duration::from_secs(1), 2);
         s.register("gone", 1, 1);
-        assert!(!s.all_told_finished(Instant::now()));
-        assert!(s.all_told_finished(Instant::now() + Duration::from_secs(2)));
+        let window = Duration::from_secs(3);
+        assert!(!s.all_told_finished(Instant::now(), window));
+        assert!(
+            !s.all_told_finished(Instant::now() + Duration::from_secs(2), window),
+            "past its lease timeout but within the window: maybe only slow"
+        );
+        assert!(s.all_told_finished(Instant::now() + Duration::from_secs(4), window));
     }
 
     #[test]

@@ -163,6 +163,8 @@ struct Cluster {
         Vec<tokio::task::JoinHandle<dexopt_worker::Result<dexopt_worker::job_loop::WorkerSummary>>>,
     driver: tokio::task::JoinHandle<dexopt_coordinator::Result<dexopt_coordinator::asa::AsaState>>,
     hub: Arc<dexopt_coordinator::hub::Hub>,
+    /// When the server began to listen.
+    serving_since: std::time::Instant,
     /// Serving until this is stopped or dropped.
     server: Option<ServerHandle>,
 }
@@ -203,6 +205,7 @@ async fn cluster_at(
     )
     .await
     .unwrap();
+    let serving_since = std::time::Instant::now();
     let addr = server.addr;
     let (stop, rx) = watch::channel(false);
     let ws = (0..workers)
@@ -216,6 +219,7 @@ async fn cluster_at(
         workers: ws,
         driver,
         hub,
+        serving_since,
         server: Some(server),
     }
 }
@@ -369,15 +373,10 @@ async fn workers_exit_when_the_coordinator_stops_after_the_run() {
     let mut c = cluster_with(3, settings(4), 100).await;
     let state = (&mut c.driver).await.unwrap().unwrap();
     assert_eq!(state.iteration, 4);
-    c.hub.wait_until_workers_told(Duration::from_secs(60)).await;
-    assert!(
-        c.hub
-            .scheduler
-            .lock()
-            .unwrap()
-            .all_told_finished(std::time::Instant::now()),
-        "the coordinator stopped waiting before every worker was told"
-    );
+    c.hub
+        .wait_until_workers_told(c.serving_since, Duration::from_secs(60))
+        .await;
+    all_told(&c.hub);
     c.server.take().unwrap().stop().await;
     for w in c.workers.drain(..) {
         tokio::time::timeout(Duration::from_secs(60), w)
@@ -415,6 +414,81 @@ async fn workers_exit_when_the_coordinator_stops_after_the_run() {
         )),
         "{text}"
     );
+}
+
+/// Every worker the hub still counts as live has been told that the run is over.
+fn all_told(hub: &dexopt_coordinator::hub::Hub) {
+    let s = hub.scheduler.lock().unwrap();
+    let live = s.lease_timeout() + hub.reconnect_window();
+    assert!(
+        s.all_told_finished(std::time::Instant::now(), live),
+        "the coordinator stopped waiting before every worker was told"
+    );
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn a_worker_that_calls_only_after_a_resumed_run_is_over_is_told() {
+    // A coordinator restarted on a run whose remaining evaluations were all stored finishes
+    // at once, before its workers (backing off while it was down) call again. It must serve
+    // on until they have heard that the run is over, or they would wait for it forever.
+    let mut c = cluster_with(1, settings(1), 100).await;
+    (&mut c.driver).await.unwrap().unwrap();
+    c.hub
+        .wait_until_workers_told(c.serving_since, Duration::from_secs(60))
+        .await;
+    c.server.take().unwrap().stop().await;
+    let first = c.workers.remove(0);
+    tokio::time::timeout(Duration::from_secs(60), first)
+        .await
+        .expect("the first worker did not exit")
+        .unwrap()
+        .unwrap();
+    // The restart: the run is decided from the store alone.
+    let (s, blobs) = settings(1);
+    let (hub, events) = open_run(
+        &*c.store,
+        "t",
+        s,
+        blobs,
+        Timing {
+            heartbeat_ms: 100,
+            ..Timing::default()
+        },
+    )
+    .await
+    .unwrap();
+    let server = serve(
+        hub.clone(),
+        c.store.clone(),
+        ServerOptions {
+            listen: "127.0.0.1:0".parse().unwrap(),
+            token: TOKEN.into(),
+            tls: None,
+        },
+    )
+    .await
+    .unwrap();
+    let serving_since = std::time::Instant::now();
+    drive(hub.clone(), c.store.clone(), events, None)
+        .await
+        .unwrap();
+    // Only now does the worker call.
+    let (_stop, rx) = watch::channel(false);
+    let late = spawn_worker(server.addr, 9, rx);
+    hub.wait_until_workers_told(serving_since, Duration::from_secs(60))
+        .await;
+    assert!(
+        serving_since.elapsed() >= hub.reconnect_window(),
+        "stopped waiting within the reconnect window"
+    );
+    all_told(&hub);
+    server.stop().await;
+    let summary = tokio::time::timeout(Duration::from_secs(60), late)
+        .await
+        .expect("a worker that called after the run was over was never told")
+        .unwrap()
+        .unwrap();
+    assert_eq!(summary.jobs_done, 0, "{summary:?}");
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 4)]

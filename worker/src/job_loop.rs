@@ -110,6 +110,23 @@ impl Interceptor for BearerToken {
 
 pub type Client = CoordinatorClient<InterceptedService<Channel, BearerToken>>;
 
+/// The longest a worker waits between two tries to reach its coordinator (its retries back
+/// off from 100 ms up to this). A coordinator that restarts relies on it to hear from every
+/// live worker soon: see [`reconnect_window`].
+pub const MAX_RETRY_INTERVAL: Duration = Duration::from_secs(5);
+
+/// How long a connection attempt may take before it fails.
+pub const CONNECT_TIMEOUT: Duration = Duration::from_secs(5);
+
+/// Within this of a coordinator starting to serve, every live worker of its run has called it,
+/// if the workers heartbeat every `heartbeat` (a busy worker, which does not poll for jobs,
+/// is heard from at its next heartbeat): each tries again at least every
+/// [`MAX_RETRY_INTERVAL`] or `heartbeat`, and a try fails within [`CONNECT_TIMEOUT`]. One
+/// second more covers the call itself on a loaded machine.
+pub fn reconnect_window(heartbeat: Duration) -> Duration {
+    MAX_RETRY_INTERVAL.max(heartbeat) + CONNECT_TIMEOUT + Duration::from_secs(1)
+}
+
 /// A lazily connecting client (the channel reconnects by itself).
 pub fn client(coordinator: &str, token: &str, tls_ca: Option<&[u8]>) -> Result<Client> {
     let bad = |reason: String| WorkerError::InvalidSetting {
@@ -118,7 +135,7 @@ pub fn client(coordinator: &str, token: &str, tls_ca: Option<&[u8]>) -> Result<C
     };
     let mut ep = Endpoint::from_shared(coordinator.to_string())
         .map_err(|e| bad(format!("'{coordinator}': {e}")))?
-        .connect_timeout(Duration::from_secs(5))
+        .connect_timeout(CONNECT_TIMEOUT)
         .timeout(Duration::from_secs(120))
         .tcp_nodelay(true)
         .http2_keep_alive_interval(Duration::from_secs(20));
@@ -370,7 +387,7 @@ pub async fn run_worker(
                 Err(s) if transient(&s) => {
                     unreachable.note(&s);
                     wait = backoff;
-                    backoff = (backoff * 2).min(Duration::from_secs(5));
+                    backoff = (backoff * 2).min(MAX_RETRY_INTERVAL);
                 }
                 Err(s) => {
                     return Err(WorkerError::InvalidSetting {
@@ -485,7 +502,7 @@ async fn register(
                         reason: "shut down before registering".into(),
                     });
                 }
-                backoff = (backoff * 2).min(Duration::from_secs(5));
+                backoff = (backoff * 2).min(MAX_RETRY_INTERVAL);
             }
             Err(s) => {
                 return Err(WorkerError::InvalidSetting {
@@ -618,7 +635,7 @@ async fn environment(
             Err(s) if transient(&s) && !cancel.load(Ordering::Relaxed) => {
                 debug!(anatomy = %hash, error = %s, "fetching the anatomy; retrying");
                 tokio::time::sleep(backoff).await;
-                backoff = (backoff * 2).min(Duration::from_secs(5));
+                backoff = (backoff * 2).min(MAX_RETRY_INTERVAL);
             }
             Err(s) => return Err(format!("fetching anatomy {hash}: {s}")),
         }
@@ -720,7 +737,7 @@ async fn run_job(shared: Arc<Shared>, job: JobSpec, cancel: Arc<AtomicBool>) -> 
                     // NotFound and the rest are permanent: the job is not one of the run's.
                     Err(s) if transient(&s) => {
                         tokio::time::sleep(backoff).await;
-                        backoff = (backoff * 2).min(Duration::from_secs(5));
+                        backoff = (backoff * 2).min(MAX_RETRY_INTERVAL);
                     }
                     Err(s) => {
                         warn!(job = %job.job_id, error = %s, "result refused");

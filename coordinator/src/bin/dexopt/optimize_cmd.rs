@@ -341,6 +341,7 @@ pub fn run_coordinator(a: CoordinatorArgs) -> Result<()> {
             },
         )
         .await?;
+        let serving_since = std::time::Instant::now();
         let _metrics = match a.metrics_listen {
             Some(m) => Some(dexopt_coordinator::metrics::serve_metrics(hub.clone(), m).await?),
             None => None,
@@ -377,9 +378,13 @@ pub fn run_coordinator(a: CoordinatorArgs) -> Result<()> {
         }
         // Let workers learn that the run is over before the server goes: a worker that missed
         // it would wait for this coordinator forever.
-        let lease_ms = timing.heartbeat_ms * u64::from(timing.missed_heartbeats.max(1));
-        hub.wait_until_workers_told(std::time::Duration::from_millis(2 * lease_ms + 5_000))
-            .await;
+        // (The bound only matters for a worker that calls but is never told; a killed one
+        // stops counting as live after the lease timeout plus the reconnect window.)
+        let lease = std::time::Duration::from_millis(
+            timing.heartbeat_ms * u64::from(timing.missed_heartbeats.max(1)),
+        );
+        let max = lease + 2 * hub.reconnect_window() + std::time::Duration::from_secs(5);
+        hub.wait_until_workers_told(serving_since, max).await;
         server.stop().await;
         result?;
         anyhow::Ok(())
