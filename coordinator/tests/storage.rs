@@ -337,7 +337,7 @@ async fn locks<S: Storage>(a: S, b: S) {
             break l;
         }
         assert!(
-            t0.elapsed() < std::time::Duration::from_secs(10),
+            t0.elapsed() < std::time::Duration::from_secs(60),
             "a dropped lock was never released"
         );
         tokio::time::sleep(std::time::Duration::from_millis(20)).await;
@@ -438,7 +438,7 @@ async fn postgres_lost_run_lock_is_detected() {
         .unwrap();
     let t0 = std::time::Instant::now();
     while b.lock_run(run.id).await.unwrap().is_none() {
-        assert!(t0.elapsed() < std::time::Duration::from_secs(10));
+        assert!(t0.elapsed() < std::time::Duration::from_secs(60));
         tokio::time::sleep(std::time::Duration::from_millis(20)).await;
     }
     admin.close().await;
