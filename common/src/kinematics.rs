@@ -85,7 +85,9 @@ impl SegmentLengths {
 
 /// Planar constant-curvature arc in the local x-z plane: the point at arc length `t` and the
 /// half-angle sine/cosine it was computed from.
-#[inline]
+// (Always inlined: `point_at` places every sample point through it, and as an out-of-line
+// call it costs more than its argument reduction saves.)
+#[inline(always)]
 fn planar(k: f64, t: f64) -> (f64, f64) {
     let theta = k * t;
     if theta.abs() < 1e-9 {
@@ -161,7 +163,7 @@ impl Arc {
     }
 
     /// The point at arc length `t` in the segment's base frame.
-    #[inline]
+    #[inline(always)]
     pub fn point(&self, t: f64) -> Vector3<f64> {
         let (x, z) = planar(self.k, t);
         Vector3::new(self.cos_phi * x, self.sin_phi * x, z)
