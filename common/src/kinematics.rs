@@ -99,22 +99,24 @@ fn planar(k: f64, t: f64) -> (f64, f64) {
     }
 }
 
-/// An arc's points at the local arc lengths `t0 + i h` (`planar` at each, mapped by `map`),
-/// the half-angle sine and cosine advanced by the angle-addition formulas.
+/// An arc's points at the local arc lengths `t0 + i h`, `i = 0 .. count` (`planar` at each,
+/// mapped by `map`), given to `visit` with `i`, the half-angle sine and cosine advanced by the
+/// angle-addition formulas.
 #[inline]
 fn arc_points(
     arc: &Arc,
     t0: f64,
     h: f64,
-    out: &mut [Vector3<f64>],
+    count: usize,
     map: impl Fn(Vector3<f64>) -> Vector3<f64>,
+    mut visit: impl FnMut(usize, Vector3<f64>),
 ) {
     let k = arc.k;
     let (mut sh, mut ch) = sincos(0.5 * k * t0);
     let (ds, dc) = sincos(0.5 * k * h);
     // (These points need not have `point_at`'s bits: a product for the two quotients.)
     let two_over_k = 2.0 / k;
-    for (i, o) in out.iter_mut().enumerate() {
+    for i in 0..count {
         let t = t0 + i as f64 * h;
         if i > 0 {
             (sh, ch) = (sh * dc + ch * ds, ch * dc - sh * ds);
@@ -125,7 +127,7 @@ fn arc_points(
         } else {
             (sh * sh * two_over_k, sh * ch * two_over_k)
         };
-        *o = map(Vector3::new(arc.cos_phi * x, arc.sin_phi * x, z));
+        visit(i, map(Vector3::new(arc.cos_phi * x, arc.sin_phi * x, z)));
     }
 }
 
@@ -454,6 +456,18 @@ impl ArmShape {
     /// with `point_at` to well under 1e-9 mm for the knot counts of arms up to a metre
     /// (`uniform_points_match_point_at`), which is what the edge checker's bounds allow for.
     pub fn uniform_points(&self, end: f64, m: u32, out: &mut [Vector3<f64>]) {
+        self.uniform_points_each(end, m, |j, p| out[j - 1] = p);
+    }
+
+    /// [`Self::uniform_points`], each point given to `visit` with its knot number `j` (in
+    /// increasing order) instead of stored.
+    #[inline]
+    pub fn uniform_points_each(
+        &self,
+        end: f64,
+        m: u32,
+        mut visit: impl FnMut(usize, Vector3<f64>),
+    ) {
         let la = self.len.a;
         let lab = la + self.len.b;
         let h = end / f64::from(m);
@@ -471,11 +485,18 @@ impl ArmShape {
         let b_end = j - 1;
         if a_end >= 1 {
             let base = self.base;
-            arc_points(&self.arc_a, h, h, &mut out[..a_end], |p| base + p);
+            arc_points(
+                &self.arc_a,
+                h,
+                h,
+                a_end,
+                |p| base + p,
+                |i, p| visit(1 + i, p),
+            );
         }
         let dir = self.rot_a.column(2).into_owned();
-        for (i, o) in out[a_end..b_end].iter_mut().enumerate() {
-            *o = self.a_end + dir * (knot(a_end + 1 + i) - la);
+        for j in a_end + 1..=b_end {
+            visit(j, self.a_end + dir * (knot(j) - la));
         }
         if b_end < m {
             let (b, r) = (self.b_end, self.rot_a);
@@ -483,8 +504,9 @@ impl ArmShape {
                 &self.arc_c,
                 knot(b_end + 1) - lab,
                 h,
-                &mut out[b_end..m],
+                m - b_end,
                 |p| b + r * p,
+                |i, p| visit(b_end + 1 + i, p),
             );
         }
     }

@@ -341,14 +341,12 @@ impl EdgeChecker {
         if m as usize <= MAX_KNOTS {
             // The knots' points by recurrence (`ArmShape::uniform_points`: within ~1e-12 mm of
             // `point_at`, far inside the bound's rounding margin in `SecondOrder::total`).
+            // (`sb`'s points are compared as they come: one array to clear, not two.)
             let mut pa = [Vector3::zeros(); MAX_KNOTS];
-            let mut pb = [Vector3::zeros(); MAX_KNOTS];
-            let n = m as usize;
-            sa.uniform_points(end, m, &mut pa[..n]);
-            sb.uniform_points(end, m, &mut pb[..n]);
-            for (a, b) in pa[..n].iter().zip(&pb[..n]) {
-                best = best.max((b - a).norm_squared());
-            }
+            sa.uniform_points(end, m, &mut pa[..m as usize]);
+            sb.uniform_points_each(end, m, |j, b| {
+                best = best.max((b - pa[j - 1]).norm_squared());
+            });
         } else {
             for j in 1..=m {
                 let s = if j == m {
