@@ -4,19 +4,19 @@
 //! angles for every sample point it places, millions of times per evaluation. `libm`'s
 //! `sincos` is an out-of-line call, and its argument reduction another. Where its high-word
 //! test puts `|x|` between about `2^-27 sqrt 2` and `pi / 4` it needs no reduction and is the
-//! kernels `k_sin` and `k_cos` alone; up to about `5 pi / 4` (half bends past 90 degrees,
-//! bending-plane angles in `[-pi, pi]`) `rem_pio2` subtracts one or two multiples of a
-//! two-part `pi / 2` and the kernels take the remainder's tail. This module evaluates both
-//! cases inline with `libm`'s constants and exactly its operations in its order (Rust never
-//! contracts `a * b + c` into a fused multiply-add), so the result has the same bits, and
-//! calls `libm::sincos` for every other argument (including those `rem_pio2` sends to its
-//! careful path because they lie close to a multiple of `pi / 2`).
-//! `matches_libm_bit_for_bit` checks the equality on the whole range and at the branch
-//! boundaries.
+//! kernels `k_sin` and `k_cos` alone. Up to about `5 pi / 4` (bends past 90 degrees, whose
+//! half angles pass `pi / 4`, and bending-plane angles in `[-pi, pi]`) `rem_pio2` subtracts
+//! one or two multiples of a two-part `pi / 2`, and the kernels take the remainder's tail.
+//! This module evaluates both cases inline with `libm`'s constants and exactly its
+//! operations in its order (Rust never contracts `a * b + c` into a fused multiply-add), so
+//! the result has the same bits, and calls `libm::sincos` for every other argument
+//! (including those `rem_pio2` sends to its careful path because they lie close to a
+//! multiple of `pi / 2`). `matches_libm_bit_for_bit` checks the equality on the whole range
+//! and at the branch boundaries.
 
-// libm's k_sin.rs, k_cos.rs and rem_pio2.rs (FreeBSD msun, Sun Microsystems: "Permission to use, copy,
-// modify, and distribute this software is freely granted, provided that this notice is
-// preserved"), with their decimal literals, which round to the documented bits.
+// libm's k_sin.rs, k_cos.rs and rem_pio2.rs (FreeBSD msun, Sun Microsystems: "Permission to
+// use, copy, modify, and distribute this software is freely granted, provided that this
+// notice is preserved"), with their decimal literals, which round to the documented bits.
 #![allow(clippy::excessive_precision)]
 const S1: f64 = -1.66666666666666324348e-01;
 const S2: f64 = 8.33333333332248946124e-03;
@@ -193,6 +193,8 @@ mod tests {
             0x4009_21fb,
             0x3ff9_21fa,
             0x3ff9_21fc,
+            0x4009_21fa,
+            0x4009_21fc,
         ] {
             for low in [0u32, 1, 0x5444_2d18, u32::MAX] {
                 let bits = (u64::from(high) << 32) | u64::from(low);

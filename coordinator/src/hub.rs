@@ -145,6 +145,13 @@ impl Hub {
     /// began to listen. And one that is slow: a worker counts as live for the lease timeout
     /// plus that window since it was last heard from, not the lease timeout alone, because
     /// on a loaded machine a live worker's heartbeats can come late.
+    ///
+    /// The window covers a predecessor whose connections were reset (a killed process, a
+    /// restarted container) and that used the same heartbeat interval: a busy worker first
+    /// calls at its next heartbeat, at the interval it was given before. After a restart with
+    /// a shorter `--heartbeat-ms`, or the loss of a host, whose connections hang until HTTP/2
+    /// keep-alive gives up (about 40 s), a worker can still miss the end; it then retries
+    /// until it is stopped (docs/DEPLOY.md, "Stopping").
     pub async fn wait_until_workers_told(
         &self,
         serving_since: std::time::Instant,

@@ -427,10 +427,11 @@ fn all_told(hub: &dexopt_coordinator::hub::Hub) {
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 4)]
-async fn a_worker_that_calls_only_after_a_resumed_run_is_over_is_told() {
-    // A coordinator restarted on a run whose remaining evaluations were all stored finishes
-    // at once, before its workers (backing off while it was down) call again. It must serve
-    // on until they have heard that the run is over, or they would wait for it forever.
+async fn a_worker_backing_off_while_a_resumed_run_ends_at_once_is_told() {
+    // A coordinator restarted on a run whose evaluations were all stored finishes at once,
+    // while its workers, which kept retrying while it was down, wait up to their longest
+    // retry interval before they call again. It must serve on until they have heard that the
+    // run is over, or they would wait for it forever (a CI failure of crash.rs).
     let mut c = cluster_with(1, settings(1), 100).await;
     (&mut c.driver).await.unwrap().unwrap();
     c.hub
@@ -443,7 +444,18 @@ async fn a_worker_that_calls_only_after_a_resumed_run_is_over_is_told() {
         .expect("the first worker did not exit")
         .unwrap()
         .unwrap();
-    // The restart: the run is decided from the store alone.
+    // A worker of the run, retrying against the address while no coordinator listens there
+    // (an address of its own, so that no other test's server takes the port meanwhile).
+    let addr = {
+        let l = std::net::TcpListener::bind("127.0.0.3:0").unwrap();
+        l.local_addr().unwrap()
+    };
+    let (_stop, rx) = watch::channel(false);
+    let waiting = spawn_worker(addr, 9, rx);
+    // The coordinator's downtime, not a synchronisation: long enough for the worker's
+    // retries to back off to their longest interval (0.1 s doubling: 6.3 s in all).
+    tokio::time::sleep(dexopt_worker::job_loop::MAX_RETRY_INTERVAL + Duration::from_secs(2)).await;
+    // The restart on the same address: the run is decided from the store alone.
     let (s, blobs) = settings(1);
     let (hub, events) = open_run(
         &*c.store,
@@ -461,7 +473,7 @@ async fn a_worker_that_calls_only_after_a_resumed_run_is_over_is_told() {
         hub.clone(),
         c.store.clone(),
         ServerOptions {
-            listen: "127.0.0.1:0".parse().unwrap(),
+            listen: addr,
             token: TOKEN.into(),
             tls: None,
         },
@@ -472,20 +484,13 @@ async fn a_worker_that_calls_only_after_a_resumed_run_is_over_is_told() {
     drive(hub.clone(), c.store.clone(), events, None)
         .await
         .unwrap();
-    // Only now does the worker call.
-    let (_stop, rx) = watch::channel(false);
-    let late = spawn_worker(server.addr, 9, rx);
     hub.wait_until_workers_told(serving_since, Duration::from_secs(60))
         .await;
-    assert!(
-        serving_since.elapsed() >= hub.reconnect_window(),
-        "stopped waiting within the reconnect window"
-    );
     all_told(&hub);
     server.stop().await;
-    let summary = tokio::time::timeout(Duration::from_secs(60), late)
+    let summary = tokio::time::timeout(Duration::from_secs(60), waiting)
         .await
-        .expect("a worker that called after the run was over was never told")
+        .expect("a worker that was backing off when the run ended was never told")
         .unwrap()
         .unwrap();
     assert_eq!(summary.jobs_done, 0, "{summary:?}");

@@ -120,7 +120,8 @@ pub const CONNECT_TIMEOUT: Duration = Duration::from_secs(5);
 
 /// Within this of a coordinator starting to serve, every live worker of its run has called it,
 /// if the workers heartbeat every `heartbeat` (a busy worker, which does not poll for jobs,
-/// is heard from at its next heartbeat): each tries again at least every
+/// is heard from at its next heartbeat) and the previous coordinator's connections were reset
+/// when it went (a killed process, not a lost host): each worker tries again at least every
 /// [`MAX_RETRY_INTERVAL`] or `heartbeat`, and a try fails within [`CONNECT_TIMEOUT`]. One
 /// second more covers the call itself on a loaded machine.
 pub fn reconnect_window(heartbeat: Duration) -> Duration {
