@@ -68,7 +68,9 @@ fn kernels(x: f64) -> (f64, f64) {
     (s, c)
 }
 
-/// `k_sin(x, y, 1)` and `k_cos(x, y)` for a remainder `x + y`, term for term.
+/// `k_sin(x, y, 1)` and `k_cos(x, y)` for a remainder `x + y`, term for term. (Not
+/// [`kernels`] with `y = 0`: libm's `k_sin` rounds differently with a tail. As separate
+/// `k_sin`, `k_cos` functions shared by both cases the build ran 0.7% more instructions.)
 #[inline(always)]
 fn kernels_with_tail(x: f64, y: f64) -> (f64, f64) {
     let z = x * x;
