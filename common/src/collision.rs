@@ -11,7 +11,7 @@
 //! is 1-Lipschitz, so all samples with `s_j - s_i <= e - 2 half_diagonal - spacing/2 - r_max`
 //! pass. The margin `SKIP_EPS` absorbs the f32 storage of the field.
 //!
-//! A tighter skip comes from per-radius *skip fields* ([`SkipField`]): for each voxel, the
+//! A tighter skip comes from per-radius *skip fields* (`SkipField`): for each voxel, the
 //! distance from its cell to the nearest cell that fails the radius (or lies outside), which
 //! has no `2 * half_diagonal` slack. The walk skips by the larger of the two bounds. The same
 //! fields certify edges in the worker ([`ClearanceGrid::clear_by_reach`]).
