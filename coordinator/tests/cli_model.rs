@@ -599,3 +599,25 @@ fn annealing_settings_are_flags_and_part_of_the_run() {
         assert_eq!(err.trim().lines().count(), 1, "{flag} {value}: {err}");
     }
 }
+
+#[test]
+fn bench_evaluate_rejects_a_bad_throughput_budget_before_running() {
+    let out = tmp("bench-bad");
+    let out = out.to_str().unwrap();
+    for budget in ["0", "-3", "1e5", "100000001"] {
+        let args = [
+            "bench",
+            "evaluate",
+            "--throughput-only",
+            "--throughput-budget",
+            budget,
+            "--out",
+            out,
+        ];
+        let (code, stdout, err) = dexopt(&args);
+        assert_ne!(code, 0, "{args:?}");
+        assert!(stdout.is_empty(), "{args:?}: {stdout}");
+        assert_eq!(err.trim().lines().count(), 1, "{args:?}: {err}");
+        assert!(err.contains("throughput-budget"), "{args:?}: {err}");
+    }
+}

@@ -50,18 +50,40 @@ fn ns_per(start: Instant, n: usize) -> f64 {
 pub fn machine() -> String {
     let cpu = std::fs::read_to_string("/proc/cpuinfo")
         .ok()
-        .and_then(|s| {
-            s.lines()
-                .find(|l| l.starts_with("model name"))
-                .and_then(|l| l.split_once(':'))
-                .map(|(_, v)| v.trim().to_string())
-        })
+        .and_then(|s| cpu_description(&s))
         .unwrap_or_else(|| std::env::consts::ARCH.to_string());
     let cpus = std::thread::available_parallelism().map_or(1, |n| n.get());
     format!(
         "machine: {cpu}, {cpus} logical CPUs available; binary built for {}",
         build_level()
     )
+}
+
+/// The first CPU's model name from `/proc/cpuinfo` text, with its family, model and stepping
+/// where given: virtual machines often show a bare "AMD EPYC", and the family tells a Zen 5
+/// (26) from a Zen 3 (25), whose speeds differ by more than 1.5x (docs/MODEL.md, "Session 33").
+fn cpu_description(cpuinfo: &str) -> Option<String> {
+    let first = cpuinfo.split("\n\n").next()?;
+    let field = |name: &str| {
+        first.lines().find_map(|l| {
+            let (k, v) = l.split_once(':')?;
+            (k.trim() == name).then(|| v.trim().to_string())
+        })
+    };
+    let name = field("model name")?;
+    let ids: Vec<String> = [
+        ("family", "cpu family"),
+        ("model", "model"),
+        ("stepping", "stepping"),
+    ]
+    .iter()
+    .filter_map(|(label, key)| field(key).map(|v| format!("{label} {v}")))
+    .collect();
+    Some(if ids.is_empty() {
+        name
+    } else {
+        format!("{name} ({})", ids.join(", "))
+    })
 }
 
 /// The instruction-set level the binary was compiled for (`.cargo/config.toml`, or
@@ -903,6 +925,23 @@ pub fn evaluate_table(cfg: &EvaluateBench, out: &mut dyn Write) -> std::io::Resu
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn cpu_description_names_the_first_cpu_with_its_family() {
+        let two = "processor\t: 0\nvendor_id\t: AuthenticAMD\ncpu family\t: 26\nmodel\t\t: 2\n\
+                   model name\t: AMD EPYC\nstepping\t: 1\n\nprocessor\t: 1\ncpu family\t: 25\n\
+                   model\t\t: 1\nmodel name\t: Other\nstepping\t: 0\n";
+        assert_eq!(
+            cpu_description(two).as_deref(),
+            Some("AMD EPYC (family 26, model 2, stepping 1)")
+        );
+        // No identifiers (e.g. an ARM kernel's format): the name alone; no name: nothing.
+        assert_eq!(
+            cpu_description("model name\t: Some CPU\n").as_deref(),
+            Some("Some CPU")
+        );
+        assert_eq!(cpu_description("processor\t: 0\nBogoMIPS\t: 50\n"), None);
+    }
 
     /// Every section runs and writes its table and CSV file (tiny budgets: a smoke test of
     /// the plumbing, not a measurement).

@@ -33,6 +33,10 @@ pub enum BenchCmd {
         /// Only the throughput and scaling table (section A), e.g. on a new machine.
         #[arg(long)]
         throughput_only: bool,
+        /// Budget per arm of the throughput runs (section A; default 100000, 20000 with
+        /// `--quick`): the target is stated for budgets up to 1e5.
+        #[arg(long, value_parser = clap::value_parser!(u64).range(1..=100_000_000))]
+        throughput_budget: Option<u64>,
     },
     /// Forward kinematics, centerline sampling and collision checks, ns per call.
     Model {
@@ -49,6 +53,7 @@ pub fn run(cmd: BenchCmd) -> Result<()> {
             out,
             max_budget,
             throughput_only,
+            throughput_budget,
         } => {
             let mut cfg = if quick {
                 dexopt_worker::bench::EvaluateBench::quick(out)
@@ -59,6 +64,9 @@ pub fn run(cmd: BenchCmd) -> Result<()> {
                 cfg.max_budget = m;
             }
             cfg.throughput_only = throughput_only;
+            if let Some(b) = throughput_budget {
+                cfg.throughput_budget = b;
+            }
             dexopt_worker::bench::evaluate_table(&cfg, &mut std::io::stdout())?
         }
         BenchCmd::Coordinator {
