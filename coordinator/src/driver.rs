@@ -135,6 +135,7 @@ async fn drive_locked<S: Storage>(
     let started = Instant::now();
     let mut evaluated_here: u64 = 0;
     let mut lock_checked = Instant::now();
+    let mut heartbeat_settled = false;
 
     loop {
         if next > settings.iterations && window.is_empty() {
@@ -280,6 +281,13 @@ async fn drive_locked<S: Storage>(
         if lock_checked.elapsed() >= Duration::from_millis(hub.lock_check_ms) {
             lock.ensure_held().await?;
             lock_checked = Instant::now();
+        }
+        // Once a predecessor's workers have all had the time to call back (and so to register
+        // again at this coordinator's interval), the run's stored heartbeat is this one's.
+        if !heartbeat_settled && let Some(ms) = hub.heartbeat_to_settle(started.elapsed()) {
+            lock.ensure_held().await?;
+            store.set_serving_heartbeat(hub.run_id, ms).await?;
+            heartbeat_settled = true;
         }
         // Wait for results.
         let ev = tokio::select! {

@@ -105,6 +105,10 @@ pub struct Hub {
     pub candidates: Mutex<CandidateNumbers>,
     pub progress: Mutex<Progress>,
     pub heartbeat_ms: u64,
+    /// The heartbeat interval stored for the run when this coordinator opened it (0 if none):
+    /// a predecessor's busy workers first call back at that interval, so the reconnect window
+    /// covers it until [`Hub::heartbeat_to_settle`].
+    pub predecessor_heartbeat_ms: u64,
     /// [`crate::run::Timing::lock_check_ms`].
     pub lock_check_ms: u64,
     /// This coordinator's exclusive right to the run, taken by `open_run`: the driver holds
@@ -147,11 +151,11 @@ impl Hub {
     /// on a loaded machine a live worker's heartbeats can come late.
     ///
     /// The window covers a predecessor whose connections were reset (a killed process, a
-    /// restarted container) and that used the same heartbeat interval: a busy worker first
-    /// calls at its next heartbeat, at the interval it was given before. After a restart with
-    /// a shorter `--heartbeat-ms`, or the loss of a host, whose connections hang until HTTP/2
-    /// keep-alive gives up (about 40 s), a worker can still miss the end; it then retries
-    /// until it is stopped (docs/DEPLOY.md, "Stopping").
+    /// restarted container): a busy worker first calls at its next heartbeat, at the interval
+    /// it was given before, which the run's stored heartbeat keeps (so a restart with a shorter
+    /// `--heartbeat-ms` waits for the longer one). After the loss of a host, whose connections
+    /// hang until HTTP/2 keep-alive gives up (about 40 s), a worker can still miss the end; it
+    /// then retries until it is stopped (docs/DEPLOY.md, "Stopping").
     pub async fn wait_until_workers_told(
         &self,
         serving_since: std::time::Instant,
@@ -171,11 +175,22 @@ impl Hub {
         }
     }
 
-    /// [`dexopt_worker::job_loop::reconnect_window`] for this run's heartbeat interval.
+    /// [`dexopt_worker::job_loop::reconnect_window`] for the longer of this coordinator's
+    /// heartbeat interval and its predecessor's.
     pub fn reconnect_window(&self) -> std::time::Duration {
         dexopt_worker::job_loop::reconnect_window(std::time::Duration::from_millis(
-            self.heartbeat_ms,
+            self.heartbeat_ms.max(self.predecessor_heartbeat_ms),
         ))
+    }
+
+    /// The heartbeat interval to store for the run once this coordinator has served for
+    /// `serving_for`: its own, when the predecessor's was longer (stored at the start) and
+    /// every worker of the predecessor has had the reconnect window to call back, which
+    /// registers it again at this coordinator's interval. `None`: nothing to change (yet).
+    pub fn heartbeat_to_settle(&self, serving_for: std::time::Duration) -> Option<u64> {
+        (self.predecessor_heartbeat_ms > self.heartbeat_ms
+            && serving_for >= self.reconnect_window())
+        .then_some(self.heartbeat_ms)
     }
 
     /// The job that evaluates `design` on anatomy `pos` for `iteration`.

@@ -184,6 +184,16 @@ pub async fn open_run<S: Storage>(
     if rec.status != "running" {
         store.set_run_status(rec.id, "running", None).await?;
     }
+    // Busy workers of a predecessor with a longer heartbeat first call back at that interval:
+    // keep the longer one stored until they have had the time to (`driver::drive` lowers it),
+    // so that a coordinator restarted again meanwhile waits for it too.
+    let predecessor_heartbeat_ms = rec.serving_heartbeat_ms.unwrap_or(0);
+    let stored_heartbeat = predecessor_heartbeat_ms.max(timing.heartbeat_ms);
+    if rec.serving_heartbeat_ms != Some(stored_heartbeat) {
+        store
+            .set_serving_heartbeat(rec.id, stored_heartbeat)
+            .await?;
+    }
     let mut anatomies = Vec::new();
     for (a, blob) in settings.anatomies.iter().zip(blobs) {
         store.put_anatomy(&a.hash, &a.name, &blob).await?;
@@ -207,6 +217,7 @@ pub async fn open_run<S: Storage>(
         candidates: Mutex::new(Default::default()),
         progress: Mutex::new(Progress::default()),
         heartbeat_ms: timing.heartbeat_ms,
+        predecessor_heartbeat_ms,
         lock_check_ms: timing.lock_check_ms,
         lock: Mutex::new(Some(lock)),
     };

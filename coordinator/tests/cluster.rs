@@ -497,6 +497,84 @@ async fn a_worker_backing_off_while_a_resumed_run_ends_at_once_is_told() {
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn a_restart_with_a_shorter_heartbeat_waits_for_the_longer_one_until_it_is_safe() {
+    // A predecessor's busy workers first call back at the interval it gave them. So a
+    // coordinator restarted with a shorter `--heartbeat-ms` keeps the longer one stored (for a
+    // coordinator restarted again meanwhile) and in its reconnect window, and stores its own
+    // once that window has passed (every such worker has then called and registered again).
+    use dexopt_worker::job_loop::reconnect_window;
+    let (store, _) = common::sqlite().await;
+    let store = Arc::new(store);
+    let timing = |heartbeat_ms| Timing {
+        heartbeat_ms,
+        ..Timing::default()
+    };
+    let stored = |store: Arc<SqliteStore>| async move {
+        store
+            .get_run("t")
+            .await
+            .unwrap()
+            .unwrap()
+            .serving_heartbeat_ms
+    };
+    let (s, blobs) = settings(1);
+    let (hub, _events) = open_run(&*store, "t", s, blobs, timing(6_000))
+        .await
+        .unwrap();
+    assert_eq!(
+        hub.predecessor_heartbeat_ms, 0,
+        "a new run has no predecessor"
+    );
+    assert_eq!(
+        hub.reconnect_window(),
+        reconnect_window(Duration::from_secs(6))
+    );
+    assert_eq!(stored(store.clone()).await, Some(6_000));
+    drop(hub); // releases the run's lock, as a killed coordinator's process does
+    let (s, blobs) = settings(1);
+    let opened = std::time::Instant::now();
+    let (hub, events) = open_run(&*store, "t", s, blobs, timing(100)).await.unwrap();
+    assert_eq!(hub.predecessor_heartbeat_ms, 6_000);
+    let window = reconnect_window(Duration::from_secs(6));
+    assert_eq!(hub.reconnect_window(), window);
+    assert_eq!(
+        stored(store.clone()).await,
+        Some(6_000),
+        "kept while unsafe"
+    );
+    // No workers: the driver waits for evaluations for ever, and lowers the stored interval
+    // once the window has passed.
+    let driver = tokio::spawn(drive(hub.clone(), store.clone(), events, None));
+    let deadline = opened + window + Duration::from_secs(30);
+    while stored(store.clone()).await != Some(100) {
+        assert!(
+            std::time::Instant::now() < deadline,
+            "the stored heartbeat was never lowered"
+        );
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+    assert!(
+        opened.elapsed() >= window,
+        "lowered after {:?}",
+        opened.elapsed()
+    );
+    driver.abort();
+    let _ = driver.await;
+    // A longer heartbeat than the stored one: stored at once, nothing to wait for.
+    let (s, blobs) = settings(1);
+    let (hub, _events) = open_run(&*store, "t", s, blobs, timing(3_000))
+        .await
+        .unwrap();
+    assert_eq!(hub.predecessor_heartbeat_ms, 100);
+    assert_eq!(
+        hub.reconnect_window(),
+        reconnect_window(Duration::from_secs(3))
+    );
+    assert_eq!(hub.heartbeat_to_settle(Duration::from_secs(3600)), None);
+    assert_eq!(stored(store.clone()).await, Some(3_000));
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
 async fn a_restarted_coordinator_adopts_the_jobs_in_flight() {
     // One one-slot worker busy with a 2e6-node job (tens of seconds) when the coordinator goes
     // and comes back on the same address. A busy worker does not poll for leases, so only its

@@ -78,6 +78,26 @@ async fn suite<S: Storage>(s: S) {
         (r2.status.as_str(), r2.error.as_deref()),
         ("failed", Some("boom"))
     );
+    // The heartbeat its coordinators gave the run's workers: not known until written.
+    assert_eq!(r.serving_heartbeat_ms, None);
+    s.set_serving_heartbeat(r.id, 20_000).await.unwrap();
+    assert_eq!(
+        s.get_run("alpha")
+            .await
+            .unwrap()
+            .unwrap()
+            .serving_heartbeat_ms,
+        Some(20_000)
+    );
+    s.set_serving_heartbeat(r.id, 100).await.unwrap();
+    let listed: Vec<Option<u64>> = s
+        .list_runs()
+        .await
+        .unwrap()
+        .iter()
+        .map(|r| r.serving_heartbeat_ms)
+        .collect();
+    assert_eq!(listed, vec![Some(100), None], "only that run");
     s.set_run_settings(r.id, "{\"a\":3}").await.unwrap();
     let r3 = s.get_run("alpha").await.unwrap().unwrap();
     assert_eq!((r3.id, r3.settings.as_str()), (r.id, "{\"a\":3}"));
@@ -240,6 +260,28 @@ async fn postgres_concurrent_writers() {
 }
 
 #[tokio::test]
+async fn sqlite_corrupt_serving_heartbeat_is_an_error() {
+    let (s, url) = common::sqlite().await;
+    let r = s.get_or_create_run("odd", "{}").await.unwrap();
+    let pool = sqlx::SqlitePool::connect(&url).await.unwrap();
+    for bad in [0i64, -5, 600_001] {
+        sqlx::query("UPDATE runs SET serving_heartbeat_ms = ? WHERE id = ?")
+            .bind(bad)
+            .bind(r.id)
+            .execute(&pool)
+            .await
+            .unwrap();
+        let err = s.get_run("odd").await.expect_err("a corrupt heartbeat");
+        assert!(
+            matches!(err, dexopt_coordinator::CoordinatorError::Corrupt(_))
+                && err.to_string().contains("serving_heartbeat_ms"),
+            "{bad}: {err}"
+        );
+    }
+    pool.close().await;
+}
+
+#[tokio::test]
 async fn sqlite_survives_reopening() {
     let (s, url) = common::sqlite().await;
     let r = s.get_or_create_run("persist", "{}").await.unwrap();
@@ -280,7 +322,7 @@ async fn newer_schema_is_named(url: &str, insert: &str) {
             err,
             CoordinatorError::NewerSchema {
                 version: 999,
-                known: 1
+                known: 2
             }
         ),
         "{err}"

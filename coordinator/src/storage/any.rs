@@ -64,6 +64,9 @@ impl Storage for AnyStore {
     async fn set_run_settings(&self, run_id: i64, settings: &str) -> Result<()> {
         dispatch!(self, s => s.set_run_settings(run_id, settings).await)
     }
+    async fn set_serving_heartbeat(&self, run_id: i64, heartbeat_ms: u64) -> Result<()> {
+        dispatch!(self, s => s.set_serving_heartbeat(run_id, heartbeat_ms).await)
+    }
     async fn put_anatomy(&self, hash: &str, name: &str, blob: &[u8]) -> Result<()> {
         dispatch!(self, s => s.put_anatomy(hash, name, blob).await)
     }

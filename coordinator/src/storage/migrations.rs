@@ -18,18 +18,32 @@ use crate::error::{CoordinatorError, Result};
 type Source = (i64, &'static str, &'static str);
 
 /// `migrations/sqlite`, in version order.
-const SQLITE: &[Source] = &[(
-    1,
-    "init",
-    include_str!("../../../migrations/sqlite/0001_init.sql"),
-)];
+const SQLITE: &[Source] = &[
+    (
+        1,
+        "init",
+        include_str!("../../../migrations/sqlite/0001_init.sql"),
+    ),
+    (
+        2,
+        "serving heartbeat",
+        include_str!("../../../migrations/sqlite/0002_serving_heartbeat.sql"),
+    ),
+];
 
 /// `migrations/postgres`, the same versions.
-const POSTGRES: &[Source] = &[(
-    1,
-    "init",
-    include_str!("../../../migrations/postgres/0001_init.sql"),
-)];
+const POSTGRES: &[Source] = &[
+    (
+        1,
+        "init",
+        include_str!("../../../migrations/postgres/0001_init.sql"),
+    ),
+    (
+        2,
+        "serving heartbeat",
+        include_str!("../../../migrations/postgres/0002_serving_heartbeat.sql"),
+    ),
+];
 
 fn migrator(sources: &[Source]) -> Migrator {
     Migrator::with_migrations(

@@ -32,6 +32,9 @@ pub struct RunRecord {
     pub status: String,
     pub error: Option<String>,
     pub created_ms: i64,
+    /// The heartbeat interval the run's coordinators have given their workers
+    /// ([`Storage::set_serving_heartbeat`]); `None` if not known.
+    pub serving_heartbeat_ms: Option<u64>,
 }
 
 /// One stored evaluation (one design on one anatomy, both arms).
@@ -177,6 +180,14 @@ pub trait Storage: Send + Sync + 'static {
         &self,
         run_id: i64,
         settings: &str,
+    ) -> impl Future<Output = Result<()>> + Send;
+    /// Records the heartbeat interval that workers of run `run_id` may still be using: a
+    /// coordinator restarted with a shorter one waits for this one before it takes a busy
+    /// worker for gone (`run::open_run`, `driver::drive`).
+    fn set_serving_heartbeat(
+        &self,
+        run_id: i64,
+        heartbeat_ms: u64,
     ) -> impl Future<Output = Result<()>> + Send;
     /// Stores a preprocessed anatomy (idempotent; the hash identifies it).
     fn put_anatomy(

@@ -3,22 +3,35 @@
 use sqlx::{ColumnIndex, Decode, Row, Type};
 
 use super::{EvaluationRecord, IterationRecord, RunRecord};
-use crate::error::Result;
+use crate::error::{CoordinatorError, Result};
 
 pub fn run<R: Row>(r: &R) -> Result<RunRecord>
 where
     for<'r> i64: Decode<'r, R::Database> + Type<R::Database>,
+    for<'r> Option<i64>: Decode<'r, R::Database> + Type<R::Database>,
     for<'r> String: Decode<'r, R::Database> + Type<R::Database>,
     for<'r> Option<String>: Decode<'r, R::Database> + Type<R::Database>,
     for<'a> &'a str: ColumnIndex<R>,
 {
+    let name: String = r.try_get("name")?;
+    // Written only from a validated `Timing` (1 ..= 600,000 ms); anything else was not.
+    let serving_heartbeat_ms = match r.try_get::<Option<i64>, _>("serving_heartbeat_ms")? {
+        None => None,
+        Some(ms) if (1..=600_000).contains(&ms) => Some(ms as u64),
+        Some(ms) => {
+            return Err(CoordinatorError::Corrupt(format!(
+                "run '{name}': serving_heartbeat_ms {ms} is not in 1 ..= 600000"
+            )));
+        }
+    };
     Ok(RunRecord {
         id: r.try_get("id")?,
-        name: r.try_get("name")?,
+        name,
         settings: r.try_get("settings")?,
         status: r.try_get("status")?,
         error: r.try_get("error")?,
         created_ms: r.try_get("created_ms")?,
+        serving_heartbeat_ms,
     })
 }
 
@@ -108,10 +121,10 @@ pub const MARK_SPECULATIVE: &str =
     "UPDATE evaluations SET speculative = ? WHERE run_id = ? AND iteration = ? AND design_key <> ?";
 pub const SELECT_ITERATION: &str = "SELECT * FROM iterations WHERE run_id = ? AND iteration = ?";
 pub const SELECT_ITERATIONS: &str = "SELECT * FROM iterations WHERE run_id = ? ORDER BY iteration";
-pub const SELECT_RUN: &str =
-    "SELECT id, name, settings, status, error, created_ms FROM runs WHERE name = ?";
-pub const LIST_RUNS: &str =
-    "SELECT id, name, settings, status, error, created_ms FROM runs ORDER BY id";
+pub const SELECT_RUN: &str = "SELECT id, name, settings, status, error, created_ms, serving_heartbeat_ms FROM runs WHERE name = ?";
+pub const LIST_RUNS: &str = "SELECT id, name, settings, status, error, created_ms, serving_heartbeat_ms FROM runs ORDER BY id";
+pub const SET_SERVING_HEARTBEAT: &str =
+    "UPDATE runs SET serving_heartbeat_ms = ?, updated_ms = ? WHERE id = ?";
 pub const INSERT_RUN: &str = "INSERT INTO runs (name, settings, status, error, created_ms, updated_ms) VALUES (?, ?, 'running', NULL, ?, ?) ON CONFLICT (name) DO NOTHING";
 pub const SET_RUN_SETTINGS: &str = "UPDATE runs SET settings = ?, updated_ms = ? WHERE id = ?";
 pub const SET_RUN_STATUS: &str =

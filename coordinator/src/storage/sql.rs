@@ -75,6 +75,20 @@ macro_rules! impl_sql_storage {
                 Ok(())
             }
 
+            async fn set_serving_heartbeat(
+                &self,
+                run_id: i64,
+                heartbeat_ms: u64,
+            ) -> $crate::error::Result<()> {
+                sqlx::query(sqlx::AssertSqlSafe($sql(rows::SET_SERVING_HEARTBEAT)))
+                    .bind(heartbeat_ms as i64)
+                    .bind($crate::storage::now_ms())
+                    .bind(run_id)
+                    .execute(&self.pool)
+                    .await?;
+                Ok(())
+            }
+
             async fn put_anatomy(
                 &self,
                 hash: &str,
