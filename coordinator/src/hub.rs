@@ -109,6 +109,8 @@ pub struct Hub {
     /// a predecessor's busy workers first call back at that interval, so the reconnect window
     /// covers it until [`Hub::heartbeat_to_settle`].
     pub predecessor_heartbeat_ms: u64,
+    /// [`crate::run::Timing::remote_workers`].
+    pub settles_heartbeat: bool,
     /// [`crate::run::Timing::lock_check_ms`].
     pub lock_check_ms: u64,
     /// This coordinator's exclusive right to the run, taken by `open_run`: the driver holds
@@ -185,12 +187,18 @@ impl Hub {
 
     /// The heartbeat interval to store for the run once this coordinator has served for
     /// `serving_for`: its own, when the predecessor's was longer (stored at the start) and
-    /// every worker of the predecessor has had the reconnect window to call back, which
-    /// registers it again at this coordinator's interval. `None`: nothing to change (yet).
+    /// no worker can still be calling at the predecessor's interval. A busy worker of the
+    /// predecessor calls within the reconnect window, registers again, and from then on
+    /// calls at this coordinator's interval (a worker of an earlier build only after one more
+    /// call at the old one, hence the extra interval). `None`: nothing to change (yet), or a
+    /// coordinator that a predecessor's workers cannot reach ([`Hub::settles_heartbeat`]).
     pub fn heartbeat_to_settle(&self, serving_for: std::time::Duration) -> Option<u64> {
-        (self.predecessor_heartbeat_ms > self.heartbeat_ms
-            && serving_for >= self.reconnect_window())
-        .then_some(self.heartbeat_ms)
+        let settled = self.reconnect_window()
+            + std::time::Duration::from_millis(self.predecessor_heartbeat_ms);
+        (self.settles_heartbeat
+            && self.predecessor_heartbeat_ms > self.heartbeat_ms
+            && serving_for >= settled)
+            .then_some(self.heartbeat_ms)
     }
 
     /// The job that evaluates `design` on anatomy `pos` for `iteration`.

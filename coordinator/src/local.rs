@@ -50,8 +50,12 @@ pub async fn optimize<S: Storage>(
     opts: LocalOptions,
     on_progress: Option<ProgressFn>,
 ) -> Result<AsaState> {
-    let (hub, events) =
-        open_run(&*store, &opts.run, opts.settings, opts.blobs, opts.timing).await?;
+    // In-process workers on a private port: a predecessor's workers cannot reach this one.
+    let timing = Timing {
+        remote_workers: false,
+        ..opts.timing
+    };
+    let (hub, events) = open_run(&*store, &opts.run, opts.settings, opts.blobs, timing).await?;
     let token = random_token();
     let server = serve(
         hub.clone(),

@@ -27,6 +27,11 @@ pub struct Timing {
     /// How often the driver makes sure it still holds the run's lock while it waits for
     /// results (it also does before every decision it writes).
     pub lock_check_ms: u64,
+    /// Whether a predecessor's workers can reach this coordinator (`dexopt coordinator`).
+    /// `dexopt optimize`'s in-process workers talk to a private port that no other worker
+    /// finds, so such a coordinator never lowers the run's stored heartbeat interval
+    /// ([`Hub::heartbeat_to_settle`]).
+    pub remote_workers: bool,
 }
 
 impl Default for Timing {
@@ -37,6 +42,7 @@ impl Default for Timing {
             max_failures: 3,
             lock_wait_ms: 5_000,
             lock_check_ms: 30_000,
+            remote_workers: true,
         }
     }
 }
@@ -218,6 +224,7 @@ pub async fn open_run<S: Storage>(
         progress: Mutex::new(Progress::default()),
         heartbeat_ms: timing.heartbeat_ms,
         predecessor_heartbeat_ms,
+        settles_heartbeat: timing.remote_workers,
         lock_check_ms: timing.lock_check_ms,
         lock: Mutex::new(Some(lock)),
     };

@@ -501,7 +501,7 @@ async fn a_restart_with_a_shorter_heartbeat_waits_for_the_longer_one_until_it_is
     // A predecessor's busy workers first call back at the interval it gave them. So a
     // coordinator restarted with a shorter `--heartbeat-ms` keeps the longer one stored (for a
     // coordinator restarted again meanwhile) and in its reconnect window, and stores its own
-    // once that window has passed (every such worker has then called and registered again).
+    // once no worker can still be calling at the old one: the window plus one old interval.
     use dexopt_worker::job_loop::reconnect_window;
     let (store, _) = common::sqlite().await;
     let store = Arc::new(store);
@@ -509,44 +509,69 @@ async fn a_restart_with_a_shorter_heartbeat_waits_for_the_longer_one_until_it_is
         heartbeat_ms,
         ..Timing::default()
     };
-    let stored = |store: Arc<SqliteStore>| async move {
+    let stored = |store: Arc<SqliteStore>, run: &'static str| async move {
         store
-            .get_run("t")
+            .get_run(run)
             .await
             .unwrap()
             .unwrap()
             .serving_heartbeat_ms
     };
+    // The window follows the longer interval (6 s: past the 5 s retry cap).
     let (s, blobs) = settings(1);
-    let (hub, _events) = open_run(&*store, "t", s, blobs, timing(6_000))
+    let (hub, _events) = open_run(&*store, "u", s, blobs, timing(6_000))
         .await
         .unwrap();
     assert_eq!(
         hub.predecessor_heartbeat_ms, 0,
         "a new run has no predecessor"
     );
+    assert_eq!(stored(store.clone(), "u").await, Some(6_000));
+    drop(hub); // releases the run's lock, as a killed coordinator's process does
+    let (s, blobs) = settings(1);
+    let (hub, _events) = open_run(&*store, "u", s, blobs, timing(100)).await.unwrap();
+    assert_eq!(hub.predecessor_heartbeat_ms, 6_000);
     assert_eq!(
         hub.reconnect_window(),
         reconnect_window(Duration::from_secs(6))
     );
-    assert_eq!(stored(store.clone()).await, Some(6_000));
-    drop(hub); // releases the run's lock, as a killed coordinator's process does
-    let (s, blobs) = settings(1);
-    let opened = std::time::Instant::now();
-    let (hub, events) = open_run(&*store, "t", s, blobs, timing(100)).await.unwrap();
-    assert_eq!(hub.predecessor_heartbeat_ms, 6_000);
-    let window = reconnect_window(Duration::from_secs(6));
-    assert_eq!(hub.reconnect_window(), window);
     assert_eq!(
-        stored(store.clone()).await,
+        stored(store.clone(), "u").await,
         Some(6_000),
         "kept while unsafe"
     );
+    drop(hub);
+    // `dexopt optimize`'s own workers: nobody else reaches it, so it never lowers the value.
+    let (s, blobs) = settings(1);
+    let local = Timing {
+        remote_workers: false,
+        ..timing(100)
+    };
+    let (hub, _events) = open_run(&*store, "u", s, blobs, local).await.unwrap();
+    assert_eq!(hub.heartbeat_to_settle(Duration::from_secs(3600)), None);
+    drop(hub);
+
+    // Lowered by the driver after the window plus the old interval (3 s: 11 s + 3 s).
+    let (s, blobs) = settings(1);
+    let (hub, _events) = open_run(&*store, "t", s, blobs, timing(3_000))
+        .await
+        .unwrap();
+    drop(hub);
+    let (s, blobs) = settings(1);
+    let opened = std::time::Instant::now();
+    let (hub, events) = open_run(&*store, "t", s, blobs, timing(100)).await.unwrap();
+    let safe = reconnect_window(Duration::from_secs(3)) + Duration::from_secs(3);
+    assert_eq!(
+        hub.heartbeat_to_settle(safe - Duration::from_millis(1)),
+        None
+    );
+    assert_eq!(hub.heartbeat_to_settle(safe), Some(100));
     // No workers: the driver waits for evaluations for ever, and lowers the stored interval
-    // once the window has passed.
+    // once it has served that long.
     let driver = tokio::spawn(drive(hub.clone(), store.clone(), events, None));
-    let deadline = opened + window + Duration::from_secs(30);
-    while stored(store.clone()).await != Some(100) {
+    let deadline = opened + safe + Duration::from_secs(30);
+    while stored(store.clone(), "t").await != Some(100) {
+        assert_eq!(stored(store.clone(), "t").await, Some(3_000));
         assert!(
             std::time::Instant::now() < deadline,
             "the stored heartbeat was never lowered"
@@ -554,7 +579,7 @@ async fn a_restart_with_a_shorter_heartbeat_waits_for_the_longer_one_until_it_is
         tokio::time::sleep(Duration::from_millis(50)).await;
     }
     assert!(
-        opened.elapsed() >= window,
+        opened.elapsed() >= safe,
         "lowered after {:?}",
         opened.elapsed()
     );
@@ -571,7 +596,7 @@ async fn a_restart_with_a_shorter_heartbeat_waits_for_the_longer_one_until_it_is
         reconnect_window(Duration::from_secs(3))
     );
     assert_eq!(hub.heartbeat_to_settle(Duration::from_secs(3600)), None);
-    assert_eq!(stored(store.clone()).await, Some(3_000));
+    assert_eq!(stored(store.clone(), "t").await, Some(3_000));
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 4)]
@@ -581,8 +606,9 @@ async fn a_restarted_coordinator_adopts_the_jobs_in_flight() {
     // heartbeats can tell the new coordinator that the job is already running.
     let (s, blobs) = long_first_job();
     // On an address of its own: another test's coordinator could otherwise take the port while
-    // this one is down, and the worker would talk to it.
-    let mut c = cluster_at("127.0.0.2:0", 1, (s.clone(), blobs.clone()), 100).await;
+    // this one is down, and the worker would talk to it. The first coordinator asks for
+    // heartbeats every 4 s, the second every 100 ms.
+    let mut c = cluster_at("127.0.0.2:0", 1, (s.clone(), blobs.clone()), 4_000).await;
     let t0 = std::time::Instant::now();
     while c.hub.scheduler.lock().unwrap().counts().leased == 0 {
         assert!(t0.elapsed() < Duration::from_secs(60), "nothing was leased");
@@ -614,9 +640,24 @@ async fn a_restarted_coordinator_adopts_the_jobs_in_flight() {
         }
     };
     let driver = tokio::spawn(drive(hub.clone(), c.store.clone(), events, None));
+    while hub.scheduler.lock().unwrap().active_workers() == 0 {
+        assert!(
+            t0.elapsed() < Duration::from_secs(120),
+            "the worker never registered again"
+        );
+        tokio::time::sleep(Duration::from_millis(5)).await;
+    }
+    let registered = std::time::Instant::now();
     loop {
         let counts = hub.scheduler.lock().unwrap().counts();
         if counts.adopted > 0 {
+            // Registered again, the worker heartbeats at once and at the new interval; it used
+            // to wait one more tick of the old one (4 s).
+            assert!(
+                registered.elapsed() < Duration::from_secs(2),
+                "adopted {:?} after the worker registered again",
+                registered.elapsed()
+            );
             break;
         }
         assert!(

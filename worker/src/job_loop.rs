@@ -198,6 +198,10 @@ struct Shared {
     /// The heartbeat interval the coordinator last asked for (a restarted one may ask for
     /// another: its leases expire by its own interval).
     heartbeat_ms: std::sync::atomic::AtomicU64,
+    /// Signalled when a registration changes [`Shared::heartbeat_ms`]: the heartbeat loop
+    /// takes the new interval at once, not after one more tick at the old one (a restarted
+    /// coordinator counts on hearing from a busy worker at its own interval).
+    interval_changed: tokio::sync::Notify,
 }
 
 impl Shared {
@@ -314,6 +318,7 @@ pub async fn run_worker(
         prepare_pool,
         registering: tokio::sync::Mutex::new(()),
         heartbeat_ms: std::sync::atomic::AtomicU64::new(2_000),
+        interval_changed: tokio::sync::Notify::new(),
     });
     let _cancel_on_exit = CancelOnDrop(shared.clone());
     // The liveness file is kept fresh while the first registration waits for a coordinator
@@ -486,9 +491,10 @@ async fn register(
                 let r = r.into_inner();
                 info!(worker = %r.worker_id, heartbeat_ms = r.heartbeat_ms, "registered");
                 *shared.worker_id.lock().unwrap() = r.worker_id;
-                shared
-                    .heartbeat_ms
-                    .store(r.heartbeat_ms.clamp(100, 600_000), Ordering::Relaxed);
+                let every = r.heartbeat_ms.clamp(100, 600_000);
+                if shared.heartbeat_ms.swap(every, Ordering::Relaxed) != every {
+                    shared.interval_changed.notify_one();
+                }
                 return Ok(());
             }
             Err(s) if transient(&s) => {
@@ -544,6 +550,9 @@ async fn heartbeat_loop(
     loop {
         tokio::select! {
             _ = tick.tick() => {}
+            // (Then a heartbeat goes out at once: the coordinator just registered with learns
+            // of the jobs in flight without waiting for a tick.)
+            _ = shared.interval_changed.notified() => {}
             _ = shutdown.changed() => return,
         }
         if let Some(f) = &cfg.alive_file {
@@ -776,6 +785,7 @@ mod tests {
             prepare_pool: Arc::new(thread_pool(1).unwrap()),
             registering: tokio::sync::Mutex::new(()),
             heartbeat_ms: std::sync::atomic::AtomicU64::new(2_000),
+            interval_changed: tokio::sync::Notify::new(),
         }
     }
 
