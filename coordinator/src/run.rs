@@ -15,6 +15,10 @@ use crate::scheduler::Scheduler;
 use crate::settings::{RunAnatomy, RunSettings};
 use crate::storage::{RunLock, Storage};
 
+/// The longest heartbeat interval a coordinator may ask for (and the longest a run's stored
+/// one may be: `storage::rows::run`).
+pub const MAX_HEARTBEAT_MS: u64 = 600_000;
+
 /// Service timing: heartbeats, and leases that expire after this many missed heartbeats.
 #[derive(Clone, Copy, Debug)]
 pub struct Timing {
@@ -57,7 +61,7 @@ impl Timing {
                 reason: reason.to_string(),
             })
         };
-        if !(1..=600_000).contains(&self.heartbeat_ms) {
+        if !(1..=MAX_HEARTBEAT_MS).contains(&self.heartbeat_ms) {
             return bad("heartbeat_ms", "must be in 1 ..= 600000 (10 minutes)");
         }
         if !(1..=1000).contains(&self.missed_heartbeats) {

@@ -14,13 +14,14 @@ where
     for<'a> &'a str: ColumnIndex<R>,
 {
     let name: String = r.try_get("name")?;
-    // Written only from a validated `Timing` (1 ..= 600,000 ms); anything else was not.
+    // Written only from a validated `Timing`; anything else was not written by dexopt.
+    let max = crate::run::MAX_HEARTBEAT_MS;
     let serving_heartbeat_ms = match r.try_get::<Option<i64>, _>("serving_heartbeat_ms")? {
         None => None,
-        Some(ms) if (1..=600_000).contains(&ms) => Some(ms as u64),
+        Some(ms) if ms >= 1 && ms as u64 <= max => Some(ms as u64),
         Some(ms) => {
             return Err(CoordinatorError::Corrupt(format!(
-                "run '{name}': serving_heartbeat_ms {ms} is not in 1 ..= 600000"
+                "run '{name}': serving_heartbeat_ms {ms} is not in 1 ..= {max}"
             )));
         }
     };
