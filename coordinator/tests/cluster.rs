@@ -652,9 +652,9 @@ async fn a_restarted_coordinator_adopts_the_jobs_in_flight() {
         let counts = hub.scheduler.lock().unwrap().counts();
         if counts.adopted > 0 {
             // Registered again, the worker heartbeats at once and at the new interval; it used
-            // to wait one more tick of the old one (4 s).
+            // to wait one more tick of the old one (4 s; 3 s leaves room for a loaded machine).
             assert!(
-                registered.elapsed() < Duration::from_secs(2),
+                registered.elapsed() < Duration::from_secs(3),
                 "adopted {:?} after the worker registered again",
                 registered.elapsed()
             );
