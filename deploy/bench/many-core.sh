@@ -14,6 +14,7 @@
 #   machine.txt        nproc and lscpu
 #   bench.txt, bench/  `dexopt bench evaluate --throughput-only`: nodes/s/thread at 1, 2, 4, ...
 #                      and all threads (section A), work and span on one thread (section A2)
+#   bench-2e4.txt      the same at 2e4 per arm, the optimiser's initial budget (not --quick)
 #   threads.txt        one design at every thread count: wall time, nodes/s, and the score's
 #                      digits, which must be the same on every line (determinism)
 #   jobs.txt           the same design evaluated by J processes of T threads side by side
@@ -41,6 +42,12 @@ field() { # field NAME FILE: the first value of a top-level JSON number field
 echo "== section A and A2 ($cores cores)"
 "$bin" bench evaluate "${bench_flags[@]}" --out "$out/bench" > "$out/bench.txt" 2>&1
 tail -n 40 "$out/bench.txt"
+if [ "$quick" != "--quick" ]; then
+  echo "== section A at 2e4 per arm"
+  "$bin" bench evaluate --throughput-only --throughput-budget 20000 --out "$out/bench-2e4" \
+    > "$out/bench-2e4.txt" 2>&1
+  grep -A 14 '^A\. ' "$out/bench-2e4.txt"
+fi
 
 echo "== one design, every thread count (budget $budget per arm, synthetic-2)"
 {
