@@ -177,6 +177,15 @@ impl Hub {
         }
     }
 
+    /// The longest [`Hub::wait_until_workers_told`] should wait at the end of a run: the lease
+    /// timeout plus two reconnect windows plus 5 s. It only matters for a worker that calls
+    /// but is never told; a killed one stops counting as live after the lease timeout plus
+    /// the reconnect window.
+    pub fn end_wait_bound(&self) -> std::time::Duration {
+        let lease = self.scheduler.lock().unwrap().lease_timeout();
+        lease + 2 * self.reconnect_window() + std::time::Duration::from_secs(5)
+    }
+
     /// [`dexopt_worker::job_loop::reconnect_window`] for the longer of this coordinator's
     /// heartbeat interval and its predecessor's.
     pub fn reconnect_window(&self) -> std::time::Duration {

@@ -378,13 +378,8 @@ pub fn run_coordinator(a: CoordinatorArgs) -> Result<()> {
         }
         // Let workers learn that the run is over before the server goes: a worker that missed
         // it would wait for this coordinator forever.
-        // (The bound only matters for a worker that calls but is never told; a killed one
-        // stops counting as live after the lease timeout plus the reconnect window.)
-        let lease = std::time::Duration::from_millis(
-            timing.heartbeat_ms * u64::from(timing.missed_heartbeats.max(1)),
-        );
-        let max = lease + 2 * hub.reconnect_window() + std::time::Duration::from_secs(5);
-        hub.wait_until_workers_told(serving_since, max).await;
+        hub.wait_until_workers_told(serving_since, hub.end_wait_bound())
+            .await;
         server.stop().await;
         result?;
         anyhow::Ok(())
