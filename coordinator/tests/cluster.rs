@@ -570,8 +570,13 @@ async fn a_restart_with_a_shorter_heartbeat_waits_for_the_longer_one_until_it_is
     // once it has served that long.
     let driver = tokio::spawn(drive(hub.clone(), store.clone(), events, None));
     let deadline = opened + safe + Duration::from_secs(30);
-    while stored(store.clone(), "t").await != Some(100) {
-        assert_eq!(stored(store.clone(), "t").await, Some(3_000));
+    // One read per round: a second read could see the driver's write that the first missed.
+    loop {
+        let now = stored(store.clone(), "t").await;
+        if now == Some(100) {
+            break;
+        }
+        assert_eq!(now, Some(3_000));
         assert!(
             std::time::Instant::now() < deadline,
             "the stored heartbeat was never lowered"
