@@ -302,14 +302,23 @@ mod tests {
 
     #[test]
     fn every_goal_holds_the_nearest_tip_of_a_linear_scan() {
-        for (seed, lattice, goals_n) in [(81u64, false, 1usize), (82, true, 7), (83, false, 1353)] {
+        // Lattices give exact ties; offsets of 5000 mm make the coordinates' rounding larger
+        // than the distances', where an inexact prune would show.
+        for (seed, lattice, offset, goals_n) in [
+            (81u64, false, 0.0, 1usize),
+            (82, true, 0.0, 7),
+            (83, false, 0.0, 1353),
+            (84, true, 5000.0, 40),
+            (85, false, -5000.0, 300),
+        ] {
             let mut rng = Stream::new(&[seed]);
             let coord = |rng: &mut Stream| {
-                if lattice {
-                    rng.below(4) as f64
-                } else {
-                    rng.range(-20.0, 20.0)
-                }
+                offset
+                    + if lattice {
+                        rng.below(4) as f64
+                    } else {
+                        rng.range(-20.0, 20.0)
+                    }
             };
             let goals: Vec<[f64; 3]> = (0..goals_n)
                 .map(|_| [coord(&mut rng), coord(&mut rng), coord(&mut rng)])
