@@ -204,24 +204,52 @@ impl RunSettings {
         }
     }
 
-    /// Describes the first difference between two settings' identities, if any.
+    /// Describes how two settings' identities differ, if they do: every differing field by
+    /// its path (`planner.strategy: stored "combined", requested "random-only"`), so that a
+    /// refused resume says what to change rather than printing two whole settings.
     pub fn conflict(&self, other: &RunSettings) -> Option<String> {
         let a = serde_json::to_value(self.identity()).ok()?;
         let b = serde_json::to_value(other.identity()).ok()?;
         if a == b {
             return None;
         }
-        let (ao, bo) = (a.as_object()?, b.as_object()?);
-        for (k, v) in ao {
-            if bo.get(k) != Some(v) {
-                return Some(format!(
-                    "{k}: stored {}, requested {}",
-                    v,
-                    bo.get(k).map(|x| x.to_string()).unwrap_or_default()
-                ));
+        let mut diffs = Vec::new();
+        json_diff("", &a, &b, &mut diffs);
+        Some(if diffs.is_empty() {
+            "settings differ".into()
+        } else {
+            diffs.join("; ")
+        })
+    }
+}
+
+/// Appends `path: stored A, requested B` for every leaf where `a` and `b` differ (objects by
+/// key; arrays and other values whole, since an anatomy list differs as a list).
+fn json_diff(path: &str, a: &serde_json::Value, b: &serde_json::Value, out: &mut Vec<String>) {
+    use serde_json::Value;
+    let join = |k: &str| {
+        if path.is_empty() {
+            k.to_string()
+        } else {
+            format!("{path}.{k}")
+        }
+    };
+    match (a, b) {
+        (Value::Object(ao), Value::Object(bo)) => {
+            for (k, v) in ao {
+                match bo.get(k) {
+                    Some(w) => json_diff(&join(k), v, w, out),
+                    None => out.push(format!("{}: stored {v}, requested nothing", join(k))),
+                }
+            }
+            for (k, w) in bo {
+                if !ao.contains_key(k) {
+                    out.push(format!("{}: stored nothing, requested {w}", join(k)));
+                }
             }
         }
-        Some("settings differ".into())
+        _ if a != b => out.push(format!("{path}: stored {a}, requested {b}")),
+        _ => {}
     }
 }
 
@@ -272,6 +300,26 @@ mod tests {
         assert!(s.validate().is_err());
         s.budget.step = u64::MAX;
         assert!(s.validate().is_err());
+    }
+
+    /// A refused resume names each differing field by its path, and only those.
+    #[test]
+    fn a_conflict_names_every_differing_field() {
+        let a = settings(&[("a", "h1")]);
+        let mut b = a.clone();
+        b.iterations = 99;
+        assert_eq!(a.conflict(&b), None, "the iteration count is not identity");
+        b.planner.strategy = dexopt_worker::Strategy::RandomOnly;
+        b.budget.step = 7;
+        assert_eq!(
+            a.conflict(&b).unwrap(),
+            "budget.step: stored 0, requested 7; \
+             planner.strategy: stored \"combined\", requested \"random-only\""
+        );
+        let c = settings(&[("a", "h1"), ("b", "h2")]);
+        let d = a.conflict(&c).unwrap();
+        assert!(d.starts_with("anatomies: stored [{"), "{d}");
+        assert!(!d.contains("planner"), "{d}");
     }
 
     /// Two names for one anatomy would make two jobs per candidate that one result fills.
