@@ -194,7 +194,7 @@ impl ClearanceGrid {
             return None;
         }
         // SAFETY: each coordinate is in `[0, dims)` (tested above, which NaN fails), and every
-        // dimension is at most `MAX_VOXELS` = 2^31 (asserted in `new`), so its truncation fits
+        // dimension is at most `MAX_VOXELS` = 2^29 (asserted in `new`), so its truncation fits
         // an `i64`: there `to_int_unchecked` truncates exactly as `as i64` does, without
         // `as`'s saturation fix-ups (a few instructions per axis on this hottest path).
         let (x, y, z) = unsafe {

@@ -174,6 +174,21 @@ impl ValueType {
         }
     }
 
+    /// Whether an integer value can be stored in this type (a float type holds any label
+    /// [`float_label`] accepts).
+    pub fn holds(self, v: i64) -> bool {
+        match self {
+            ValueType::U8 => u8::try_from(v).is_ok(),
+            ValueType::I8 => i8::try_from(v).is_ok(),
+            ValueType::I16 => i16::try_from(v).is_ok(),
+            ValueType::U16 => u16::try_from(v).is_ok(),
+            ValueType::I32 => i32::try_from(v).is_ok(),
+            ValueType::U32 => u32::try_from(v).is_ok(),
+            ValueType::U64 => v >= 0,
+            ValueType::I64 | ValueType::F32 | ValueType::F64 => true,
+        }
+    }
+
     fn from_nifti(code: i16) -> Option<Self> {
         Some(match code {
             2 => ValueType::U8,

@@ -236,15 +236,15 @@ pub fn read(path: &Path) -> Result<LabelVolume> {
     };
     grid.validate().map_err(|e| malformed(path, e))?;
     // The data: attached after the blank line, or a detached file.
-    let raw: Vec<u8> = match get("data file").or_else(|| get("datafile")) {
+    let raw: std::borrow::Cow<'_, [u8]> = match get("data file").or_else(|| get("datafile")) {
         Some(f) if f.starts_with("LIST") || f.contains('%') => {
             return Err(unsupported(path, "multi-file data ('LIST' or a pattern)"));
         }
         Some(f) => {
             let p = path.parent().unwrap_or(Path::new(".")).join(f);
-            std::fs::read(&p).map_err(|e| ModelError::io(&p, e))?
+            read_data_file(&p, grid.len())?.into()
         }
-        None => bytes[pos..].to_vec(),
+        None => bytes[pos..].into(),
     };
     let skip: i64 = get("byte skip")
         .or_else(|| get("byteskip"))
@@ -304,12 +304,22 @@ pub fn read(path: &Path) -> Result<LabelVolume> {
         }
         "ascii" | "text" | "txt" => {
             let text = String::from_utf8_lossy(raw);
+            // Only the voxels' values are parsed (what follows is ignored, as past raw data),
+            // each within the declared type.
             let labels: Vec<i64> = text
                 .split_whitespace()
+                .take(grid.len())
                 .map(|t| {
                     t.parse::<f64>()
-                        .map_err(|_| format!("'{t}' is not a number"))
+                        .map_err(|_| format!("'{}' is not a number", shorten(t)))
                         .and_then(float_label)
+                        .and_then(|v| {
+                            if kind.holds(v) {
+                                Ok(v)
+                            } else {
+                                Err(format!("{v} does not fit the type '{kind_s}'"))
+                            }
+                        })
                         .map_err(|e| malformed(path, format!("ascii value: {e}")))
                 })
                 .collect::<Result<_>>()?;
@@ -323,10 +333,7 @@ pub fn read(path: &Path) -> Result<LabelVolume> {
                     ),
                 ));
             }
-            return Ok(LabelVolume {
-                grid,
-                labels: labels[..grid.len()].to_vec(),
-            });
+            return Ok(LabelVolume { grid, labels });
         }
         other => return Err(unsupported(path, format!("encoding '{other}'"))),
     };
@@ -342,6 +349,39 @@ pub fn read(path: &Path) -> Result<LabelVolume> {
     };
     let labels = decode_values(data, grid.len(), kind, big).map_err(|e| malformed(path, e))?;
     Ok(LabelVolume { grid, labels })
+}
+
+/// Reads a detached data file of a volume of `voxels` voxels: a regular file only (a
+/// `data file: /dev/zero` or a FIFO would never end), and at most as many bytes as any
+/// encoding of that many voxels can take (ascii values of up to 24 characters each, plus the
+/// skips), so that a file that is still growing cannot exhaust memory.
+fn read_data_file(p: &Path, voxels: usize) -> Result<Vec<u8>> {
+    let meta = std::fs::metadata(p).map_err(|e| ModelError::io(p, e))?;
+    if !meta.is_file() {
+        return Err(malformed(p, "the data file is not a regular file"));
+    }
+    let cap = voxels
+        .saturating_mul(24)
+        .saturating_add(MAX_SKIP + GZIP_SLACK + (1 << 20));
+    let mut out = Vec::new();
+    std::fs::File::open(p)
+        .and_then(|f| f.take(cap as u64 + 1).read_to_end(&mut out))
+        .map_err(|e| ModelError::io(p, e))?;
+    if out.len() > cap {
+        return Err(malformed(
+            p,
+            format!("the data file is larger than {cap} bytes, more than {voxels} voxels need"),
+        ));
+    }
+    Ok(out)
+}
+
+/// A value from a file as quoted in an error: at most 32 characters.
+fn shorten(t: &str) -> String {
+    match t.char_indices().nth(32) {
+        Some((i, _)) => format!("{}...", &t[..i]),
+        None => t.to_string(),
+    }
 }
 
 /// Writes a NRRD label map (uint8 or int32, gzip, RAS space).
@@ -493,6 +533,9 @@ mod tests {
             read(&d.join("x.nhdr")).unwrap().labels,
             (0..8).collect::<Vec<_>>()
         );
+        // Values past the voxels are not read (as past raw data).
+        std::fs::write(d.join("x.raw"), "0 1 2 3 4 5 6 7 8 junk").unwrap();
+        assert_eq!(read(&d.join("x.nhdr")).unwrap().labels.len(), 8);
         let bad = [
             (
                 "NRRD0004\ntype: uchar\ndimension: 4\nsizes: 1 2 2 2\nencoding: raw\n\n",
@@ -544,6 +587,29 @@ mod tests {
                 (
                     "NRRD0004\ntype: uchar\ndimension: 3\nsizes: 1 1 1\nencoding: raw\nline skip: -1\n\nx\n",
                     "line skip",
+                ),
+                // Ascii values must fit the declared type.
+                (
+                    "NRRD0004\ntype: uchar\ndimension: 3\nsizes: 2 1 1\nencoding: ascii\n\n1 300",
+                    "300 does not fit the type 'uchar'",
+                ),
+                (
+                    "NRRD0004\ntype: ushort\ndimension: 3\nsizes: 2 1 1\nencoding: ascii\n\n-1 0",
+                    "-1 does not fit the type 'ushort'",
+                ),
+                // A bad token is quoted, shortened.
+                (
+                    "NRRD0004\ntype: uchar\ndimension: 3\nsizes: 1 1 1\nencoding: ascii\n\nabcdefghijklmnopqrstuvwxyz0123456789xyz",
+                    "'abcdefghijklmnopqrstuvwxyz012345...' is not a number",
+                ),
+                // Detached data must be a regular file (a directory, `/dev/zero`, a FIFO).
+                (
+                    "NRRD0004\ntype: uchar\ndimension: 3\nsizes: 1 1 1\nencoding: raw\ndata file: .\n",
+                    "not a regular file",
+                ),
+                (
+                    "NRRD0004\ntype: uchar\ndimension: 3\nsizes: 1 1 1\nencoding: raw\ndata file: /dev/zero\n",
+                    "not a regular file",
                 ),
             ],
         ]

@@ -19,8 +19,11 @@ pub fn nearest_index(x: f64) -> i64 {
     if x >= -0.5 { (x + 0.5) as i64 } else { -1 }
 }
 
-/// The most voxels a volume may hold (2^31: a 1290^3 scan).
-pub const MAX_VOXELS: usize = 1 << 31;
+/// The most voxels a volume may hold (2^29: 512 x 512 x 2048, or an 812^3 scan). Reading and
+/// preprocessing a label map takes about 30 bytes a voxel at its peak (measured: 1.18 GB for
+/// 39.9 million voxels), so 16 GB at this cap; a larger scan is refused before anything is
+/// allocated for it, and cropping it to the colon segment of interest brings it under.
+pub const MAX_VOXELS: usize = 1 << 29;
 
 /// The finest voxel spacing accepted, mm (1 um: anything finer is a units error).
 pub const MIN_SPACING: f64 = 1e-3;
@@ -220,17 +223,18 @@ mod tests {
     /// wrapped (small) length that would pass.
     #[test]
     fn validate_checks_the_voxel_count_without_overflow() {
-        assert!(grid([1290, 1290, 1290]).validate().is_ok());
+        assert!(grid([812, 812, 812]).validate().is_ok());
         for dims in [
             [1 << 32, 1 << 32, 1],
             [(1 << 63) + 1, 2, 1],
             [usize::MAX, usize::MAX, usize::MAX],
-            [1 << 11, 1 << 11, (1 << 9) + 1],
+            [1 << 9, 1 << 9, (1 << 11) + 1],
+            [1 << 11, 1 << 11, 1 << 9],
         ] {
             let e = grid(dims).validate().unwrap_err();
             assert!(e.contains("too large"), "{dims:?}: {e}");
         }
-        assert!(grid([1 << 11, 1 << 11, 1 << 9]).validate().is_ok());
+        assert!(grid([1 << 9, 1 << 9, 1 << 11]).validate().is_ok());
         assert!(grid([0, 5, 5]).validate().unwrap_err().contains("empty"));
     }
 

@@ -363,6 +363,44 @@ fn blobs_with_overflowing_lengths_are_errors() {
     );
 }
 
+/// The content hash proves integrity, not meaning: a blob rewritten with a valid hash but a
+/// repeated or unordered goal, or a scope frame that is not a rotation, is refused.
+#[test]
+fn blobs_whose_hash_matches_are_still_checked_for_meaning() {
+    let a = synthetic::build(1).unwrap();
+    assert!(a.goals.len() >= 3);
+    let rehashed = |edit: &dyn Fn(&mut Anatomy)| {
+        let mut b = a.clone();
+        edit(&mut b);
+        b.hash = b.compute_hash();
+        match Anatomy::from_bytes(&b.to_bytes()) {
+            Err(ModelError::Blob { reason }) => reason,
+            other => panic!("expected a blob error, got {other:?}"),
+        }
+    };
+    assert_eq!(Anatomy::from_bytes(&a.to_bytes()).unwrap(), a);
+    let repeated = rehashed(&|b| b.goals[1] = b.goals[0]);
+    assert!(
+        repeated.contains("ascending order without repeats"),
+        "{repeated}"
+    );
+    let swapped = rehashed(&|b| b.goals.swap(1, 2));
+    assert!(swapped.contains("ascending order"), "{swapped}");
+    // (A NaN or infinite value cannot be written: JSON has none, and `null` is refused.)
+    for (what, edit) in [
+        (
+            "scaled",
+            (|b: &mut Anatomy| b.scope.rotation[0][0] *= 1.5) as fn(&mut Anatomy),
+        ),
+        ("reflected", |b| {
+            b.scope.rotation[2] = b.scope.rotation[2].map(|x| -x)
+        }),
+    ] {
+        let e = rehashed(&edit);
+        assert!(e.contains("not a rotation"), "{what}: {e}");
+    }
+}
+
 /// Preprocessing settings are validated: a crop margin below the tube radius or a reach below
 /// the robot's would turn lumen near the crop's border into tissue (silently lower scores).
 #[test]

@@ -282,7 +282,10 @@ pub struct JobKey {
 /// Parses a job id (see [`job_id`]).
 pub fn parse_job_id(id: &str) -> Option<JobKey> {
     let (tag, rest) = id.split_once('-')?;
-    let hex = |s: &str, n: usize| s.len() == n && s.bytes().all(|b| b.is_ascii_hexdigit());
+    // Lower-case, as `run_tag` and `design_key` write them.
+    let hex = |s: &str, n: usize| {
+        s.len() == n && s.bytes().all(|b| matches!(b, b'0'..=b'9' | b'a'..=b'f'))
+    };
     if !tag.strip_prefix('r').is_some_and(|t| hex(t, 12)) {
         return None;
     }
@@ -292,12 +295,21 @@ pub fn parse_job_id(id: &str) -> Option<JobKey> {
     if !hex(key, 48) {
         return None;
     }
-    Some(JobKey {
+    let parsed = JobKey {
         run_tag: tag.to_string(),
         iteration: it.parse().ok()?,
         pos: pos.parse().ok()?,
         design_key: key.to_string(),
-    })
+    };
+    // Only the spelling `job_id` writes: an alias (`i+7`, `i007`, upper-case hex) would store
+    // the right row but never complete the job it names, which would be evaluated again.
+    (job_id(
+        &parsed.run_tag,
+        parsed.iteration,
+        parsed.pos,
+        &parsed.design_key,
+    ) == id)
+        .then_some(parsed)
 }
 
 #[cfg(test)]
@@ -342,6 +354,12 @@ mod tests {
             format!("r0123-i7-a2-{key}"),
             format!("x0123456789ab-i7-a2-{key}"),
             format!("r0123456789ab-i7-a2-{}", &key[1..]),
+            // Aliases of the same job: only the canonical spelling names it.
+            format!("r0123456789ab-i+7-a2-{key}"),
+            format!("r0123456789ab-i007-a2-{key}"),
+            format!("r0123456789ab-i7-a02-{key}"),
+            format!("r0123456789AB-i7-a2-{key}"),
+            format!("r0123456789ab-i7-a2-{}", key.to_uppercase()),
         ] {
             assert!(parse_job_id(&bad).is_none(), "{bad}");
         }

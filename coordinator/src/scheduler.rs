@@ -376,6 +376,10 @@ impl Scheduler {
                 if j.state == JobState::Queued {
                     self.queue.remove(&(j.priority, job_id.to_string()));
                 }
+                if j.state == JobState::Failed {
+                    // Given up on, then a result after all (a late worker's): counted once.
+                    self.failed -= 1;
+                }
                 j.state = JobState::Done;
                 self.done += 1;
                 true
@@ -411,6 +415,10 @@ impl Scheduler {
             };
         }
         j.state = JobState::Queued;
+        // The reporter may list the job in a heartbeat sent before it let go: it must not
+        // adopt it back (it runs nothing, and the job would stall for a lease timeout), nor
+        // lease it again before its heartbeats stop listing it.
+        j.dropping = Some(worker.to_string());
         self.queue.insert((j.priority, job_id.to_string()));
         FailureOutcome::Requeued {
             failures: j.failures,
@@ -674,6 +682,45 @@ mod tests {
             "past its lease timeout but within the window: maybe only slow"
         );
         assert!(s.all_told_finished(Instant::now() + Duration::from_secs(4), window));
+    }
+
+    /// A heartbeat sent before its worker let go of a failed job (it still lists it) does
+    /// not take the re-queued job back, and the worker gets it again only once it no longer
+    /// lists it; another worker can lease it at once. A result after all for a job given up
+    /// on counts as done, not as failed too.
+    #[test]
+    fn a_failed_job_is_not_adopted_back_by_its_reporter() {
+        let mut s = Scheduler::new(Duration::from_secs(60), 2);
+        let a = s.register("a", 2, 2);
+        let b = s.register("b", 2, 2);
+        s.enqueue(job("x"), (1, 0));
+        assert_eq!(s.lease(&a, 1).len(), 1);
+        assert_eq!(
+            s.fail("x", &a, "boom"),
+            FailureOutcome::Requeued { failures: 1 }
+        );
+        let h = s.heartbeat(&a, &["x".to_string()]);
+        assert_eq!(h.adopted, 0, "the reporter runs nothing");
+        assert_eq!(s.counts().queued, 1);
+        assert!(s.lease(&a, 1).is_empty(), "still listed by its reporter");
+        assert!(s.heartbeat(&a, &[]).cancelled.is_empty());
+        assert_eq!(s.lease(&a, 1).len(), 1, "no longer listed: leasable again");
+        assert_eq!(
+            s.fail("x", &a, "boom again"),
+            FailureOutcome::GaveUp {
+                failures: 2,
+                error: "boom again".into()
+            }
+        );
+        assert_eq!(s.counts().failed, 1);
+        assert!(s.complete("x"), "a late result is the first result");
+        let c = s.counts();
+        assert_eq!((c.done, c.failed), (1, 0));
+        // Another worker is not held back by the reporter's heartbeats.
+        s.enqueue(job("y"), (1, 1));
+        assert_eq!(s.lease(&a, 1).len(), 1);
+        s.fail("y", &a, "boom");
+        assert_eq!(s.lease(&b, 1)[0].job_id, "y");
     }
 
     #[test]

@@ -351,7 +351,7 @@ pub async fn run_worker(
         if *shutdown.borrow() {
             break;
         }
-        let free = slots - running.len();
+        let free = slots.saturating_sub(running.len());
         let mut wait = Duration::from_millis(500);
         if free > 0 {
             let worker_id = shared.worker_id.lock().unwrap().clone();
@@ -370,7 +370,16 @@ pub async fn run_worker(
                         shared.cancel_held();
                     }
                     wait = Duration::from_millis(resp.retry_after_ms.clamp(10, 5000));
-                    for job in resp.jobs {
+                    if resp.jobs.len() > free {
+                        // More than asked for: the rest would overfill the slots (their
+                        // leases, never heartbeaten, expire and are leased again).
+                        warn!(
+                            asked = free,
+                            got = resp.jobs.len(),
+                            "the coordinator leased more jobs than asked for; the rest are left"
+                        );
+                    }
+                    for job in resp.jobs.into_iter().take(free) {
                         let id = job.job_id.clone();
                         match JobSpec::try_from(job) {
                             Ok(spec) => match shared.hold(&spec.job_id) {
@@ -749,8 +758,13 @@ async fn run_job(shared: Arc<Shared>, job: JobSpec, cancel: Arc<AtomicBool>) -> 
                         tokio::time::sleep(backoff).await;
                         backoff = (backoff * 2).min(MAX_RETRY_INTERVAL);
                     }
+                    // Reported as a failure: the same inputs give the same result, so a
+                    // refused one would otherwise be leased out and refused again for ever,
+                    // where `max_failures` ends the run with the reason. (A job that is done
+                    // already, or not the run's, makes the report a no-op.)
                     Err(s) => {
                         warn!(job = %job.job_id, error = %s, "result refused");
+                        report_failure(&shared, &job.job_id, &format!("result refused: {s}")).await;
                         break JobOutcome::Failed;
                     }
                 }

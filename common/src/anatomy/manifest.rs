@@ -115,8 +115,11 @@ pub fn load(path: &Path) -> Result<Anatomy> {
     let m = Manifest::parse(path)?;
     let spec = m.label_spec(path)?;
     let label_path = path.parent().unwrap_or(Path::new(".")).join(&m.label_file);
-    let vol = read_label_file(&label_path)?;
-    let classes = classify(&vol, &spec, m.entry_voxel)?;
+    // The labels (8 bytes a voxel) go before preprocessing allocates its own fields.
+    let classes = {
+        let vol = read_label_file(&label_path)?;
+        classify(&vol, &spec, m.entry_voxel)?
+    };
     let name = m.name.clone().unwrap_or_else(|| {
         path.file_stem()
             .and_then(|s| s.to_str())

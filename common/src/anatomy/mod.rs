@@ -275,6 +275,22 @@ impl Anatomy {
                 return Err(bad(format!("goal voxel {g:?} lies outside the crop")));
             }
         }
+        // The hash proves integrity, not meaning (anyone can recompute it), so what
+        // preprocessing guarantees is checked too: a repeated goal would be counted but never
+        // found (coverage capped below 1), and the scope frame is inverted by transposing.
+        let linear = |g: &[u32; 3]| a.source.index(g[0] as usize, g[1] as usize, g[2] as usize);
+        if let Some(w) = a.goals.windows(2).find(|w| linear(&w[0]) >= linear(&w[1])) {
+            return Err(bad(format!(
+                "goal voxels are not in ascending order without repeats ({:?} before {:?})",
+                w[0], w[1]
+            )));
+        }
+        if !scope::is_rotation(&a.scope.rotation) || a.scope.position.iter().any(|x| !x.is_finite())
+        {
+            return Err(bad(
+                "the scope pose is not a rotation and a finite position".into(),
+            ));
+        }
         Ok(a)
     }
 

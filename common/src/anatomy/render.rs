@@ -42,6 +42,9 @@ impl Canvas {
     }
 }
 
+/// The largest picture [`render_png`] draws (192 MiB of pixels).
+const MAX_PIXELS: usize = 1 << 26;
+
 /// Renders the anatomy to a PNG file.
 pub fn render_png(anatomy: &Anatomy, path: &Path) -> Result<()> {
     let g = &anatomy.crop.grid;
@@ -57,6 +60,17 @@ pub fn render_png(anatomy: &Anatomy, path: &Path) -> Result<()> {
     let gap = 8;
     let width = panels.iter().map(|p| d[p.0] * scale).sum::<usize>() + gap * 4;
     let height = panels.iter().map(|p| d[p.1] * scale).max().unwrap_or(1) + gap * 2;
+    // A crop may be long and thin (a blob's dimensions are only bounded by their product):
+    // its picture is refused past 2^26 pixels rather than allocated.
+    if width.checked_mul(height).is_none_or(|n| n > MAX_PIXELS) {
+        return Err(ModelError::Write {
+            path: path.to_path_buf(),
+            reason: format!(
+                "a {width} x {height} picture of the crop {d:?} is too large (at most \
+                 {MAX_PIXELS} pixels)"
+            ),
+        });
+    }
     let mut cv = Canvas {
         w: width,
         h: height,
@@ -149,4 +163,23 @@ pub fn render_png(anatomy: &Anatomy, path: &Path) -> Result<()> {
     let data: Vec<u8> = cv.px.iter().flatten().copied().collect();
     writer.write_image_data(&data).map_err(werr)?;
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A long, thin crop (as a blob may declare) is refused with a message, not drawn on a
+    /// canvas of its length squared (which overflows or exhausts memory).
+    #[test]
+    fn a_picture_too_large_is_refused() {
+        let mut a = crate::anatomy::synthetic::build(0).unwrap();
+        let n = 1usize << 22;
+        a.crop.grid.dims = [1, n, 1];
+        a.crop.classes = vec![LUMEN; n];
+        let out = std::env::temp_dir().join(format!("dexopt-render-{}.png", std::process::id()));
+        let e = render_png(&a, &out).unwrap_err().to_string();
+        assert!(e.contains("too large"), "{e}");
+        assert!(!out.exists());
+    }
 }

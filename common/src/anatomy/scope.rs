@@ -13,6 +13,22 @@ pub struct ScopePose {
     pub rotation: [[f64; 3]; 3],
 }
 
+/// Whether `r` is a proper rotation to 1e-9: orthonormal rows and determinant +1 (a blob's
+/// pose is checked with it; poses made here are orthonormal to rounding).
+pub fn is_rotation(r: &[[f64; 3]; 3]) -> bool {
+    let dot = |a: &[f64; 3], b: &[f64; 3]| a[0] * b[0] + a[1] * b[1] + a[2] * b[2];
+    let orthonormal = (0..3).all(|i| {
+        (0..3).all(|j| {
+            let want = if i == j { 1.0 } else { 0.0 };
+            (dot(&r[i], &r[j]) - want).abs() <= 1e-9
+        })
+    });
+    let det = r[0][0] * (r[1][1] * r[2][2] - r[1][2] * r[2][1])
+        - r[0][1] * (r[1][0] * r[2][2] - r[1][2] * r[2][0])
+        + r[0][2] * (r[1][0] * r[2][1] - r[1][1] * r[2][0]);
+    orthonormal && det > 0.0
+}
+
 /// A user-given pose (manifest `[scope]` table): a position, an axis direction, and
 /// optionally the x axis (otherwise the roll rule of SPEC section 2 picks it).
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
