@@ -98,10 +98,29 @@ async fn drive_locked<S: Storage>(
             objective_of(objective, &e),
         );
     }
+    // Decisions are stored in order, one per iteration, each with the state after it: a gap,
+    // or a state of another iteration, was not written by dexopt (a resume would skip or
+    // repeat iterations).
+    if let Some((i, it)) = (0u64..).zip(&iterations).find(|(i, it)| it.iteration != *i) {
+        return Err(CoordinatorError::Corrupt(format!(
+            "the stored decisions skip from iteration {} to {}",
+            i.wrapping_sub(1),
+            it.iteration
+        )));
+    }
     let mut state: Option<AsaState> = match iterations.last() {
-        Some(last) => Some(serde_json::from_str(&last.state).map_err(|e| {
-            CoordinatorError::Corrupt(format!("iteration {} state: {e}", last.iteration))
-        })?),
+        Some(last) => {
+            let s: AsaState = serde_json::from_str(&last.state).map_err(|e| {
+                CoordinatorError::Corrupt(format!("iteration {} state: {e}", last.iteration))
+            })?;
+            if s.iteration != last.iteration {
+                return Err(CoordinatorError::Corrupt(format!(
+                    "iteration {} holds the state of iteration {}",
+                    last.iteration, s.iteration
+                )));
+            }
+            Some(s)
+        }
         None => None,
     };
     {

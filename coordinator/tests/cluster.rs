@@ -845,3 +845,68 @@ async fn a_driver_that_lost_its_run_lock_stops() {
     );
     assert!(store.iterations(run.id).await.unwrap().is_empty());
 }
+
+/// A resume reads the decisions back in order, each holding the state after it: a gap in the
+/// iterations, or a state of another iteration, is refused as corrupt instead of skipping or
+/// repeating iterations.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_resume_refuses_decisions_with_a_gap_or_a_foreign_state() {
+    use dexopt_coordinator::asa::AsaState;
+    use dexopt_coordinator::storage::IterationRecord;
+    let row = |run_id: i64, i: u64, state_iteration: u64| {
+        let d = [10.0, 20.0, 30.0];
+        let state = AsaState {
+            iteration: state_iteration,
+            current: d,
+            current_value: 0.1,
+            best: d,
+            best_value: 0.1,
+            accepted: 0,
+            anneal_offset: [0.0; 3],
+            history: Vec::new(),
+        };
+        IterationRecord {
+            run_id,
+            iteration: i,
+            candidate: d,
+            objective: 0.1,
+            accepted: true,
+            current: d,
+            current_objective: 0.1,
+            best: d,
+            best_objective: 0.1,
+            budget: 1000,
+            temperature: 0.5,
+            acceptance_temperature: 0.05,
+            state: serde_json::to_string(&state).unwrap(),
+            created_ms: 1,
+        }
+    };
+    for (name, rows, want) in [
+        ("gap", vec![(0, 0), (2, 2)], "skip from iteration 0 to 2"),
+        ("late", vec![(1, 1)], "skip from iteration"),
+        (
+            "foreign",
+            vec![(0, 0), (1, 5)],
+            "iteration 1 holds the state of iteration 5",
+        ),
+    ] {
+        let (store, _) = common::sqlite().await;
+        let store = Arc::new(store);
+        let (s, blobs) = settings(10);
+        let (hub, events) = open_run(&*store, name, s, blobs, Timing::default())
+            .await
+            .unwrap();
+        for &(i, si) in &rows {
+            store
+                .insert_iteration(&row(hub.run_id, i, si))
+                .await
+                .unwrap();
+        }
+        let err = drive(hub.clone(), store.clone(), events, None)
+            .await
+            .expect_err(name)
+            .to_string();
+        assert!(err.contains(want), "{name}: {err}");
+    }
+}

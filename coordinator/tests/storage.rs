@@ -281,6 +281,60 @@ async fn sqlite_corrupt_serving_heartbeat_is_an_error() {
     pool.close().await;
 }
 
+/// Rows read back are checked as the service checks what it stores: a negative count, a
+/// score outside its range or an infinite value is reported as corrupt (an infinite score
+/// would otherwise be accepted by the optimiser, a candidate of -1 wrap to 2^64 - 1).
+#[tokio::test]
+async fn sqlite_corrupt_evaluation_and_iteration_rows_are_errors() {
+    let (s, url) = common::sqlite().await;
+    let r = s.get_or_create_run("odd", "{}").await.unwrap();
+    s.insert_evaluation(&eval(r.id, 0, [1.0, 2.0, 3.0], "h", 0.5))
+        .await
+        .unwrap();
+    s.insert_iteration(&iteration(r.id, 0, [1.0, 2.0, 3.0]))
+        .await
+        .unwrap();
+    assert_eq!(s.evaluations(r.id).await.unwrap().len(), 1);
+    let pool = sqlx::SqlitePool::connect(&url).await.unwrap();
+    let set = |table: &'static str, column: &'static str, v: f64, pool: sqlx::SqlitePool| async move {
+        // (Names from the table below, not from input.)
+        sqlx::query(sqlx::AssertSqlSafe(format!(
+            "UPDATE {table} SET {column} = ?"
+        )))
+        .bind(v)
+        .execute(&pool)
+        .await
+        .unwrap();
+    };
+    let cases: [(&str, &str, f64, f64); 8] = [
+        ("evaluations", "candidate", -1.0, 0.0),
+        ("evaluations", "budget", -5.0, 1000.0),
+        ("evaluations", "rvdsa_sr", f64::INFINITY, 0.5),
+        ("evaluations", "left_rvdsa_sr", -0.25, 0.5),
+        ("evaluations", "right_voxel", 1.5, 0.75),
+        ("iterations", "best_objective", f64::NEG_INFINITY, 0.4),
+        ("iterations", "temperature", -1.0, 0.5),
+        ("iterations", "c2", f64::INFINITY, 2.0),
+    ];
+    for (table, column, bad, good) in cases {
+        set(table, column, bad, pool.clone()).await;
+        let err = if table == "evaluations" {
+            s.evaluations(r.id).await.map(|_| ())
+        } else {
+            s.iterations(r.id).await.map(|_| ())
+        }
+        .expect_err(column);
+        assert!(
+            matches!(err, CoordinatorError::Corrupt(_)) && err.to_string().contains(column),
+            "{table}.{column} = {bad}: {err}"
+        );
+        set(table, column, good, pool.clone()).await;
+    }
+    assert_eq!(s.evaluations(r.id).await.unwrap().len(), 1);
+    assert_eq!(s.iterations(r.id).await.unwrap().len(), 1);
+    pool.close().await;
+}
+
 #[tokio::test]
 async fn sqlite_survives_reopening() {
     let (s, url) = common::sqlite().await;

@@ -39,6 +39,24 @@ impl PgStore {
             .bind(pg_key(run_id))
             .fetch_one(&mut *conn)
             .await?;
+        if got {
+            // The lock lives as long as this session. The server notices a dead peer only by
+            // TCP keepalive, after about 2 h 11 min with Linux's defaults, and until then a
+            // coordinator whose host lost power would keep every resume out. These settings
+            // (open to any user, for this session only) end it within about 30 s; a live
+            // holder cut off that long loses the lock and stops, as when the server restarts.
+            // One by one: a server without one of them (`tcp_user_timeout` is PostgreSQL 12's)
+            // still takes the others.
+            for set in rows::LOCK_KEEPALIVES {
+                if let Err(e) = sqlx::raw_sql(set).execute(&mut *conn).await {
+                    tracing::warn!(
+                        error = %e,
+                        "could not shorten the run lock's keepalive ({set}): a lost host may \
+                         keep the lock until the server's TCP keepalive ends its session"
+                    );
+                }
+            }
+        }
         // Only a connection that holds the lock leaves the pool (a refused one goes back).
         Ok(got.then(|| RunLock::postgres(run_id, conn.detach())))
     }

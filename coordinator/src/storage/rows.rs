@@ -44,27 +44,83 @@ where
     for<'r> String: Decode<'r, R::Database> + Type<R::Database>,
     for<'a> &'a str: ColumnIndex<R>,
 {
-    let u = |c: &str| -> Result<u64> { Ok(r.try_get::<i64, _>(c)? as u64) };
-    Ok(EvaluationRecord {
+    let what = "evaluation";
+    let rec = EvaluationRecord {
         run_id: r.try_get("run_id")?,
-        iteration: u("iteration")?,
-        candidate: u("candidate")?,
+        iteration: count(r, what, "iteration")?,
+        candidate: count(r, what, "candidate")?,
         anatomy_hash: r.try_get("anatomy_hash")?,
-        budget: u("budget")?,
-        seed: u("seed")?,
+        budget: count(r, what, "budget")?,
+        // Any `u64` is a seed: stored as the `i64` of the same bits.
+        seed: r.try_get::<i64, _>("seed")? as u64,
         design: [r.try_get("d1")?, r.try_get("d2")?, r.try_get("d3")?],
-        rvdsa_sr: r.try_get("rvdsa_sr")?,
-        voxel_coverage: r.try_get("voxel_coverage")?,
-        left_rvdsa_sr: r.try_get("left_rvdsa_sr")?,
-        right_rvdsa_sr: r.try_get("right_rvdsa_sr")?,
-        left_voxel: r.try_get("left_voxel")?,
-        right_voxel: r.try_get("right_voxel")?,
+        rvdsa_sr: solid_angle(r, what, "rvdsa_sr")?,
+        voxel_coverage: fraction(r, what, "voxel_coverage")?,
+        left_rvdsa_sr: solid_angle(r, what, "left_rvdsa_sr")?,
+        right_rvdsa_sr: solid_angle(r, what, "right_rvdsa_sr")?,
+        left_voxel: fraction(r, what, "left_voxel")?,
+        right_voxel: fraction(r, what, "right_voxel")?,
         speculative: r.try_get("speculative")?,
         worker: r.try_get("worker")?,
         elapsed_s: r.try_get("elapsed_s")?,
         result: r.try_get("result")?,
         created_ms: r.try_get("created_ms")?,
-    })
+    };
+    if rec.design.iter().any(|d| !d.is_finite()) || rec.budget == 0 {
+        return Err(corrupt(
+            what,
+            format!("design {:?}, budget {}", rec.design, rec.budget),
+        ));
+    }
+    Ok(rec)
+}
+
+// What dexopt writes is validated first (`SubmittedResult`, the optimiser's state), so a value
+// outside these ranges was not written by it: reported as corrupt rather than fed to the
+// optimiser (an infinite score would be accepted, a negative count wrap to 2^64 - 1).
+
+fn corrupt(what: &str, detail: String) -> CoordinatorError {
+    CoordinatorError::Corrupt(format!("{what} row: {detail}"))
+}
+
+/// A non-negative integer column.
+fn count<R: Row>(r: &R, what: &str, c: &str) -> Result<u64>
+where
+    for<'r> i64: Decode<'r, R::Database> + Type<R::Database>,
+    for<'a> &'a str: ColumnIndex<R>,
+{
+    let v: i64 = r.try_get(c)?;
+    u64::try_from(v).map_err(|_| corrupt(what, format!("{c} {v} is negative")))
+}
+
+/// A finite real column within `lo ..= hi`.
+fn real<R: Row>(r: &R, what: &str, c: &str, lo: f64, hi: f64) -> Result<f64>
+where
+    for<'r> f64: Decode<'r, R::Database> + Type<R::Database>,
+    for<'a> &'a str: ColumnIndex<R>,
+{
+    let v: f64 = r.try_get(c)?;
+    if v.is_finite() && (lo..=hi).contains(&v) {
+        Ok(v)
+    } else {
+        Err(corrupt(what, format!("{c} {v} is not in [{lo}, {hi}]")))
+    }
+}
+
+fn solid_angle<R: Row>(r: &R, what: &str, c: &str) -> Result<f64>
+where
+    for<'r> f64: Decode<'r, R::Database> + Type<R::Database>,
+    for<'a> &'a str: ColumnIndex<R>,
+{
+    real(r, what, c, 0.0, 4.0 * std::f64::consts::PI + 1e-9)
+}
+
+fn fraction<R: Row>(r: &R, what: &str, c: &str) -> Result<f64>
+where
+    for<'r> f64: Decode<'r, R::Database> + Type<R::Database>,
+    for<'a> &'a str: ColumnIndex<R>,
+{
+    real(r, what, c, 0.0, 1.0)
 }
 
 pub fn iteration<R: Row>(r: &R) -> Result<IterationRecord>
@@ -75,24 +131,37 @@ where
     for<'r> String: Decode<'r, R::Database> + Type<R::Database>,
     for<'a> &'a str: ColumnIndex<R>,
 {
-    let f = |c: &str| -> Result<f64> { Ok(r.try_get::<f64, _>(c)?) };
+    let what = "iteration";
+    let f = |c: &str| real(r, what, c, f64::MIN, f64::MAX);
+    // An objective is a solid angle or a fraction; temperatures are not negative.
+    let objective = |c: &str| solid_angle(r, what, c);
+    let temperature = |c: &str| real(r, what, c, 0.0, f64::MAX);
     Ok(IterationRecord {
         run_id: r.try_get("run_id")?,
-        iteration: r.try_get::<i64, _>("iteration")? as u64,
+        iteration: count(r, what, "iteration")?,
         candidate: [f("c1")?, f("c2")?, f("c3")?],
-        objective: f("objective")?,
+        objective: objective("objective")?,
         accepted: r.try_get("accepted")?,
         current: [f("x1")?, f("x2")?, f("x3")?],
-        current_objective: f("current_objective")?,
+        current_objective: objective("current_objective")?,
         best: [f("b1")?, f("b2")?, f("b3")?],
-        best_objective: f("best_objective")?,
-        budget: r.try_get::<i64, _>("budget")? as u64,
-        temperature: f("temperature")?,
-        acceptance_temperature: f("acceptance_temperature")?,
+        best_objective: objective("best_objective")?,
+        budget: count(r, what, "budget")?,
+        temperature: temperature("temperature")?,
+        acceptance_temperature: temperature("acceptance_temperature")?,
         state: r.try_get("state")?,
         created_ms: r.try_get("created_ms")?,
     })
 }
+
+/// Postgres: the run lock's session ends within about 30 s of its peer going silent (10 s
+/// idle, then 3 probes 5 s apart; 30 s for unacknowledged data).
+pub const LOCK_KEEPALIVES: [&str; 4] = [
+    "SET tcp_keepalives_idle = 10",
+    "SET tcp_keepalives_interval = 5",
+    "SET tcp_keepalives_count = 3",
+    "SET tcp_user_timeout = 30000",
+];
 
 /// `?` placeholders to Postgres `$n`.
 pub fn dollar(sql: &str) -> String {
