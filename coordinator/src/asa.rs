@@ -333,6 +333,51 @@ mod tests {
         assert!(t[1] > t[0] && t[2] > t[0], "{t:?}");
     }
 
+    proptest::proptest! {
+        #![proptest_config(proptest::prelude::ProptestConfig::with_cases(24))]
+        /// A resume continues from the state stored after the last decision: a run whose
+        /// state goes through its JSON round trip after every iteration (a kill and resume
+        /// at each) makes the same decisions, bit for bit, as one that never stops, with and
+        /// without re-annealing and on objectives with flat stretches and ties.
+        #[test]
+        fn a_resume_at_every_iteration_follows_the_same_trajectory(
+            seed in 0u64..1_000_000,
+            reanneal in proptest::sample::select(vec![0u64, 1, 3, 7]),
+            shape in 0u32..3,
+        ) {
+            let asa = Asa::new(
+                AsaSettings {
+                    reanneal_interval: reanneal,
+                    anneal_iterations: 60,
+                    ..AsaSettings::default()
+                },
+                seed,
+            );
+            let f = |d: Design| match shape {
+                0 => (d.d1 * 0.02 + d.d2 * 0.01).sin().abs(),
+                1 => if d.d3 > 25.0 { 0.5 } else { 0.25 },
+                _ => ((d.d1 - 20.0).powi(2) + (d.d2 - 30.0).powi(2)) * 1e-4,
+            };
+            let x0 = asa.initial();
+            let mut plain = asa.initial_state(x0, f(x0));
+            let mut resumed = plain.clone();
+            for i in 1..=120 {
+                let c = asa.candidate(&plain, i);
+                let back: AsaState =
+                    serde_json::from_str(&serde_json::to_string(&resumed).unwrap()).unwrap();
+                let c_resumed = asa.candidate(&back, i);
+                proptest::prop_assert_eq!(
+                    c.to_array().map(f64::to_bits),
+                    c_resumed.to_array().map(f64::to_bits),
+                    "seed {} iteration {}", seed, i
+                );
+                plain = asa.decide(&plain, i, c, f(c)).0;
+                resumed = asa.decide(&back, i, c_resumed, f(c_resumed)).0;
+                proptest::prop_assert_eq!(&plain, &resumed, "seed {} iteration {}", seed, i);
+            }
+        }
+    }
+
     /// A re-anneal whose temperature underflowed keeps a finite offset, so the state
     /// survives its JSON round trip (an infinite one was stored as `null`: no resume).
     #[test]
