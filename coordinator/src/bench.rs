@@ -48,7 +48,7 @@ fn fake_result(worker_id: &str, job: &JobSpec) -> pb::SubmitRequest {
         voxel_coverage: v / 4.0,
         ..Default::default()
     };
-    pb::SubmitRequest {
+    let mut req = pb::SubmitRequest {
         worker_id: worker_id.to_string(),
         job_id: job.job_id.clone(),
         design: Some(dexopt_worker::convert::design_to(&job.request.design)),
@@ -59,8 +59,10 @@ fn fake_result(worker_id: &str, job: &JobSpec) -> pb::SubmitRequest {
         voxel_coverage: (l + r) / 8.0,
         arms: vec![arm("left", l), arm("right", r)],
         elapsed_s: 0.0,
-        result_json: "{}".into(),
-    }
+        result_json: String::new(),
+    };
+    req.result_json = dexopt_worker::convert::result_echo(&req);
+    req
 }
 
 /// The longest coordinator bench, seconds (a day).

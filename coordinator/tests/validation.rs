@@ -184,8 +184,10 @@ async fn bad_and_unauthenticated_requests_are_refused() {
             },
         ],
         elapsed_s: 1.0,
-        result_json: "{}".into(),
+        result_json: String::new(),
     };
+    let mut good = good;
+    good.result_json = dexopt_worker::convert::result_echo(&good);
     type Mutation = Box<dyn Fn(&mut pb::SubmitRequest)>;
     let late_job = hub.job_id(99, 0, &"0".repeat(48));
     let foreign_job = dexopt_coordinator::hub::job_id("r000000000000", 0, 0, &key);
@@ -202,6 +204,23 @@ async fn bad_and_unauthenticated_requests_are_refused() {
         ),
         (
             Box::new(|r| r.result_json = String::new()),
+            Code::InvalidArgument,
+        ),
+        // The audit record must repeat the submission (the other variants keep it in step).
+        (
+            Box::new(|r| r.result_json = "{}".into()),
+            Code::InvalidArgument,
+        ),
+        (
+            Box::new(|r| {
+                r.result_json = r
+                    .result_json
+                    .replace("\"rvdsa_sr\":0.5", "\"rvdsa_sr\":0.55")
+            }),
+            Code::InvalidArgument,
+        ),
+        (
+            Box::new(|r| r.result_json = r.result_json.replace("\"budget\":100", "\"budget\":99")),
             Code::InvalidArgument,
         ),
         (
@@ -272,6 +291,11 @@ async fn bad_and_unauthenticated_requests_are_refused() {
     for (i, (mutate, want)) in variants.iter().enumerate() {
         let mut r = good.clone();
         mutate(&mut r);
+        // A variant of another field carries a matching audit record, so that it meets the
+        // check it is about, not this one.
+        if r.result_json == good.result_json {
+            r.result_json = dexopt_worker::convert::result_echo(&r);
+        }
         let got = c.submit_result(r).await.unwrap_err().code();
         assert_eq!(got, *want, "variant {i}");
     }
@@ -305,6 +329,7 @@ async fn bad_and_unauthenticated_requests_are_refused() {
     let mut other = good.clone();
     other.rvdsa_sr = 0.55;
     other.arms[0].rvdsa_sr = 0.5;
+    other.result_json = dexopt_worker::convert::result_echo(&other);
     assert_eq!(
         c.submit_result(other).await.unwrap_err().code(),
         Code::FailedPrecondition

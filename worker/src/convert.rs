@@ -255,9 +255,7 @@ impl TryFrom<pb::SubmitRequest> for SubmittedResult {
         }
         // Stored for audit and exported parsed (`runs export --results`): one row that is not
         // a JSON object would fail the whole export.
-        if !r.result_json.trim_start().starts_with('{')
-            || serde_json::from_str::<serde::de::IgnoredAny>(&r.result_json).is_err()
-        {
+        if !r.result_json.trim_start().starts_with('{') {
             return Err(invalid("result_json", "is not a JSON object"));
         }
         // Postgres text cannot hold NUL (SQLite can): refused here, so both backends store
@@ -270,6 +268,23 @@ impl TryFrom<pb::SubmitRequest> for SubmittedResult {
             if v.contains('\0') {
                 return Err(invalid(field, "contains a NUL character"));
             }
+        }
+        // The audit record must describe the row it is stored with: what it says of the job
+        // and the scores is the submission's, to the bit (a worker writes both from one
+        // evaluation, so anything else is a broken worker).
+        let echo: Echo = serde_json::from_str(&r.result_json)
+            .map_err(|e| invalid("result_json", format!("is not an evaluation summary: {e}")))?;
+        let same = echo.design.map(f64::to_bits) == design.to_array().map(f64::to_bits)
+            && echo.anatomy_hash == r.anatomy_hash
+            && echo.budget == r.budget
+            && echo.seed == r.seed
+            && echo.rvdsa_sr == rvdsa_sr
+            && echo.voxel_coverage == voxel_coverage;
+        if !same {
+            return Err(invalid(
+                "result_json",
+                "does not match the submission's design, anatomy, budget, seed or scores",
+            ));
         }
         Ok(Self {
             worker_id: r.worker_id,
@@ -315,6 +330,32 @@ pub fn submit_request(worker_id: &str, job: &JobSpec, ev: &Evaluation) -> pb::Su
         elapsed_s: ev.elapsed_s,
         result_json: serde_json::to_string(&Summary::of(ev)).unwrap_or_default(),
     }
+}
+
+/// What a submission's `result_json` must repeat of the submission itself.
+#[derive(serde::Deserialize)]
+struct Echo {
+    design: [f64; 3],
+    anatomy_hash: String,
+    budget: u64,
+    seed: u64,
+    rvdsa_sr: f64,
+    voxel_coverage: f64,
+}
+
+/// The smallest `result_json` a submission can carry: the fields it must repeat (for tools
+/// and tests that submit without a full evaluation).
+pub fn result_echo(r: &pb::SubmitRequest) -> String {
+    let d = r.design.as_ref().map_or([0.0; 3], |d| [d.d1, d.d2, d.d3]);
+    serde_json::json!({
+        "design": d,
+        "anatomy_hash": r.anatomy_hash,
+        "budget": r.budget,
+        "seed": r.seed,
+        "rvdsa_sr": r.rvdsa_sr,
+        "voxel_coverage": r.voxel_coverage,
+    })
+    .to_string()
 }
 
 /// What of an evaluation is stored for audit: everything but the per-triangle maps.
@@ -372,7 +413,7 @@ mod tests {
             voxel_coverage: 0.25,
             ..Default::default()
         };
-        pb::SubmitRequest {
+        let mut r = pb::SubmitRequest {
             worker_id: "w".into(),
             job_id: "j".into(),
             design: Some(pb::Design {
@@ -387,8 +428,10 @@ mod tests {
             voxel_coverage: 0.25,
             arms: vec![arm("left"), arm("right")],
             elapsed_s: 0.0,
-            result_json: "{}".into(),
-        }
+            result_json: String::new(),
+        };
+        r.result_json = result_echo(&r);
+        r
     }
 
     #[test]
@@ -397,7 +440,7 @@ mod tests {
         let cases: [fn(&mut pb::SubmitRequest); 3] = [
             |r| r.worker_id = "w\0".into(),
             |r| r.job_id = "j\0x".into(),
-            |r| r.result_json = "{\"a\":\"\0\"}".into(),
+            |r| r.result_json = r.result_json.replacen('{', "{\"a\":\"\0\",", 1),
         ];
         for (case, field) in cases.iter().zip(["worker_id", "job_id", "result_json"]) {
             let mut r = request();
@@ -417,6 +460,7 @@ mod tests {
         for a in &mut q.arms {
             (a.rvdsa_sr, a.voxel_coverage) = (-0.0, -0.0);
         }
+        q.result_json = result_echo(&q);
         let r = SubmittedResult::try_from(q).unwrap();
         for v in [
             r.rvdsa_sr,

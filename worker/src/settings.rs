@@ -170,13 +170,16 @@ impl Default for PlannerSettings {
 
 impl PlannerSettings {
     /// The paper's Algorithm 1 exactly: sequential, one step per goal-directed sample, `alpha =
-    /// 0.01` for both steps.
+    /// 0.01` for both steps, and every new node's neighbour edges tried (no shortcut for a step
+    /// linked into the start component; it changed no score here, e.g. synthetic-0 and -2 at
+    /// 2e4 nodes per arm, but "exactly" should not rest on that).
     pub fn paper() -> Self {
         Self {
             batch_size: 1,
             walk_length: 1,
             alpha_ik: 0.01,
             alpha_null: 0.01,
+            connect_linked_walks: true,
             ..Self::default()
         }
     }
