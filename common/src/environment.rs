@@ -3,7 +3,7 @@
 
 use nalgebra::Vector3;
 
-use crate::anatomy::Anatomy;
+use crate::anatomy::{Anatomy, PreprocessSettings};
 use crate::collision::ClearanceGrid;
 use crate::coverage::{Cell, NO_CELL, cell};
 use crate::icosphere::icosphere;
@@ -19,6 +19,9 @@ pub struct Environment {
     pub goals: Vec<Vector3<f64>>,
     /// Goal voxel indices in the source label volume, in goal-id order.
     pub goal_voxels: Vec<[u32; 3]>,
+    /// How the anatomy was preprocessed: its crop holds only what a robot of at most
+    /// `reach` can touch ([`PreprocessSettings::admits`]).
+    pub preprocess: PreprocessSettings,
     /// Dense goal-id lookup over the goals' bounding box in crop indices.
     box_lo: [i64; 3],
     box_dims: [usize; 3],
@@ -77,6 +80,7 @@ impl Environment {
             clearance,
             goals,
             goal_voxels: anatomy.goals.clone(),
+            preprocess: anatomy.settings,
             box_lo: lo,
             box_dims: dims,
             box_ids: ids,

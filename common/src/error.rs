@@ -83,6 +83,10 @@ pub enum ModelError {
     Blob { reason: String },
     #[error("cannot write {path}: {reason}")]
     Write { path: PathBuf, reason: String },
+    #[error("invalid robot model: {reason}")]
+    Robot { reason: String },
+    #[error("invalid robot file {path}: {reason}")]
+    RobotFile { path: PathBuf, reason: String },
 }
 
 impl ModelError {

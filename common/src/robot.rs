@@ -169,7 +169,155 @@ impl Default for RobotModel {
     }
 }
 
+/// The most curvature accepted, 1/mm (a bending radius below 1 mm is no tube).
+pub const MAX_CURVATURE: f64 = 1.0;
+/// The largest tube radius accepted, mm (a colonoscope's working channel is a few mm).
+pub const MAX_TUBE_RADIUS: f64 = 10.0;
+/// The farthest working-channel centre from the scope axis accepted, mm.
+pub const MAX_CHANNEL_OFFSET: f64 = 50.0;
+/// The longest insertion range accepted, mm.
+pub const MAX_INSERTION: f64 = 500.0;
+
+impl ArmParams {
+    /// Checks one arm's parameters; the message names the field.
+    pub fn validate(&self, arm: Arm) -> std::result::Result<(), String> {
+        let within = |name: &str, v: f64, max: f64| {
+            if v.is_finite() && v > 0.0 && v <= max {
+                Ok(())
+            } else {
+                Err(format!("{arm}.{name} = {v} must be in (0, {max}]"))
+            }
+        };
+        within(
+            "outer_curvature_max",
+            self.outer_curvature_max,
+            MAX_CURVATURE,
+        )?;
+        within(
+            "inner_curvature_max",
+            self.inner_curvature_max,
+            MAX_CURVATURE,
+        )?;
+        within("outer_radius", self.outer_radius, MAX_TUBE_RADIUS)?;
+        within("inner_radius", self.inner_radius, MAX_TUBE_RADIUS)?;
+        if self.inner_radius > self.outer_radius {
+            return Err(format!(
+                "{arm}.inner_radius = {} exceeds {arm}.outer_radius = {}: the inner tube runs \
+                 inside the outer one",
+                self.inner_radius, self.outer_radius
+            ));
+        }
+        for (i, c) in self.channel.iter().enumerate() {
+            if !c.is_finite() || c.abs() > MAX_CHANNEL_OFFSET {
+                return Err(format!(
+                    "{arm}.channel[{i}] = {c} must be a number in [-{MAX_CHANNEL_OFFSET}, \
+                     {MAX_CHANNEL_OFFSET}] mm"
+                ));
+            }
+        }
+        Ok(())
+    }
+}
+
+/// A robot file (`--robot FILE.toml`): any of the model's values; the rest keep the SPEC
+/// defaults, arm by arm.
+#[derive(Debug, Default, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct RobotFile {
+    insertion_max: Option<f64>,
+    left: Option<ArmFile>,
+    right: Option<ArmFile>,
+}
+
+#[derive(Debug, Default, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct ArmFile {
+    outer_curvature_max: Option<f64>,
+    inner_curvature_max: Option<f64>,
+    outer_radius: Option<f64>,
+    inner_radius: Option<f64>,
+    channel: Option<[f64; 2]>,
+}
+
+impl ArmFile {
+    fn apply(self, p: &mut ArmParams) {
+        let set = |to: &mut f64, v: Option<f64>| {
+            if let Some(v) = v {
+                *to = v;
+            }
+        };
+        set(&mut p.outer_curvature_max, self.outer_curvature_max);
+        set(&mut p.inner_curvature_max, self.inner_curvature_max);
+        set(&mut p.outer_radius, self.outer_radius);
+        set(&mut p.inner_radius, self.inner_radius);
+        if let Some(c) = self.channel {
+            p.channel = c;
+        }
+    }
+}
+
 impl RobotModel {
+    /// Whether this is the SPEC's robot (stored run settings leave that one out, so runs made
+    /// before the robot was a setting keep their identity).
+    pub fn is_default(&self) -> bool {
+        *self == Self::default()
+    }
+
+    /// Checks every value; the message names the field.
+    pub fn validate(&self) -> std::result::Result<(), String> {
+        self.left.validate(Arm::Left)?;
+        self.right.validate(Arm::Right)?;
+        let m = self.insertion_max;
+        if !(m.is_finite() && m > 0.0 && m <= MAX_INSERTION) {
+            return Err(format!(
+                "insertion_max = {m} must be in (0, {MAX_INSERTION}] mm"
+            ));
+        }
+        Ok(())
+    }
+
+    /// Parses a robot file (TOML: `insertion_max`, and `[left]` / `[right]` tables with
+    /// `outer_curvature_max`, `inner_curvature_max`, `outer_radius`, `inner_radius`,
+    /// `channel = [x, y]`; lengths in mm, curvatures in 1/mm); what it leaves out keeps the
+    /// SPEC default.
+    pub fn from_toml(text: &str) -> std::result::Result<Self, String> {
+        let f: RobotFile = toml::from_str(text).map_err(|e| {
+            e.to_string()
+                .split_whitespace()
+                .collect::<Vec<_>>()
+                .join(" ")
+        })?;
+        let mut m = Self::default();
+        if let Some(v) = f.insertion_max {
+            m.insertion_max = v;
+        }
+        if let Some(a) = f.left {
+            a.apply(&mut m.left);
+        }
+        if let Some(a) = f.right {
+            a.apply(&mut m.right);
+        }
+        m.validate()?;
+        Ok(m)
+    }
+
+    /// Reads a robot file (see [`Self::from_toml`]).
+    pub fn load(path: &std::path::Path) -> Result<Self> {
+        let text = std::fs::read_to_string(path).map_err(|e| ModelError::io(path, e))?;
+        Self::from_toml(&text).map_err(|reason| ModelError::RobotFile {
+            path: path.to_path_buf(),
+            reason,
+        })
+    }
+
+    /// The largest tube radius of either arm.
+    pub fn max_tube_radius(&self) -> f64 {
+        [self.left, self.right]
+            .iter()
+            .map(|a| a.outer_radius.max(a.inner_radius))
+            .fold(0.0, f64::max)
+    }
+
     pub fn arm(&self, arm: Arm) -> &ArmParams {
         match arm {
             Arm::Left => &self.left,
@@ -275,6 +423,56 @@ pub fn wrap_angle(a: f64) -> f64 {
 mod tests {
     use super::*;
     use proptest::prelude::*;
+
+    /// A robot file sets what it names and leaves the rest at the SPEC's values, arm by arm;
+    /// every value is checked, and the message names the field.
+    #[test]
+    fn robot_files_override_the_spec_robot_field_by_field() {
+        assert_eq!(RobotModel::from_toml("").unwrap(), RobotModel::default());
+        assert!(RobotModel::default().is_default());
+        assert!(RobotModel::default().validate().is_ok());
+        let m = RobotModel::from_toml(
+            "insertion_max = 30\n[right]\ninner_radius = 0.9\nchannel = [4.0, -1.0]\n",
+        )
+        .unwrap();
+        assert_eq!(m.insertion_max, 30.0);
+        assert_eq!(m.left, ArmParams::default_for(Arm::Left));
+        let d = ArmParams::default_for(Arm::Right);
+        assert_eq!(
+            m.right,
+            ArmParams {
+                inner_radius: 0.9,
+                channel: [4.0, -1.0],
+                ..d
+            }
+        );
+        assert!(!m.is_default());
+        assert_eq!(m.max_tube_radius(), 3.298 / 2.0);
+        for (text, want) in [
+            ("insertion_max = 0", "insertion_max"),
+            ("insertion_max = nan", "insertion_max"),
+            ("[left]\nouter_radius = -1", "left.outer_radius"),
+            ("[left]\nouter_radius = inf", "left.outer_radius"),
+            (
+                "[right]\nouter_curvature_max = 2",
+                "right.outer_curvature_max",
+            ),
+            (
+                "[right]\ninner_curvature_max = 0",
+                "right.inner_curvature_max",
+            ),
+            ("[left]\ninner_radius = 2", "inner tube runs inside"),
+            ("[left]\nchannel = [60, 0]", "left.channel[0]"),
+            ("[left]\nchannel = [0, nan]", "left.channel[1]"),
+            ("[left]\nradius = 1", "unknown field"),
+            ("curvature = 1", "unknown field"),
+            ("[left]\nchannel = [1]", "channel"),
+        ] {
+            let e = RobotModel::from_toml(text).unwrap_err();
+            assert!(e.contains(want), "{text:?}: {e}");
+            assert!(!e.contains('\n'), "one line: {e:?}");
+        }
+    }
 
     #[test]
     fn design_validation() {

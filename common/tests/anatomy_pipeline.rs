@@ -461,3 +461,34 @@ fn preprocessing_settings_are_validated() {
         Err(ModelError::Preprocess { .. })
     ));
 }
+
+/// An anatomy holds only what a robot of its preprocessing's reach and tube radii can touch:
+/// a robot that reaches farther, or a wider tube than the crop margin, is refused with the
+/// setting to change, and one within both is admitted.
+#[test]
+fn an_anatomy_admits_only_robots_it_was_preprocessed_for() {
+    let s = PreprocessSettings::default();
+    let spec = RobotModel::default();
+    assert!(s.admits(&spec).is_ok());
+    let mut slim = spec;
+    slim.left.inner_radius = 1.0;
+    slim.insertion_max = 20.0;
+    assert!(s.admits(&slim).is_ok(), "a thinner robot fits");
+    let mut wide = spec;
+    wide.left.channel = [-5.0, 0.0];
+    let e = s.admits(&wide).unwrap_err();
+    assert!(
+        e.contains("reaches 155 mm") && e.contains("reach = 155"),
+        "{e}"
+    );
+    let mut fat = spec;
+    fat.right.outer_radius = 9.0;
+    let e = PreprocessSettings {
+        crop_margin: 5.0,
+        ..s
+    }
+    .admits(&fat)
+    .unwrap_err();
+    assert!(e.contains("crop_margin = 9"), "{e}");
+    assert!(s.admits(&fat).is_ok(), "the default margin is 10 mm");
+}

@@ -99,6 +99,7 @@ pub async fn run(cfg: &CoordinatorBench) -> Result<BenchReport> {
         objective: Objective::Rvdsa,
         asa: AsaSettings::default(),
         evaluator: dexopt_worker::EVALUATOR_REVISION,
+        robot: Default::default(),
     };
     let run_name = format!("bench-{}", crate::local::random_token());
     let (hub, events) = open_run(&*store, &run_name, settings, blobs, Timing::default()).await?;

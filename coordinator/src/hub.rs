@@ -232,6 +232,7 @@ impl Hub {
                 planner: self.settings.planner,
                 objective: self.settings.objective,
             },
+            robot: self.settings.robot,
         }
     }
 

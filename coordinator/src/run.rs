@@ -82,10 +82,25 @@ impl Timing {
 
 /// Loads anatomies by name (synthetic-N, manifests, blobs) into `(RunAnatomy, blob)`.
 pub fn resolve_anatomies(names: &[String]) -> Result<Vec<(RunAnatomy, Vec<u8>)>> {
+    resolve_anatomies_for(names, &dexopt_common::robot::RobotModel::default())
+}
+
+/// [`resolve_anatomies`] for a run of `robot`: each anatomy must have been preprocessed for
+/// a robot of its reach and tube radii (see `PreprocessSettings::admits`).
+pub fn resolve_anatomies_for(
+    names: &[String],
+    robot: &dexopt_common::robot::RobotModel,
+) -> Result<Vec<(RunAnatomy, Vec<u8>)>> {
     names
         .iter()
         .map(|n| {
             let a = anatomy::load(n)?;
+            a.settings
+                .admits(robot)
+                .map_err(|reason| CoordinatorError::InvalidSetting {
+                    field: "robot",
+                    reason: format!("{reason} (anatomy '{n}')"),
+                })?;
             Ok((
                 RunAnatomy {
                     name: n.clone(),

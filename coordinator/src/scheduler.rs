@@ -492,6 +492,7 @@ mod tests {
                 planner: PlannerSettings::default(),
                 objective: Objective::Rvdsa,
             },
+            robot: Default::default(),
         }
     }
 

@@ -110,6 +110,13 @@ pub struct RunSettings {
     /// mixing two evaluators' scores (runs stored before the field existed read as 0).
     #[serde(default)]
     pub evaluator: u32,
+    /// The robot the designs are for. The SPEC's is left out of the stored settings, so a
+    /// run stored before the robot was a setting keeps its identity (and job ids).
+    #[serde(
+        default,
+        skip_serializing_if = "dexopt_common::robot::RobotModel::is_default"
+    )]
+    pub robot: dexopt_common::robot::RobotModel,
 }
 
 impl RunSettings {
@@ -122,6 +129,9 @@ impl RunSettings {
         };
         if self.anatomies.is_empty() {
             return bad("anatomies", "at least one anatomy is needed");
+        }
+        if let Err(reason) = self.robot.validate() {
+            return bad("robot", &reason);
         }
         if self.evaluator != dexopt_worker::EVALUATOR_REVISION {
             return Err(CoordinatorError::InvalidSetting {
@@ -208,8 +218,15 @@ impl RunSettings {
     /// its path (`planner.strategy: stored "combined", requested "random-only"`), so that a
     /// refused resume says what to change rather than printing two whole settings.
     pub fn conflict(&self, other: &RunSettings) -> Option<String> {
-        let a = serde_json::to_value(self.identity()).ok()?;
-        let b = serde_json::to_value(other.identity()).ok()?;
+        // The robot in full on both sides (the SPEC's is left out of stored settings), so a
+        // difference is named down to its field.
+        let full = |s: &RunSettings| {
+            let mut v = serde_json::to_value(s.identity()).ok()?;
+            v.as_object_mut()?
+                .insert("robot".into(), serde_json::to_value(s.robot).ok()?);
+            Some(v)
+        };
+        let (a, b) = (full(self)?, full(other)?);
         if a == b {
             return None;
         }
@@ -276,6 +293,7 @@ mod tests {
             objective: Objective::Rvdsa,
             asa: AsaSettings::default(),
             evaluator: dexopt_worker::EVALUATOR_REVISION,
+            robot: Default::default(),
         }
     }
 
@@ -320,6 +338,40 @@ mod tests {
         let d = a.conflict(&c).unwrap();
         assert!(d.starts_with("anatomies: stored [{"), "{d}");
         assert!(!d.contains("planner"), "{d}");
+    }
+
+    /// The SPEC's robot is left out of the stored settings (runs stored before it was a
+    /// setting keep their identity and job ids); another is stored, read back and, when it
+    /// differs on resume, named field by field.
+    #[test]
+    fn the_robot_is_stored_only_when_it_is_not_the_specs() {
+        let a = settings(&[("a", "h1")]);
+        let json = serde_json::to_string(&a).unwrap();
+        assert!(!json.contains("robot"), "{json}");
+        let back: RunSettings = serde_json::from_str(&json).unwrap();
+        assert_eq!(back, a);
+        let mut b = a.clone();
+        b.robot.right.inner_radius = 0.9;
+        let json = serde_json::to_string(&b).unwrap();
+        assert!(json.contains("\"robot\""), "{json}");
+        assert_eq!(serde_json::from_str::<RunSettings>(&json).unwrap(), b);
+        assert_eq!(
+            a.conflict(&b).unwrap(),
+            "robot.right.inner_radius: stored 1.0205, requested 0.9"
+        );
+        let mut c = b.clone();
+        c.robot.insertion_max = 20.0;
+        assert_eq!(
+            b.conflict(&c).unwrap(),
+            "robot.insertion_max: stored 28.0, requested 20.0"
+        );
+        c.robot.left.outer_radius = f64::NAN;
+        assert!(
+            c.validate()
+                .unwrap_err()
+                .to_string()
+                .contains("left.outer_radius")
+        );
     }
 
     /// Two names for one anatomy would make two jobs per candidate that one result fills.

@@ -621,3 +621,116 @@ fn bench_evaluate_rejects_a_bad_throughput_budget_before_running() {
         assert!(err.contains("throughput-budget"), "{args:?}: {err}");
     }
 }
+
+/// `--robot FILE` sets the robot of `fk`, `evaluate` and `optimize`: another robot moves the
+/// tip and the score, is reported with the evaluation and stored with the run (the SPEC's
+/// robot is neither), a resume with another robot is refused naming the field, and a bad file
+/// or a robot the anatomy was not preprocessed for is a one-line error.
+#[test]
+fn robot_files_set_the_robot_everywhere() {
+    let dir = tmp("robot");
+    let slim = dir.join("slim.toml");
+    std::fs::write(&slim, "insertion_max = 24\n[right]\ninner_radius = 0.9\n").unwrap();
+    let slim = slim.to_str().unwrap();
+    let tip = |extra: &[&str]| {
+        let mut args = vec![
+            "fk",
+            "--arm",
+            "right",
+            "--design",
+            "20,30,40",
+            "--q",
+            "24,0,0,30,0,0",
+        ];
+        args.extend_from_slice(extra);
+        let (code, out, err) = dexopt(&args);
+        assert_eq!(code, 0, "{err}");
+        serde_json::from_str::<serde_json::Value>(&out).unwrap()["tip"].clone()
+    };
+    // q1 = 24 retracts the outer pair fully only when the insertion range is 24 mm.
+    assert_ne!(tip(&[]), tip(&["--robot", slim]));
+    let eval = |extra: &[&str]| {
+        let mut args = vec![
+            "evaluate",
+            "--design",
+            "20,20,30",
+            "--anatomy",
+            "synthetic-1",
+            "--budget",
+            "2000",
+            "--json",
+        ];
+        args.extend_from_slice(extra);
+        dexopt(&args)
+    };
+    let (code, out, err) = eval(&[]);
+    assert_eq!(code, 0, "{err}");
+    let spec: serde_json::Value = serde_json::from_str(&out).unwrap();
+    assert!(spec.get("robot").is_none());
+    let (code, out, err) = eval(&["--robot", slim]);
+    assert_eq!(code, 0, "{err}");
+    let other: serde_json::Value = serde_json::from_str(&out).unwrap();
+    assert_eq!(other["robot"]["insertion_max"], 24.0);
+    assert_eq!(other["robot"]["right"]["inner_radius"], 0.9);
+    assert_ne!(other["rvdsa_sr"], spec["rvdsa_sr"]);
+    // Bad files, and a robot that reaches past the anatomy's crop.
+    let far = dir.join("far.toml");
+    std::fs::write(&far, "[left]\nchannel = [-6, 0]\n").unwrap();
+    let bad = dir.join("bad.toml");
+    std::fs::write(&bad, "[left]\nouter_radius = -1\n").unwrap();
+    let typo = dir.join("typo.toml");
+    std::fs::write(&typo, "[left]\nouter_radus = 1\n").unwrap();
+    for (file, want) in [
+        (far.to_str().unwrap(), "reach = 156"),
+        (bad.to_str().unwrap(), "left.outer_radius"),
+        (typo.to_str().unwrap(), "unknown field"),
+        ("/nonexistent/robot.toml", "cannot read"),
+    ] {
+        let (code, out, err) = eval(&["--robot", file]);
+        assert_ne!(code, 0, "{file}");
+        assert!(out.is_empty() && err.contains(want), "{file}: {err}");
+        assert_eq!(err.trim().lines().count(), 1, "{file}: {err}");
+    }
+    // Stored with the run; a resume with another robot is refused and names the field.
+    let db = dir.join("robot.db");
+    let db = db.to_str().unwrap();
+    let optimize = |extra: &[&str]| {
+        let mut args = vec![
+            "optimize",
+            "--db",
+            db,
+            "--run",
+            "slim",
+            "--anatomies",
+            "synthetic-1",
+            "--iterations",
+            "1",
+            "--initial-budget",
+            "200",
+            "--budget-step",
+            "0",
+            "--batch-size",
+            "16",
+            "--local-workers",
+            "1",
+            "--quiet",
+        ];
+        args.extend_from_slice(extra);
+        dexopt(&args)
+    };
+    let (code, _, err) = optimize(&["--robot", slim]);
+    assert_eq!(code, 0, "{err}");
+    let (code, out, err) = dexopt(&["runs", "export", "slim", "--db", db, "--json"]);
+    assert_eq!(code, 0, "{err}");
+    let v: serde_json::Value = serde_json::from_str(&out).unwrap();
+    assert_eq!(v["summary"]["settings"]["robot"]["insertion_max"], 24.0);
+    let (code, _, err) = optimize(&[]);
+    assert_ne!(code, 0);
+    assert!(
+        err.contains("robot.insertion_max: stored 24.0, requested 28.0"),
+        "{err}"
+    );
+    let (code, _, err) = optimize(&["--robot", far.to_str().unwrap()]);
+    assert_ne!(code, 0);
+    assert!(err.contains("reach = 156"), "{err}");
+}

@@ -56,9 +56,21 @@ fn settings_with(iterations: u64, initial_budget: u64, seed: u64) -> (RunSetting
                 ..AsaSettings::default()
             },
             evaluator: dexopt_worker::EVALUATOR_REVISION,
+            robot: robot(),
         },
         blobs,
     )
+}
+
+/// Not the SPEC's robot (slimmer inner tubes, a shorter insertion range), so that every
+/// cluster test proves the robot reaches the workers: the sequential reference evaluates with
+/// it directly, and a worker that scored the SPEC's robot would leave its trajectory.
+fn robot() -> RobotModel {
+    let mut r = RobotModel::default();
+    r.left.inner_radius = 1.0;
+    r.right.inner_radius = 0.9;
+    r.insertion_max = 24.0;
+    r
 }
 
 /// The run's anatomies, prepared.
@@ -85,15 +97,7 @@ fn evaluate_in(
         planner: s.planner,
         objective: s.objective,
     };
-    evaluate(
-        env,
-        &RobotModel::default(),
-        &req,
-        &EvalOptions::default(),
-        pool,
-        None,
-    )
-    .unwrap()
+    evaluate(env, &s.robot, &req, &EvalOptions::default(), pool, None).unwrap()
 }
 
 /// Settings whose first job is long: a seed whose initial design does not collide at its start

@@ -40,6 +40,7 @@ async fn a_run_over_tls() {
         objective: Objective::Rvdsa,
         asa: AsaSettings::default(),
         evaluator: dexopt_worker::EVALUATOR_REVISION,
+        robot: Default::default(),
     };
     let (hub, events) = open_run(&*store, "tls", settings, blobs, Timing::default())
         .await

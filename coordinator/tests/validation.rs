@@ -35,6 +35,7 @@ async fn bad_and_unauthenticated_requests_are_refused() {
         objective: Objective::Rvdsa,
         asa: AsaSettings::default(),
         evaluator: dexopt_worker::EVALUATOR_REVISION,
+        robot: Default::default(),
     };
     let (hub, mut events) = open_run(&*store, "v", settings, blobs, Timing::default())
         .await

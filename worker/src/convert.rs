@@ -2,7 +2,7 @@
 //! A missing or bad field becomes `Status::invalid_argument` naming the field; nothing here
 //! panics on input.
 
-use dexopt_common::robot::{Arm, Design};
+use dexopt_common::robot::{Arm, ArmParams, Design, RobotModel};
 use dexopt_proto::v1 as pb;
 use tonic::Status;
 
@@ -95,6 +95,50 @@ pub struct JobSpec {
     pub candidate: u64,
     pub anatomy_hash: String,
     pub request: EvalRequest,
+    /// The robot the design is evaluated for (the run's).
+    pub robot: RobotModel,
+}
+
+/// A robot from the contract: absent means the SPEC's; present, both arms are needed and
+/// every value is validated.
+pub fn robot_from(r: Option<&pb::RobotModel>) -> Result<RobotModel, Status> {
+    let Some(r) = r else {
+        return Ok(RobotModel::default());
+    };
+    let arm = |field: &'static str, a: Option<&pb::ArmModel>| {
+        let a = a.ok_or_else(|| invalid(field, "missing"))?;
+        Ok::<_, Status>(ArmParams {
+            outer_curvature_max: a.outer_curvature_max,
+            inner_curvature_max: a.inner_curvature_max,
+            outer_radius: a.outer_radius,
+            inner_radius: a.inner_radius,
+            channel: [a.channel_x, a.channel_y],
+        })
+    };
+    let m = RobotModel {
+        left: arm("robot.left", r.left.as_ref())?,
+        right: arm("robot.right", r.right.as_ref())?,
+        insertion_max: r.insertion_max,
+    };
+    m.validate().map_err(|e| invalid("robot", e))?;
+    Ok(m)
+}
+
+/// A robot for the contract: the SPEC's is sent as absent (as before robots were settings).
+pub fn robot_to(m: &RobotModel) -> Option<pb::RobotModel> {
+    let arm = |a: &ArmParams| pb::ArmModel {
+        outer_curvature_max: a.outer_curvature_max,
+        inner_curvature_max: a.inner_curvature_max,
+        outer_radius: a.outer_radius,
+        inner_radius: a.inner_radius,
+        channel_x: a.channel[0],
+        channel_y: a.channel[1],
+    };
+    (!m.is_default()).then(|| pb::RobotModel {
+        left: Some(arm(&m.left)),
+        right: Some(arm(&m.right)),
+        insertion_max: m.insertion_max,
+    })
 }
 
 impl TryFrom<pb::Job> for JobSpec {
@@ -120,6 +164,7 @@ impl TryFrom<pb::Job> for JobSpec {
                 .map_err(|e| invalid("objective", e))?,
         };
         request.validate().map_err(|e| invalid("job", e))?;
+        let robot = robot_from(j.robot.as_ref())?;
         Ok(Self {
             job_id: j.job_id,
             run: j.run,
@@ -127,6 +172,7 @@ impl TryFrom<pb::Job> for JobSpec {
             candidate: j.candidate,
             anatomy_hash: j.anatomy_hash,
             request,
+            robot,
         })
     }
 }
@@ -144,6 +190,7 @@ impl From<&JobSpec> for pb::Job {
             seed: j.request.seed,
             planner: Some((&j.request.planner).into()),
             objective: j.request.objective.to_string(),
+            robot: robot_to(&j.robot),
         }
     }
 }
@@ -432,6 +479,37 @@ mod tests {
         };
         r.result_json = result_echo(&r);
         r
+    }
+
+    /// The SPEC's robot travels as an absent field (jobs as before); any other round-trips
+    /// exactly, and a job's robot with a missing arm or a bad value is `InvalidArgument`.
+    #[test]
+    fn robots_round_trip_through_the_contract() {
+        let spec = RobotModel::default();
+        assert!(robot_to(&spec).is_none());
+        assert_eq!(robot_from(None).unwrap(), spec);
+        let mut m = spec;
+        m.right.inner_radius = 0.9;
+        m.left.channel = [-3.0, 0.5];
+        m.insertion_max = 26.0;
+        let wire = robot_to(&m).unwrap();
+        assert_eq!(robot_from(Some(&wire)).unwrap(), m);
+        let mut no_arm = wire;
+        no_arm.left = None;
+        let e = robot_from(Some(&no_arm)).unwrap_err();
+        assert_eq!(e.code(), tonic::Code::InvalidArgument);
+        assert!(e.message().contains("robot.left"), "{}", e.message());
+        for bad in [f64::NAN, -1.0, 11.0] {
+            let mut w = wire;
+            w.right.as_mut().unwrap().outer_radius = bad;
+            let e = robot_from(Some(&w)).unwrap_err();
+            assert_eq!(e.code(), tonic::Code::InvalidArgument);
+            assert!(
+                e.message().contains("right.outer_radius"),
+                "{}",
+                e.message()
+            );
+        }
     }
 
     #[test]

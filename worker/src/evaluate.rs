@@ -94,6 +94,12 @@ pub struct Evaluation {
     pub objective_value: f64,
     pub arms: Vec<ArmResult>,
     pub planner: PlannerSettings,
+    /// The robot, when it is not the SPEC's.
+    #[serde(
+        default,
+        skip_serializing_if = "dexopt_common::robot::RobotModel::is_default"
+    )]
+    pub robot: RobotModel,
     pub elapsed_s: f64,
 }
 
@@ -130,6 +136,14 @@ pub fn evaluate(
     progress: Option<&(dyn Fn(u64, u64) + Sync)>,
 ) -> Result<Evaluation> {
     req.validate()?;
+    model
+        .validate()
+        .map_err(|reason| dexopt_common::ModelError::Robot { reason })?;
+    env.preprocess
+        .admits(model)
+        .map_err(|reason| dexopt_common::ModelError::Robot {
+            reason: format!("{reason} ({})", env.name),
+        })?;
     let start = std::time::Instant::now();
     let done = [AtomicU64::new(0), AtomicU64::new(0)];
     let shown = AtomicU64::new(0);
@@ -195,6 +209,7 @@ pub fn evaluate(
         },
         arms,
         planner: req.planner,
+        robot: *model,
         elapsed_s: start.elapsed().as_secs_f64(),
     })
 }

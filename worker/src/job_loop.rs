@@ -13,7 +13,6 @@ use std::time::Duration;
 
 use dexopt_common::anatomy::Anatomy;
 use dexopt_common::environment::Environment;
-use dexopt_common::robot::RobotModel;
 use dexopt_proto::v1 as pb;
 use dexopt_proto::v1::coordinator_client::CoordinatorClient;
 use tokio::sync::watch;
@@ -718,16 +717,15 @@ async fn run_job(shared: Arc<Shared>, job: JobSpec, cancel: Arc<AtomicBool>) -> 
             .pop()
             .ok_or("no free evaluation pool")?;
         let pool = shared.pools[pool_index].clone();
-        let req = job.request.clone();
+        let (req, robot) = (job.request.clone(), job.robot);
         let opts = EvalOptions {
             cancel: Some(cancel.clone()),
             measure_span: false,
             ..EvalOptions::default()
         };
-        let result = tokio::task::spawn_blocking(move || {
-            evaluate(&env, &RobotModel::default(), &req, &opts, &pool, None)
-        })
-        .await;
+        let result =
+            tokio::task::spawn_blocking(move || evaluate(&env, &robot, &req, &opts, &pool, None))
+                .await;
         shared.free_pools.lock().unwrap().push(pool_index);
         result.map_err(|e| e.to_string())
     }

@@ -36,7 +36,16 @@ pub use settings::{Objective, PlannerSettings, Strategy};
 /// numbers in one run.
 pub const EVALUATOR_REVISION: u32 = 16;
 
-/// What a worker sends at registration: crate version and [`EVALUATOR_REVISION`].
+/// The job contract's revision: raised when a job gains a field that changes what is
+/// evaluated, which an older worker would ignore (protobuf drops unknown fields) and so score
+/// the wrong thing. 2: jobs carry the robot (session 34).
+pub const PROTOCOL_REVISION: u32 = 2;
+
+/// What a worker sends at registration: crate version, [`EVALUATOR_REVISION`] and
+/// [`PROTOCOL_REVISION`]; a coordinator registers only its own.
 pub fn evaluator_version() -> String {
-    format!("{}+eval{EVALUATOR_REVISION}", env!("CARGO_PKG_VERSION"))
+    format!(
+        "{}+eval{EVALUATOR_REVISION}+proto{PROTOCOL_REVISION}",
+        env!("CARGO_PKG_VERSION")
+    )
 }

@@ -49,6 +49,30 @@ impl Default for PreprocessSettings {
 const MAX_LENGTH_MM: f64 = 10_000.0;
 
 impl PreprocessSettings {
+    /// Whether an anatomy preprocessed with these settings may be used with `robot`: outside
+    /// the crop is tissue, so a robot that reaches past `reach`, or a tube wider than
+    /// `crop_margin`, could be stopped by tissue that is not there (silently lower scores).
+    pub fn admits(&self, robot: &RobotModel) -> std::result::Result<(), String> {
+        let reach = robot.max_reach();
+        if reach > self.reach {
+            return Err(format!(
+                "the robot reaches {reach} mm from the scope, past the {} mm the anatomy was \
+                 preprocessed for: preprocess it with `reach = {reach}` or more (a manifest's \
+                 [preprocess] table)",
+                self.reach
+            ));
+        }
+        let tube = robot.max_tube_radius();
+        if tube > self.crop_margin {
+            return Err(format!(
+                "the robot's largest tube radius {tube} mm exceeds the anatomy's crop margin \
+                 of {} mm: preprocess it with `crop_margin = {tube}` or more",
+                self.crop_margin
+            ));
+        }
+        Ok(())
+    }
+
     /// Checks every setting; the message names the field. The crop treats everything outside
     /// it as tissue, so a `reach` below the robot's or a `crop_margin` below its largest tube
     /// radius would turn free space near the crop's border into collisions: silently lower

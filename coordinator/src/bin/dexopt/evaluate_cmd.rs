@@ -88,6 +88,9 @@ pub struct EvaluateArgs {
     objective: Objective,
     #[arg(long, default_value_t = 1)]
     seed: u64,
+    /// Robot file (TOML, see `dexopt optimize --help`); default: the SPEC's robot.
+    #[arg(long)]
+    robot: Option<PathBuf>,
     /// Worker threads (default: all cores). Never changes the scores.
     #[arg(long)]
     threads: Option<usize>,
@@ -130,6 +133,10 @@ pub fn run(a: EvaluateArgs) -> Result<()> {
         objective: a.objective,
     };
     req.validate()?;
+    let robot = match &a.robot {
+        Some(p) => RobotModel::load(p)?,
+        None => RobotModel::default(),
+    };
     // Opened first, so that an unwritable path fails before the evaluation, not after it.
     let witness_file = a
         .witnesses
@@ -162,14 +169,7 @@ pub fn run(a: EvaluateArgs) -> Result<()> {
         cancel: None,
         measure_span: a.span,
     };
-    let ev = evaluate(
-        &env,
-        &RobotModel::default(),
-        &req,
-        &opts,
-        &pool,
-        Some(&progress),
-    )?;
+    let ev = evaluate(&env, &robot, &req, &opts, &pool, Some(&progress))?;
     if let Some(b) = &bar {
         b.finish_and_clear();
     }

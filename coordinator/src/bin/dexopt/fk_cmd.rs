@@ -24,12 +24,19 @@ pub struct FkArgs {
     /// Also print the Jacobian dx/dq (3 rows of 6).
     #[arg(long)]
     jacobian: bool,
+    /// Robot file (TOML, see `dexopt optimize --help`); default: the SPEC's robot.
+    #[arg(long)]
+    robot: Option<std::path::PathBuf>,
 }
 
 pub fn run(a: FkArgs) -> Result<()> {
     let design = Design::parse(&a.design)?;
     let q = parse_list::<6>("configuration", &a.q)?;
-    let kin = ArmKinematics::new(&RobotModel::default(), a.arm, design);
+    let robot = match &a.robot {
+        Some(p) => RobotModel::load(p)?,
+        None => RobotModel::default(),
+    };
+    let kin = ArmKinematics::new(&robot, a.arm, design);
     kin.limits.validate(&q)?;
     let ray = kin.tip_ray(&q);
     let mut out = serde_json::json!({ "tip": ray.tip, "tangent": ray.tangent });

@@ -7,10 +7,11 @@ use std::sync::Arc;
 use anyhow::{Context, Result, bail};
 use clap::Args;
 use dexopt_common::coverage::cone_angle_deg;
+use dexopt_common::robot::RobotModel;
 use dexopt_coordinator::driver::drive;
 use dexopt_coordinator::export::Results;
 use dexopt_coordinator::local::{LocalOptions, optimize};
-use dexopt_coordinator::run::{Timing, open_run, resolve_anatomies};
+use dexopt_coordinator::run::{Timing, open_run, resolve_anatomies_for};
 use dexopt_coordinator::server::{ServerOptions, serve};
 use dexopt_coordinator::settings::{AsaSettings, BudgetSchedule, RunSettings};
 use dexopt_coordinator::storage::{AnyStore, Storage, redact};
@@ -36,6 +37,11 @@ pub struct RunArgs {
         default_value = "synthetic-0,synthetic-1,synthetic-2,synthetic-3,synthetic-4"
     )]
     pub anatomies: Vec<String>,
+    /// Robot file (TOML: `insertion_max`, `[left]` / `[right]` with `outer_curvature_max`,
+    /// `inner_curvature_max`, `outer_radius`, `inner_radius`, `channel = [x, y]`); values it
+    /// leaves out keep the SPEC's robot. Part of the run's identity.
+    #[arg(long, env = "DEXOPT_ROBOT")]
+    pub robot: Option<PathBuf>,
     /// Design iterations after the initial design.
     #[arg(long, default_value_t = 110, env = "DEXOPT_ITERATIONS")]
     pub iterations: u64,
@@ -79,7 +85,8 @@ pub struct RunArgs {
 
 impl RunArgs {
     pub fn settings(&self) -> Result<(RunSettings, Vec<Vec<u8>>)> {
-        let resolved = resolve_anatomies(&self.anatomies)?;
+        let robot = self.robot()?;
+        let resolved = resolve_anatomies_for(&self.anatomies, &robot)?;
         let (anatomies, blobs): (Vec<_>, Vec<_>) = resolved.into_iter().unzip();
         let s = RunSettings {
             anatomies,
@@ -104,9 +111,18 @@ impl RunArgs {
                 }
             },
             evaluator: dexopt_worker::EVALUATOR_REVISION,
+            robot,
         };
         s.validate()?;
         Ok((s, blobs))
+    }
+
+    /// The robot of `--robot FILE`, or the SPEC's.
+    pub fn robot(&self) -> Result<RobotModel> {
+        Ok(match &self.robot {
+            Some(p) => RobotModel::load(p)?,
+            None => RobotModel::default(),
+        })
     }
 }
 
