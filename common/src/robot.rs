@@ -207,13 +207,26 @@ impl ArmParams {
                 self.inner_radius, self.outer_radius
             ));
         }
-        for (i, c) in self.channel.iter().enumerate() {
-            if !c.is_finite() || c.abs() > MAX_CHANNEL_OFFSET {
+        // A bending radius below the tube's own radius folds the tube into itself (the SPEC's
+        // tubes have k r = 0.125).
+        for (name, k, r) in [
+            ("outer", self.outer_curvature_max, self.outer_radius),
+            ("inner", self.inner_curvature_max, self.inner_radius),
+        ] {
+            if k * r >= 1.0 {
                 return Err(format!(
-                    "{arm}.channel[{i}] = {c} must be a number in [-{MAX_CHANNEL_OFFSET}, \
-                     {MAX_CHANNEL_OFFSET}] mm"
+                    "{arm}.{name}_curvature_max x {arm}.{name}_radius = {} must be below 1: \
+                     the bending radius would be smaller than the tube's",
+                    k * r
                 ));
             }
+        }
+        let [x, y] = self.channel;
+        if !(x.is_finite() && y.is_finite()) || x.hypot(y) > MAX_CHANNEL_OFFSET {
+            return Err(format!(
+                "{arm}.channel = [{x}, {y}] must lie within {MAX_CHANNEL_OFFSET} mm of the \
+                 scope axis"
+            ));
         }
         Ok(())
     }
@@ -267,6 +280,15 @@ impl RobotModel {
     pub fn validate(&self) -> std::result::Result<(), String> {
         self.left.validate(Arm::Left)?;
         self.right.validate(Arm::Right)?;
+        let (l, r) = (&self.left, &self.right);
+        let apart = (l.channel[0] - r.channel[0]).hypot(l.channel[1] - r.channel[1]);
+        if apart < l.outer_radius + r.outer_radius {
+            return Err(format!(
+                "the channels are {apart} mm apart, closer than the outer tubes' radii sum to \
+                 ({} mm): the arms would overlap at the scope face",
+                l.outer_radius + r.outer_radius
+            ));
+        }
         let m = self.insertion_max;
         if !(m.is_finite() && m > 0.0 && m <= MAX_INSERTION) {
             return Err(format!(
@@ -462,8 +484,18 @@ mod tests {
                 "right.inner_curvature_max",
             ),
             ("[left]\ninner_radius = 2", "inner tube runs inside"),
-            ("[left]\nchannel = [60, 0]", "left.channel[0]"),
-            ("[left]\nchannel = [0, nan]", "left.channel[1]"),
+            ("[left]\nchannel = [60, 0]", "left.channel"),
+            ("[left]\nchannel = [40, 40]", "within 50 mm"),
+            ("[left]\nchannel = [0, nan]", "left.channel"),
+            ("[left]\nchannel = [2, 0]", "arms would overlap"),
+            (
+                "[right]\nouter_radius = 9\nouter_curvature_max = 0.2",
+                "right.outer_curvature_max x right.outer_radius",
+            ),
+            (
+                "[left]\ninner_curvature_max = 0.9",
+                "left.inner_curvature_max x",
+            ),
             ("[left]\nradius = 1", "unknown field"),
             ("curvature = 1", "unknown field"),
             ("[left]\nchannel = [1]", "channel"),

@@ -482,13 +482,15 @@ fn an_anatomy_admits_only_robots_it_was_preprocessed_for() {
         "{e}"
     );
     let mut fat = spec;
-    fat.right.outer_radius = 9.0;
+    fat.right.outer_radius = 5.0;
+    fat.right.outer_curvature_max = 0.02;
+    assert!(fat.validate().is_ok());
     let e = PreprocessSettings {
-        crop_margin: 5.0,
+        crop_margin: 4.0,
         ..s
     }
     .admits(&fat)
     .unwrap_err();
-    assert!(e.contains("crop_margin = 9"), "{e}");
+    assert!(e.contains("crop_margin = 5"), "{e}");
     assert!(s.admits(&fat).is_ok(), "the default margin is 10 mm");
 }
