@@ -55,6 +55,9 @@ pub enum FailureOutcome {
     /// ignored, so a stale report cannot count against the job or re-queue it under its
     /// new holder.
     NotHolder,
+    /// The job is over (its result is stored, or it was given up on): a stale report,
+    /// ignored like [`Self::NotHolder`].
+    Finished,
     Unknown,
 }
 
@@ -395,7 +398,7 @@ impl Scheduler {
             return FailureOutcome::Unknown;
         };
         match &j.state {
-            JobState::Done | JobState::Failed => return FailureOutcome::Unknown,
+            JobState::Done | JobState::Failed => return FailureOutcome::Finished,
             JobState::Leased { worker: w, .. } if w == worker => {}
             _ => return FailureOutcome::NotHolder,
         }
@@ -717,6 +720,7 @@ mod tests {
         assert!(s.complete("x"), "a late result is the first result");
         let c = s.counts();
         assert_eq!((c.done, c.failed), (1, 0));
+        assert_eq!(s.fail("x", &a, "late"), FailureOutcome::Finished, "stale");
         // Another worker is not held back by the reporter's heartbeats.
         s.enqueue(job("y"), (1, 1));
         assert_eq!(s.lease(&a, 1).len(), 1);

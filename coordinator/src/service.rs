@@ -322,6 +322,9 @@ impl<S: Storage> Coordinator for CoordinatorService<S> {
             FailureOutcome::NotHolder => {
                 debug!(job = %r.job_id, worker = %r.worker_id, "failure report from a worker that no longer holds the job; ignored");
             }
+            FailureOutcome::Finished => {
+                debug!(job = %r.job_id, worker = %r.worker_id, "failure report for a job that is over; ignored");
+            }
             FailureOutcome::Requeued { failures } => {
                 warn!(job = %r.job_id, failures, error = %error, "job failed; re-queued");
             }
