@@ -208,6 +208,25 @@ async fn suite<S: Storage>(s: S) {
     assert_eq!(s.iterations(r.id).await.unwrap()[1].candidate, d);
     assert_eq!(its[1], iteration(r.id, 1, d));
     assert!(s.iterations(b.id).await.unwrap().is_empty());
+
+    // A result stored after its iteration was decided for another design is marked
+    // speculative by the insert itself, whatever its writer thought (a coordinator that lost
+    // its lock sees stale decisions); the decided design's own result is not, and neither is
+    // one of an undecided iteration. The smallest subnormals tell the designs apart.
+    for (design, anatomy, iteration, want) in [
+        (d2, "h3", 1, true),
+        (d, "h3", 1, false),
+        (d2, "h3", 7, false),
+    ] {
+        let e = eval(r.id, iteration, design, anatomy, 0.4);
+        assert_eq!(s.insert_evaluation(&e).await.unwrap(), Inserted::New);
+        let stored = s.evaluations(r.id).await.unwrap();
+        let got = stored
+            .iter()
+            .find(|x| x.design == design && x.anatomy_hash == anatomy && x.iteration == iteration)
+            .unwrap();
+        assert_eq!(got.speculative, want, "{design:?} at {iteration}");
+    }
 }
 
 /// Many concurrent writers (the service handles submissions concurrently): no "database is

@@ -179,7 +179,12 @@ pub fn dollar(sql: &str) -> String {
     out
 }
 
-pub const INSERT_EVALUATION: &str = "INSERT INTO evaluations (run_id, iteration, candidate, design_key, anatomy_hash, budget, seed, d1, d2, d3, rvdsa_sr, voxel_coverage, left_rvdsa_sr, right_rvdsa_sr, left_voxel, right_voxel, speculative, worker, elapsed_s, result, created_ms) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?) ON CONFLICT (run_id, iteration, design_key, anatomy_hash) DO NOTHING";
+/// The row is marked speculative also when its iteration is already decided for another
+/// design, in the same statement: a coordinator that lost its run's lock (and whose view of
+/// the decisions is stale) cannot store a discarded candidate's result unmarked, and the
+/// decision's own transaction marks whatever was stored before it. (`WHERE TRUE`: SQLite's
+/// parser needs a `WHERE` before the upsert clause of an `INSERT ... SELECT`.)
+pub const INSERT_EVALUATION: &str = "INSERT INTO evaluations (run_id, iteration, candidate, design_key, anatomy_hash, budget, seed, d1, d2, d3, rvdsa_sr, voxel_coverage, left_rvdsa_sr, right_rvdsa_sr, left_voxel, right_voxel, speculative, worker, elapsed_s, result, created_ms) SELECT ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, (? OR EXISTS (SELECT 1 FROM iterations i WHERE i.run_id = ? AND i.iteration = ? AND NOT (i.c1 = ? AND i.c2 = ? AND i.c3 = ?))), ?, ?, ?, ? WHERE TRUE ON CONFLICT (run_id, iteration, design_key, anatomy_hash) DO NOTHING";
 pub const SELECT_EVALUATION: &str = "SELECT * FROM evaluations WHERE run_id = ? AND iteration = ? AND design_key = ? AND anatomy_hash = ?";
 /// Every column but `result`, which comes back empty: a row's result is ~15 KB of JSON, and a
 /// resume of a 4,000-iteration run would read hundreds of megabytes of it to use none.
