@@ -5,6 +5,10 @@ use std::f64::consts::PI;
 
 use crate::icosphere::{TRIANGLES, icosphere};
 
+/// The largest RVDSA a score can hold, steradians: the whole sphere, plus a margin for the
+/// rounding of a sum (what a submitted or stored score is checked against).
+pub const MAX_SCORE_SR: f64 = 4.0 * PI + 1e-9;
+
 /// Reached cells of one arm in one anatomy.
 #[derive(Clone, Debug, PartialEq)]
 pub struct Coverage {

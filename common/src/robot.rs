@@ -323,6 +323,11 @@ impl RobotModel {
         Ok(m)
     }
 
+    /// The robot of an optional robot file (a CLI's `--robot`), else the SPEC's.
+    pub fn load_or_spec(path: Option<&std::path::Path>) -> Result<Self> {
+        path.map_or_else(|| Ok(Self::default()), Self::load)
+    }
+
     /// Reads a robot file (see [`Self::from_toml`]).
     pub fn load(path: &std::path::Path) -> Result<Self> {
         let text = std::fs::read_to_string(path).map_err(|e| ModelError::io(path, e))?;

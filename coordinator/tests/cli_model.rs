@@ -19,6 +19,32 @@ fn dexopt_with_env(args: &[&str], env: &[(&str, &str)]) -> (i32, String, String)
     )
 }
 
+/// A one-iteration optimisation on synthetic-1 at 200 nodes per arm, with `extra` flags.
+fn small_optimize(db: &str, run: &str, extra: &[&str]) -> (i32, String, String) {
+    let mut args = vec![
+        "optimize",
+        "--db",
+        db,
+        "--run",
+        run,
+        "--anatomies",
+        "synthetic-1",
+        "--iterations",
+        "1",
+        "--initial-budget",
+        "200",
+        "--budget-step",
+        "0",
+        "--batch-size",
+        "16",
+        "--local-workers",
+        "1",
+        "--quiet",
+    ];
+    args.extend_from_slice(extra);
+    dexopt(&args)
+}
+
 fn tmp(name: &str) -> std::path::PathBuf {
     let d = std::env::temp_dir().join(format!("dexopt-cli-{}-{name}", std::process::id()));
     std::fs::create_dir_all(&d).unwrap();
@@ -513,30 +539,7 @@ fn annealing_settings_are_flags_and_part_of_the_run() {
     let dir = tmp("asa");
     let db = dir.join("asa.db");
     let db = db.to_str().unwrap();
-    let run = |run: &str, extra: &[&str]| {
-        let mut args = vec![
-            "optimize",
-            "--db",
-            db,
-            "--run",
-            run,
-            "--anatomies",
-            "synthetic-1",
-            "--iterations",
-            "1",
-            "--initial-budget",
-            "200",
-            "--budget-step",
-            "0",
-            "--batch-size",
-            "16",
-            "--local-workers",
-            "1",
-            "--quiet",
-        ];
-        args.extend_from_slice(extra);
-        dexopt(&args)
-    };
+    let run = |run: &str, extra: &[&str]| small_optimize(db, run, extra);
     let stored = |run: &str| {
         let (code, out, err) = dexopt(&["runs", "export", run, "--db", db, "--json"]);
         assert_eq!(code, 0, "{err}");
@@ -694,30 +697,7 @@ fn robot_files_set_the_robot_everywhere() {
     // Stored with the run; a resume with another robot is refused and names the field.
     let db = dir.join("robot.db");
     let db = db.to_str().unwrap();
-    let optimize = |extra: &[&str]| {
-        let mut args = vec![
-            "optimize",
-            "--db",
-            db,
-            "--run",
-            "slim",
-            "--anatomies",
-            "synthetic-1",
-            "--iterations",
-            "1",
-            "--initial-budget",
-            "200",
-            "--budget-step",
-            "0",
-            "--batch-size",
-            "16",
-            "--local-workers",
-            "1",
-            "--quiet",
-        ];
-        args.extend_from_slice(extra);
-        dexopt(&args)
-    };
+    let optimize = |extra: &[&str]| small_optimize(db, "slim", extra);
     let (code, _, err) = optimize(&["--robot", slim]);
     assert_eq!(code, 0, "{err}");
     let (code, out, err) = dexopt(&["runs", "export", "slim", "--db", db, "--json"]);

@@ -251,7 +251,7 @@ impl TryFrom<pb::SubmitRequest> for SubmittedResult {
         // REAL as an integer and returns -0.0 as +0.0, so a signed zero would make the
         // stored result differ from the submitted one on one backend only.
         let sr = |f: &str, v: f64| {
-            if v.is_finite() && (0.0..=4.0 * std::f64::consts::PI + 1e-9).contains(&v) {
+            if v.is_finite() && (0.0..=dexopt_common::coverage::MAX_SCORE_SR).contains(&v) {
                 Ok(v + 0.0)
             } else {
                 Err(invalid(f, format!("{v} is not a solid angle in [0, 4 pi]")))

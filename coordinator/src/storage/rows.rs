@@ -112,7 +112,7 @@ where
     for<'r> f64: Decode<'r, R::Database> + Type<R::Database>,
     for<'a> &'a str: ColumnIndex<R>,
 {
-    real(r, what, c, 0.0, 4.0 * std::f64::consts::PI + 1e-9)
+    real(r, what, c, 0.0, dexopt_common::coverage::MAX_SCORE_SR)
 }
 
 fn fraction<R: Row>(r: &R, what: &str, c: &str) -> Result<f64>

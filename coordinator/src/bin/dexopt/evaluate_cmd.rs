@@ -133,10 +133,7 @@ pub fn run(a: EvaluateArgs) -> Result<()> {
         objective: a.objective,
     };
     req.validate()?;
-    let robot = match &a.robot {
-        Some(p) => RobotModel::load(p)?,
-        None => RobotModel::default(),
-    };
+    let robot = RobotModel::load_or_spec(a.robot.as_deref())?;
     // Opened first, so that an unwritable path fails before the evaluation, not after it.
     let witness_file = a
         .witnesses

@@ -32,10 +32,7 @@ pub struct FkArgs {
 pub fn run(a: FkArgs) -> Result<()> {
     let design = Design::parse(&a.design)?;
     let q = parse_list::<6>("configuration", &a.q)?;
-    let robot = match &a.robot {
-        Some(p) => RobotModel::load(p)?,
-        None => RobotModel::default(),
-    };
+    let robot = RobotModel::load_or_spec(a.robot.as_deref())?;
     let kin = ArmKinematics::new(&robot, a.arm, design);
     kin.limits.validate(&q)?;
     let ray = kin.tip_ray(&q);

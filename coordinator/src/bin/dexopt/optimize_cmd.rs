@@ -85,7 +85,7 @@ pub struct RunArgs {
 
 impl RunArgs {
     pub fn settings(&self) -> Result<(RunSettings, Vec<Vec<u8>>)> {
-        let robot = self.robot()?;
+        let robot = RobotModel::load_or_spec(self.robot.as_deref())?;
         let resolved = resolve_anatomies_for(&self.anatomies, &robot)?;
         let (anatomies, blobs): (Vec<_>, Vec<_>) = resolved.into_iter().unzip();
         let s = RunSettings {
@@ -115,14 +115,6 @@ impl RunArgs {
         };
         s.validate()?;
         Ok((s, blobs))
-    }
-
-    /// The robot of `--robot FILE`, or the SPEC's.
-    pub fn robot(&self) -> Result<RobotModel> {
-        Ok(match &self.robot {
-            Some(p) => RobotModel::load(p)?,
-            None => RobotModel::default(),
-        })
     }
 }
 
