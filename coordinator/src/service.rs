@@ -352,18 +352,17 @@ impl<S: Storage> Coordinator for CoordinatorService<S> {
             .hub
             .anatomy_blob(&hash)
             .ok_or_else(|| Status::not_found(format!("unknown anatomy {hash}")))?;
-        let total = blob.len() as u64;
-        let chunks: Vec<Result<pb::AnatomyChunk, Status>> = blob
-            .chunks(CHUNK)
-            .enumerate()
-            .map(|(i, c)| {
-                Ok(pb::AnatomyChunk {
-                    total_size: total,
-                    offset: (i * CHUNK) as u64,
-                    data: c.to_vec(),
-                })
+        // Chunk by chunk as the client reads (each copied when it is sent): a slow or stalled
+        // client holds the shared blob, not a copy of all of it.
+        let total = blob.len();
+        let chunks = (0..total.div_ceil(CHUNK)).map(move |i| {
+            let data = blob[i * CHUNK..((i + 1) * CHUNK).min(total)].to_vec();
+            Ok(pb::AnatomyChunk {
+                total_size: total as u64,
+                offset: (i * CHUNK) as u64,
+                data,
             })
-            .collect();
+        });
         Ok(Response::new(Box::pin(tokio_stream::iter(chunks))))
     }
 
