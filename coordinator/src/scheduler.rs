@@ -157,8 +157,8 @@ impl Scheduler {
         self.workers
             .values()
             .filter(|w| now.duration_since(w.last_seen) <= self.lease_timeout)
-            .map(|w| w.slots)
-            .sum()
+            // (Saturating: a sum of registered slot counts must not panic under the lock.)
+            .fold(0u32, |n, w| n.saturating_add(w.slots))
     }
 
     pub fn active_workers(&self) -> usize {
