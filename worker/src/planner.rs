@@ -393,6 +393,22 @@ pub fn run_arm(
             edge_stats.edges += s.edges.edges;
             edge_stats.configurations += s.edges.configurations;
         }
+        // The walks are final now, so the apply's cut is known: the samples past the one
+        // whose steps reach the budget are never applied, and no earlier sample reads them
+        // (neighbours, deferred edges and origins look only at earlier samples). Their
+        // neighbours and edges are not computed (at 1e3 nodes a run is one batch, cut at
+        // about its middle).
+        let needed = {
+            let (remaining, mut steps) = (opts.budget - evaluated, 0u64);
+            slots
+                .iter()
+                .position(|s| {
+                    steps += s.steps.len() as u64;
+                    steps >= remaining
+                })
+                .map_or(slots.len(), |i| i + 1)
+        };
+        let slots = &mut slots[..needed];
         // The phase's wall time, shared out in proportion to the busy time of each kind.
         let all = (all_ns + index_ns).max(1) as f64;
         times.collision_s += phase1 * c_ns as f64 / all;
