@@ -6,6 +6,11 @@ fn dexopt(args: &[&str]) -> (i32, String, String) {
     dexopt_with_env(args, &[])
 }
 
+/// `dexopt` with `base` then `extra` as its arguments.
+fn dexopt_plus(base: &[&str], extra: &[&str]) -> (i32, String, String) {
+    dexopt(&[base, extra].concat())
+}
+
 fn dexopt_with_env(args: &[&str], env: &[(&str, &str)]) -> (i32, String, String) {
     let out = Command::new(env!("CARGO_BIN_EXE_dexopt"))
         .args(args)
@@ -21,7 +26,7 @@ fn dexopt_with_env(args: &[&str], env: &[(&str, &str)]) -> (i32, String, String)
 
 /// A one-iteration optimisation on synthetic-1 at 200 nodes per arm, with `extra` flags.
 fn small_optimize(db: &str, run: &str, extra: &[&str]) -> (i32, String, String) {
-    let mut args = vec![
+    let optimize = [
         "optimize",
         "--db",
         db,
@@ -41,8 +46,7 @@ fn small_optimize(db: &str, run: &str, extra: &[&str]) -> (i32, String, String) 
         "1",
         "--quiet",
     ];
-    args.extend_from_slice(extra);
-    dexopt(&args)
+    dexopt_plus(&optimize, extra)
 }
 
 fn tmp(name: &str) -> std::path::PathBuf {
@@ -636,7 +640,7 @@ fn robot_files_set_the_robot_everywhere() {
     std::fs::write(&slim, "insertion_max = 24\n[right]\ninner_radius = 0.9\n").unwrap();
     let slim = slim.to_str().unwrap();
     let tip = |extra: &[&str]| {
-        let mut args = vec![
+        let fk = [
             "fk",
             "--arm",
             "right",
@@ -645,15 +649,14 @@ fn robot_files_set_the_robot_everywhere() {
             "--q",
             "24,0,0,30,0,0",
         ];
-        args.extend_from_slice(extra);
-        let (code, out, err) = dexopt(&args);
+        let (code, out, err) = dexopt_plus(&fk, extra);
         assert_eq!(code, 0, "{err}");
         serde_json::from_str::<serde_json::Value>(&out).unwrap()["tip"].clone()
     };
     // q1 = 24 retracts the outer pair fully only when the insertion range is 24 mm.
     assert_ne!(tip(&[]), tip(&["--robot", slim]));
     let eval = |extra: &[&str]| {
-        let mut args = vec![
+        let evaluate = [
             "evaluate",
             "--design",
             "20,20,30",
@@ -663,8 +666,7 @@ fn robot_files_set_the_robot_everywhere() {
             "2000",
             "--json",
         ];
-        args.extend_from_slice(extra);
-        dexopt(&args)
+        dexopt_plus(&evaluate, extra)
     };
     let (code, out, err) = eval(&[]);
     assert_eq!(code, 0, "{err}");
