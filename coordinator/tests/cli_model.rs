@@ -193,6 +193,12 @@ fn anatomy_info_generate_render_round_trip() {
     for (i, row) in rot.iter().enumerate() {
         assert_eq!(row[2], v["scope"]["direction"][i]);
     }
+    // Which robots it admits: the preprocessing's reach and crop margin.
+    assert_eq!(v["preprocess"]["reach"], 153.5);
+    assert_eq!(v["preprocess"]["crop_margin"], 10.0);
+    let (code, text, err) = dexopt(&["anatomy", "info", "synthetic-2"]);
+    assert_eq!(code, 0, "{err}");
+    assert!(text.contains("reaching up to 153.5 mm"), "{text}");
 
     let d = tmp("gen");
     let nii = d.join("s2.nii.gz");

@@ -338,6 +338,7 @@ impl Anatomy {
             centerline_points: self.centerline.len(),
             scope_to_centerline_end_mm: polyp_distance,
             blob_bytes: self.to_bytes().len(),
+            preprocess: self.settings,
         }
     }
 
@@ -368,6 +369,9 @@ pub struct AnatomyInfo {
     pub centerline_points: usize,
     pub scope_to_centerline_end_mm: f64,
     pub blob_bytes: usize,
+    /// How it was preprocessed: which robots it admits (`PreprocessSettings::admits`).
+    #[serde(default)]
+    pub preprocess: PreprocessSettings,
 }
 
 #[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]

@@ -75,6 +75,11 @@ pub fn run(cmd: AnatomyCmd) -> Result<()> {
                     }
                 );
                 println!("centerline     {} points", info.centerline_points);
+                println!(
+                    "robots         reaching up to {} mm from the scope, tubes up to {} mm in \
+                     radius (the preprocessing's reach and crop margin; see --robot)",
+                    info.preprocess.reach, info.preprocess.crop_margin
+                );
             }
         }
         AnatomyCmd::Generate { name, out } => {
