@@ -396,8 +396,8 @@ pub fn run_arm(
         // The walks are final now, so the apply's cut is known: the samples past the one
         // whose steps reach the budget are never applied, and no earlier sample reads them
         // (neighbours, deferred edges and origins look only at earlier samples). Their
-        // neighbours and edges are not computed (at 1e3 nodes a run is one batch, cut at
-        // about its middle).
+        // neighbours and edges are not computed (at 1e3 nodes a run is one batch, cut near
+        // its end: a small saving, docs/MODEL.md "Session 34").
         let needed = {
             let (remaining, mut steps) = (opts.budget - evaluated, 0u64);
             slots
