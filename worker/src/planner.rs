@@ -949,16 +949,20 @@ struct DeferredInputs<'a> {
 /// apply may need, and records their verdicts in `accepted`.
 ///
 /// The apply unions a deferred edge only if its two nodes are not connected when it gets
-/// there. A pass in sample order finds, for every node, whether it is certainly in the start
-/// component at each point of its list of edges (a lower bound: linked to such a node, or
-/// joined to one by an edge checked in phase 3 or found free here); an edge from such a node
-/// to such a node is certainly redundant and is never checked. The first other deferred edge
-/// of each node is checked (in parallel over nodes), and the pass runs again with the new
-/// verdicts, which can only prove more edges redundant; after [`PRECHECK_ROUNDS`] rounds
+/// there. A pass in sample order replays the apply on a union-find of the batch's nodes and
+/// the frozen roadmap's components with only the unions it knows to happen (links, edges
+/// checked in phase 3, deferred edges found free), unknown edges counted as failing: its
+/// partition is at every point a refinement of the apply's, so a deferred edge whose two ends
+/// it has connected is certainly redundant and is never checked. The first other deferred
+/// edge of each node is checked (in parallel over nodes), and the pass runs again with the
+/// new verdicts, which can only prove more edges redundant; after [`PRECHECK_ROUNDS`] rounds
 /// every remaining one is checked. So every edge the apply can need has a verdict, and the
-/// union-find evolves exactly as if every edge had been checked in phase 3. (The apply's
-/// dropping of linked steps' edges is ignored here: a dropped step is in the start
-/// component through its link, which is all this concludes from it.)
+/// union-find evolves exactly as if every edge had been checked in phase 3.
+///
+/// A walk's steps linked to an origin that is in the start component when the apply reaches
+/// the walk have their neighbour edges dropped there: where the pass cannot tell whether that
+/// happens, it takes none of their edges' unions (so its partition stays a refinement either
+/// way) but has their open edges checked; where it knows, it skips them.
 fn precheck_deferred(
     cx: &WalkContext<'_>,
     input: &DeferredInputs<'_>,
@@ -975,99 +979,111 @@ fn precheck_deferred(
         remaining,
     } = *input;
     let (kin, grid, rule, edge) = (cx.kin, &cx.env.clearance, cx.rule, cx.edge);
+    let connect_linked = cx.settings.connect_linked_walks;
     let mut stats = EdgeStats::default();
     if accepted[..free_index.len()].iter().all(|a| a.deferred == 0) {
         return stats;
     }
     let PrecheckScratch {
-        lower,
+        sets,
         todo,
         verdicts,
     } = scratch;
+    // Element `free_index.len()` stands for the start component.
+    let start = free_index.len() as u32;
     for round in 0..PRECHECK_ROUNDS {
         let last = round + 1 == PRECHECK_ROUNDS;
-        lower.clear();
-        lower.resize(free_index.len(), false);
+        sets.reset(free_index.len() + 1);
+        sets.frozen.insert(start_root, start);
         todo.clear();
         let mut left = remaining;
         'pass: for (si, slot) in slots.iter().enumerate() {
-            let mut prev_in = match slot.origin {
-                Origin::None => false,
-                Origin::Frozen(id) => roadmap.find_frozen(id) == start_root,
-                Origin::Batch { slot: so, step } => lower[(slot_base[so as usize] + step) as usize],
+            let origin = match slot.origin {
+                Origin::None => None,
+                Origin::Frozen(id) => Some(sets.frozen_element(roadmap.find_frozen(id))),
+                Origin::Batch { slot: so, step } => Some(slot_base[so as usize] + step),
             };
+            // As the apply decides `drop_linked`, when it reaches this walk.
+            let may_drop = !connect_linked && !slot.origin_in_start && origin.is_some();
+            let drops = may_drop && origin.is_some_and(|o| sets.same(o, start));
+            let mut prev = origin;
+            let mut chain = true;
             for (j, st) in slot.steps.iter().enumerate() {
                 if left == 0 {
                     break 'pass;
                 }
                 left -= 1;
+                chain &= st.linked;
                 if !st.free {
                     continue;
                 }
                 // A walk's steps before its last are free, so step `j` has this flat index.
-                let n = (slot_base[si] + j as u32) as usize;
-                debug_assert_eq!(free_index[n], (si as u32, j as u32));
-                let acc = &accepted[n];
-                let mut inside = st.linked && prev_in;
-                if acc.deferred == 0 {
-                    lower[n] = inside || acc.joins != 0;
-                    prev_in = lower[n];
+                let n = slot_base[si] + j as u32;
+                debug_assert_eq!(free_index[n as usize], (si as u32, j as u32));
+                if st.linked
+                    && let Some(p) = prev
+                {
+                    sets.union(n, p);
+                }
+                prev = Some(n);
+                let dropped = may_drop && chain;
+                if dropped && drops {
                     continue;
                 }
-                let mut open = false;
+                let acc = &accepted[n as usize];
+                let mut open = 0u64;
                 for (i, &nb) in acc.ids[..acc.len].iter().enumerate() {
-                    let m = (nb & !BATCH) as usize;
+                    let other = if nb & BATCH != 0 {
+                        nb & !BATCH
+                    } else {
+                        sets.frozen_element(roadmap.find_frozen(nb))
+                    };
                     if acc.deferred >> i & 1 == 0 {
-                        inside |= acc.joins >> i & 1 == 1;
-                    } else if acc.checked >> i & 1 == 1 {
-                        inside |= acc.passed >> i & 1 == 1 && lower[m];
-                    } else if !(inside && lower[m]) {
-                        if !open {
-                            todo.push((n as u32, st.linked && prev_in));
+                        if !dropped {
+                            sets.union(n, other);
                         }
-                        open = true;
-                        // Unknown: counted as failing, which keeps `inside` a lower bound.
+                    } else if sets.same(n, other) {
+                        // Certainly redundant.
+                    } else if acc.checked >> i & 1 == 1 {
+                        if acc.passed >> i & 1 == 1 && !dropped {
+                            sets.union(n, other);
+                        }
+                    } else {
+                        // Unknown: counted as failing, which keeps the partition a refinement.
+                        open |= 1 << i;
+                        if !last {
+                            // One new verdict per node and round: the next pass may prove
+                            // this node's other edges redundant.
+                            break;
+                        }
                     }
                 }
-                lower[n] = inside;
-                prev_in = inside;
+                if open != 0 {
+                    todo.push((n, open));
+                }
             }
         }
         if todo.is_empty() {
             break;
         }
-        let (acc_ro, lower_ro) = (&*accepted, &lower[..]);
-        let check_node = |&(n, mut inside): &(u32, bool)| {
+        let acc_ro = &*accepted;
+        let check_node = |&(n, open): &(u32, u64)| {
             let acc = &acc_ro[n as usize];
             let (sx, jx) = free_index[n as usize];
             let x = &slots[sx as usize].steps[jx as usize];
-            let (mut checked, mut passed) = (acc.checked, acc.passed);
+            let mut passed = 0u64;
             let mut es = EdgeStats::default();
             for (i, &nb) in acc.ids[..acc.len].iter().enumerate() {
-                let m = (nb & !BATCH) as usize;
-                if acc.deferred >> i & 1 == 0 {
-                    inside |= acc.joins >> i & 1 == 1;
+                if open >> i & 1 == 0 {
                     continue;
                 }
-                if checked >> i & 1 == 0 {
-                    if inside && lower_ro[m] {
-                        continue;
-                    }
-                    let (sy, jy) = free_index[m];
-                    let y = &slots[sy as usize].steps[jy as usize];
-                    checked |= 1 << i;
-                    if edge.check(kin, grid, rule, &x.q, &x.shape, &y.q, &y.shape, &mut es) {
-                        passed |= 1 << i;
-                    }
-                    if !last {
-                        // One new verdict per node and round: the next pass may prove
-                        // this node's other edges redundant.
-                        break;
-                    }
+                let (sy, jy) = free_index[(nb & !BATCH) as usize];
+                let y = &slots[sy as usize].steps[jy as usize];
+                if edge.check(kin, grid, rule, &x.q, &x.shape, &y.q, &y.shape, &mut es) {
+                    passed |= 1 << i;
                 }
-                inside |= passed >> i & 1 == 1 && lower_ro[m];
             }
-            (checked, passed, es)
+            (open, passed, es)
         };
         // A parallel region costs more than it saves on a few edges (their verdicts do not
         // depend on where they are checked).
@@ -1084,8 +1100,8 @@ fn precheck_deferred(
         }
         for (&(n, _), &(checked, passed, es)) in todo.iter().zip(verdicts.iter()) {
             let acc = &mut accepted[n as usize];
-            acc.checked = checked;
-            acc.passed = passed;
+            acc.checked |= checked;
+            acc.passed |= passed;
             stats.edges += es.edges;
             stats.configurations += es.configurations;
         }
@@ -1094,7 +1110,7 @@ fn precheck_deferred(
 }
 
 /// Passes of [`precheck_deferred`]; the last checks every edge still open.
-const PRECHECK_ROUNDS: usize = 2;
+const PRECHECK_ROUNDS: usize = 8;
 
 /// Fewer nodes to check than this are checked on the calling thread.
 const PRECHECK_PARALLEL_MIN: usize = 4;
@@ -1102,12 +1118,59 @@ const PRECHECK_PARALLEL_MIN: usize = 4;
 /// Buffers of [`precheck_deferred`], kept across batches.
 #[derive(Default)]
 struct PrecheckScratch {
-    /// Whether each node of the batch is certainly in the start component after its edges.
-    lower: Vec<bool>,
-    /// Nodes with a deferred edge to check, and whether their link puts them in the start.
-    todo: Vec<(u32, bool)>,
+    sets: PrecheckSets,
+    /// Nodes with deferred edges to check, and which (bits of their `ids`).
+    todo: Vec<(u32, u64)>,
     /// Each such node's `(checked, passed)` masks and edge counters.
     verdicts: Vec<(u64, u64, EdgeStats)>,
+}
+
+/// The union-find of [`precheck_deferred`]'s pass: the batch's free nodes, then the frozen
+/// roadmap's components as they are met.
+#[derive(Default)]
+struct PrecheckSets {
+    parent: Vec<u32>,
+    /// The element of each frozen component's root.
+    frozen: std::collections::HashMap<u32, u32>,
+}
+
+impl PrecheckSets {
+    fn reset(&mut self, n: usize) {
+        self.parent.clear();
+        self.parent.extend(0..n as u32);
+        self.frozen.clear();
+    }
+
+    fn frozen_element(&mut self, root: u32) -> u32 {
+        let next = self.parent.len() as u32;
+        let e = *self.frozen.entry(root).or_insert(next);
+        if e == next {
+            self.parent.push(next);
+        }
+        e
+    }
+
+    fn find(&mut self, mut x: u32) -> u32 {
+        while self.parent[x as usize] != x {
+            let p = self.parent[x as usize];
+            self.parent[x as usize] = self.parent[p as usize];
+            x = p;
+        }
+        x
+    }
+
+    fn same(&mut self, a: u32, b: u32) -> bool {
+        self.find(a) == self.find(b)
+    }
+
+    fn union(&mut self, a: u32, b: u32) {
+        let (ra, rb) = (self.find(a), self.find(b));
+        if ra != rb {
+            // The smaller root wins: any rule does, this one is deterministic.
+            let (lo, hi) = if ra < rb { (ra, rb) } else { (rb, ra) };
+            self.parent[hi as usize] = lo;
+        }
+    }
 }
 
 /// What every sample and walk of one arm's run reads.
