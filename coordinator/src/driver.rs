@@ -30,6 +30,16 @@ struct Pending {
     values: Vec<Option<f64>>,
 }
 
+/// How often the driver looks for workers to forget ([`crate::scheduler::Scheduler::forget_workers`]).
+const FORGET_WORKERS_EVERY: Duration = Duration::from_secs(60);
+
+/// A worker not heard from for this long is forgotten: far longer than any live worker's
+/// silence (it calls at least once a lease timeout while busy, and a predecessor's workers
+/// within the reconnect window), and never under ten minutes.
+pub fn forget_workers_after(lease_timeout: Duration, reconnect_window: Duration) -> Duration {
+    (4 * (lease_timeout + reconnect_window)).max(Duration::from_secs(600))
+}
+
 fn objective_of(objective: Objective, e: &EvaluationRecord) -> f64 {
     match objective {
         Objective::Rvdsa => e.rvdsa_sr,
@@ -154,6 +164,7 @@ async fn drive_locked<S: Storage>(
     let started = Instant::now();
     let mut evaluated_here: u64 = 0;
     let mut lock_checked = Instant::now();
+    let mut workers_forgotten = Instant::now();
     let mut heartbeat_settled = false;
 
     loop {
@@ -164,6 +175,14 @@ async fn drive_locked<S: Storage>(
             let mut sch = hub.scheduler.lock().unwrap();
             for id in sch.expire(Instant::now()) {
                 debug!(job = %id, "lease expired; job re-queued");
+            }
+            if workers_forgotten.elapsed() >= FORGET_WORKERS_EVERY {
+                workers_forgotten = Instant::now();
+                let idle = forget_workers_after(sch.lease_timeout(), hub.reconnect_window());
+                let n = sch.forget_workers(Instant::now(), idle);
+                if n > 0 {
+                    debug!(workers = n, "forgot workers not heard from for {idle:?}");
+                }
             }
         }
         // Fill the speculation window.

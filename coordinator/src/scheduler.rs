@@ -184,6 +184,33 @@ impl Scheduler {
             .all(|w| w.told_finished)
     }
 
+    /// Forgets the workers not heard from for longer than `idle` before `now` that hold no
+    /// lease and are dropping no job, so that a long run whose workers come and go (a
+    /// preemptible cluster, restarts) keeps a registry, and the scans of it that every lease
+    /// makes, the size of its live workers. One that calls again is told it is unknown and
+    /// registers anew, as after a coordinator restart. Returns how many were forgotten.
+    pub fn forget_workers(&mut self, now: Instant, idle: Duration) -> usize {
+        let before = self.workers.len();
+        let mut busy: std::collections::HashSet<&str> = std::collections::HashSet::new();
+        for j in self.jobs.values() {
+            if let JobState::Leased { worker, .. } = &j.state {
+                busy.insert(worker);
+            }
+            if let Some(w) = &j.dropping {
+                busy.insert(w);
+            }
+        }
+        self.workers.retain(|id, w| {
+            now.saturating_duration_since(w.last_seen) <= idle || busy.contains(id.as_str())
+        });
+        before - self.workers.len()
+    }
+
+    /// Registered workers, live or not yet forgotten.
+    pub fn registered_workers(&self) -> usize {
+        self.workers.len()
+    }
+
     /// A lease not heartbeaten for this long is re-queued.
     pub fn lease_timeout(&self) -> Duration {
         self.lease_timeout
@@ -514,6 +541,62 @@ mod tests {
         assert_eq!(s.counts().failed, 0);
         assert!(s.complete("a"));
         assert!(!s.complete("a"), "a second result is not a first result");
+    }
+
+    /// Workers long silent are forgotten unless a job still names them; the live ones and
+    /// the busy ones stay, and a forgotten one is unknown (it registers again).
+    #[test]
+    fn silent_workers_are_forgotten_unless_a_job_names_them() {
+        let lease = Duration::from_secs(60);
+        let mut s = Scheduler::new(lease, 2);
+        let (gone, busy, dropping, live) = (
+            s.register("gone", 4, 1),
+            s.register("busy", 4, 1),
+            s.register("dropping", 4, 1),
+            s.register("live", 4, 1),
+        );
+        s.enqueue(job("held"), (1, 0));
+        s.enqueue(job("dropped"), (1, 1));
+        assert_eq!(s.lease(&busy, 1)[0].job_id, "held");
+        assert_eq!(s.lease(&dropping, 1)[0].job_id, "dropped");
+        // Cancelled and then told to the worker: it is the job's `dropping` worker.
+        s.cancel("dropped");
+        assert_eq!(
+            s.heartbeat(&dropping, &["dropped".into()]).cancelled,
+            ["dropped"]
+        );
+        let idle = Duration::from_secs(600);
+        let later = Instant::now() + idle + Duration::from_secs(1);
+        s.workers.get_mut(&live).unwrap().last_seen = later;
+        assert_eq!(
+            s.forget_workers(Instant::now(), idle),
+            0,
+            "none is idle yet"
+        );
+        assert_eq!(s.forget_workers(later, idle), 1);
+        assert!(!s.knows_worker(&gone));
+        for w in [&busy, &dropping, &live] {
+            assert!(s.knows_worker(w), "{w}");
+        }
+        assert!(s.complete("held"));
+        assert_eq!(s.forget_workers(later, idle), 1);
+        assert!(!s.knows_worker(&busy), "its job is done");
+        assert_eq!(s.registered_workers(), 2);
+        let again = s.register("gone", 4, 1);
+        assert_ne!(again, gone, "a new registration gets a new id");
+    }
+
+    #[test]
+    fn forgetting_takes_far_longer_than_any_live_silence() {
+        let f = crate::driver::forget_workers_after;
+        assert_eq!(
+            f(Duration::from_secs(1), Duration::from_secs(1)),
+            Duration::from_secs(600)
+        );
+        assert_eq!(
+            f(Duration::from_secs(120), Duration::from_secs(60)),
+            Duration::from_secs(720)
+        );
     }
 
     #[test]
