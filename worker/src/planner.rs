@@ -953,11 +953,12 @@ struct DeferredInputs<'a> {
 /// the frozen roadmap's components with only the unions it knows to happen (links, edges
 /// checked in phase 3, deferred edges found free), unknown edges counted as failing: its
 /// partition is at every point a refinement of the apply's, so a deferred edge whose two ends
-/// it has connected is certainly redundant and is never checked. The first other deferred
-/// edge of each node is checked (in parallel over nodes), and the pass runs again with the
-/// new verdicts, which can only prove more edges redundant; after [`PRECHECK_ROUNDS`] rounds
-/// every remaining one is checked. So every edge the apply can need has a verdict, and the
-/// union-find evolves exactly as if every edge had been checked in phase 3.
+/// it has connected is certainly redundant and is never checked. Each node's first open
+/// (unknown, not provably redundant) edge is checked, in parallel over nodes, and the pass
+/// runs again with the new verdicts, which can only prove more edges redundant; the last of
+/// [`PRECHECK_ROUNDS`] rounds checks every edge still open. So every edge the apply can need
+/// has a verdict, and the union-find evolves exactly as if every edge had been checked in
+/// phase 3.
 ///
 /// A walk's steps linked to an origin that is in the start component when the apply reaches
 /// the walk have their neighbour edges dropped there: where the pass cannot tell whether that
@@ -1048,14 +1049,12 @@ fn precheck_deferred(
                         if acc.passed >> i & 1 == 1 && !dropped {
                             sets.union(n, other);
                         }
-                    } else {
+                    } else if last || open == 0 {
                         // Unknown: counted as failing, which keeps the partition a refinement.
+                        // One new verdict per node and round but in the last: the next pass
+                        // may prove this node's other edges redundant. (Its later known
+                        // edges still take their unions here.)
                         open |= 1 << i;
-                        if !last {
-                            // One new verdict per node and round: the next pass may prove
-                            // this node's other edges redundant.
-                            break;
-                        }
                     }
                 }
                 if open != 0 {
@@ -1121,12 +1120,13 @@ struct PrecheckScratch {
     sets: PrecheckSets,
     /// Nodes with deferred edges to check, and which (bits of their `ids`).
     todo: Vec<(u32, u64)>,
-    /// Each such node's `(checked, passed)` masks and edge counters.
+    /// Each such node's masks of the edges checked in the round and of those found free,
+    /// and its edge counters.
     verdicts: Vec<(u64, u64, EdgeStats)>,
 }
 
-/// The union-find of [`precheck_deferred`]'s pass: the batch's free nodes, then the frozen
-/// roadmap's components as they are met.
+/// The union-find of [`precheck_deferred`]'s pass: the batch's free nodes (by flat index),
+/// the start component, then the other frozen components as they are met.
 #[derive(Default)]
 struct PrecheckSets {
     parent: Vec<u32>,
@@ -1150,6 +1150,7 @@ impl PrecheckSets {
         e
     }
 
+    /// The root, splitting the path on the way.
     fn find(&mut self, mut x: u32) -> u32 {
         while self.parent[x as usize] != x {
             let p = self.parent[x as usize];
