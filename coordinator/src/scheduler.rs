@@ -206,11 +206,6 @@ impl Scheduler {
         before - self.workers.len()
     }
 
-    /// Registered workers, live or not yet forgotten.
-    pub fn registered_workers(&self) -> usize {
-        self.workers.len()
-    }
-
     /// A lease not heartbeaten for this long is re-queued.
     pub fn lease_timeout(&self) -> Duration {
         self.lease_timeout
@@ -581,7 +576,7 @@ mod tests {
         assert!(s.complete("held"));
         assert_eq!(s.forget_workers(later, idle), 1);
         assert!(!s.knows_worker(&busy), "its job is done");
-        assert_eq!(s.registered_workers(), 2);
+        assert_eq!(s.workers.len(), 2);
         let again = s.register("gone", 4, 1);
         assert_ne!(again, gone, "a new registration gets a new id");
     }

@@ -117,8 +117,6 @@ struct Accepted {
     /// Deferred edges checked before the apply, and those of them that are free.
     checked: u64,
     passed: u64,
-    /// Bit `i` set: `ids[i]` was checked in phase 3 and leads into the start component.
-    joins: u64,
     edges: EdgeStats,
     /// Time in the neighbour query, and in the whole task.
     neighbour_ns: u64,
@@ -133,7 +131,6 @@ impl Default for Accepted {
             deferred: 0,
             checked: 0,
             passed: 0,
-            joins: 0,
             edges: EdgeStats::default(),
             neighbour_ns: 0,
             total_ns: 0,
@@ -605,9 +602,6 @@ pub fn run_arm(
                                 &sn,
                                 &mut acc.edges,
                             ) {
-                                if root == start_root {
-                                    acc.joins |= 1 << acc.len;
-                                }
                                 acc.ids[acc.len] = nb;
                                 acc.len += 1;
                                 joined[*nj] = root;
