@@ -174,6 +174,7 @@ pub fn evaluate(
             cancel: opts.cancel.as_deref(),
             exhaustive_neighbours: false,
             eager_batch_edges: false,
+            single_refresh_window: false,
             measure_span: opts.measure_span,
         };
         run_arm(env, &kin, &req.planner, &run)

@@ -6,7 +6,9 @@
 //!    and is either a uniformly random configuration or a goal-directed walk of up to
 //!    `walk_length` damped-least-squares / self-motion steps from the roadmap node whose end
 //!    effector is nearest the goal; every step is collision-checked, and joined to the previous
-//!    one by a checked edge;
+//!    one by a checked edge; the origin refresh then starts every walk from the node the
+//!    sequential planner would (the earlier walks of the batch count), window by window
+//!    (`refresh_origins`);
 //! 2. *neighbours* and 3. *edges* (parallel, one task per new free node): its PRM* k nearest
 //!    neighbours in the roadmap frozen at the batch start and among the batch's earlier nodes,
 //!    then edges to them, skipping neighbours whose component is already joined (once the
@@ -206,6 +208,10 @@ pub struct RunOptions<'a> {
     /// none deferred to phase 3b: the reference that tests hold the deferral to (the same
     /// results, with more edges checked).
     pub eager_batch_edges: bool,
+    /// The origin refresh runs a batch's walks as one window, whatever the roadmap's size:
+    /// the reference that tests hold the windows to (the same results, with more walks run
+    /// again).
+    pub single_refresh_window: bool,
     /// Measure the run's work and span ([`crate::span`], reported in
     /// [`PhaseTimes::span`](crate::result::PhaseTimes)): a few more clock reads per task,
     /// meaningful on one thread. Changes no result.
@@ -224,6 +230,7 @@ impl RunOptions<'_> {
             cancel: None,
             exhaustive_neighbours: false,
             eager_batch_edges: false,
+            single_refresh_window: false,
             measure_span: false,
         }
     }
@@ -338,6 +345,12 @@ pub fn run_arm(
         // the work counters) of samples the apply would cut off is not spent.
         let active = (batch as u64).min(opts.budget - evaluated) as usize;
         let slots = &mut slot_store[..active];
+        let refresh_on = settings.refresh_origins && batch > 1;
+        let first_end = if refresh_on && !opts.single_refresh_window {
+            window_end(0, roadmap.len(), 0, active)
+        } else {
+            active
+        };
         // Phase 1: samples and walks against the frozen roadmap.
         let t1 = Instant::now();
         let index_ns = meter.region(|tasks| {
@@ -369,7 +382,7 @@ pub fn run_arm(
                             // so runs with different batch sizes draw the same samples.
                             let key = b * batch as u64 + i as u64;
                             let rng = Stream::new(&[opts.seed, arm.index(), key]);
-                            sample(cx, roadmap, nearest, rng, slot);
+                            sample(cx, roadmap, nearest, rng, slot, i < first_end);
                             tasks.report(slot.total_ns);
                         });
                 },
@@ -378,8 +391,8 @@ pub fn run_arm(
             tasks.report(build_span_ns);
             build_ns
         });
-        if settings.refresh_origins && batch > 1 {
-            refresh_origins(&cx, &roadmap, slots, &mut refresh, &mut meter);
+        if refresh_on {
+            refresh_origins(&cx, &roadmap, slots, first_end, &mut refresh, &mut meter);
         }
         let phase1 = t1.elapsed().as_secs_f64();
         let (mut c_ns, mut e_ns, mut all_ns) = (0u64, 0u64, 0u64);
@@ -1186,6 +1199,7 @@ fn sample(
     nearest: &NearestToGoals,
     mut rng: Stream,
     slot: &mut Slot,
+    walk_now: bool,
 ) {
     let WalkContext {
         env,
@@ -1232,9 +1246,11 @@ fn sample(
         .expect("the roadmap holds the start node");
     slot.origin = Origin::Frozen(slot.frozen.1);
     slot.rng = rng;
-    let q = roadmap.q[slot.frozen.1 as usize];
-    let shape = kin.shape(&q);
-    walk(cx, q, shape, slot);
+    if walk_now {
+        let q = roadmap.q[slot.frozen.1 as usize];
+        let shape = kin.shape(&q);
+        walk(cx, q, shape, slot);
+    }
     slot.total_ns += t0.elapsed().as_nanos() as u64;
 }
 
@@ -1252,10 +1268,61 @@ fn sample(
 /// a cost of up to 5% of the score (docs/MODEL.md, "Batches"). The fallback after the loop (a
 /// walk whose origin walk changed under it restarts from its frozen origin, in sample order)
 /// is kept as a guard that every reference is valid.
+///
+/// The walks are refreshed window by window ([`window_end`]): the walks of the first window
+/// ran in phase 1; those of each later window first run from their origin against the
+/// earlier, final windows, and the window is then refreshed to its fixed point. On a small
+/// roadmap most walks start from an earlier walk of the batch, and refreshing the first batch
+/// of a run as one window ran every walk 3.6 times (synthetic-0, 1e3 nodes; docs/MODEL.md,
+/// "Session 36").
 fn refresh_origins(
     cx: &WalkContext<'_>,
     roadmap: &Roadmap,
     slots: &mut [Slot],
+    first_end: usize,
+    scratch: &mut RefreshScratch,
+    meter: &mut SpanMeter,
+) {
+    let (mut done, mut end) = (0, first_end);
+    loop {
+        refresh_window(cx, roadmap, &mut slots[..end], done, scratch, meter);
+        if end == slots.len() {
+            return;
+        }
+        let free: usize = slots[..end]
+            .iter()
+            .map(|s| s.steps.iter().filter(|st| st.free).count())
+            .sum();
+        (done, end) = (end, window_end(end, roadmap.len(), free, slots.len()));
+    }
+}
+
+/// Walks sampled before the window ends are run together (their origins refreshed to the
+/// fixed point) before the next window's first run, whose origins then already see them.
+/// The window holds as many samples as there are roadmap nodes before it, divided by
+/// [`WINDOW_DIVISOR`], and at least [`WINDOW_MIN`]: a walk's origin lies in its own
+/// window (and the walk is run again) about as often as the window's nodes are a large share
+/// of all nodes, which in a batch on a small roadmap (the first one has one node) is almost
+/// always, and the re-runs chain. Once the frozen roadmap holds `WINDOW_DIVISOR` times the
+/// batch size, a batch is one window. The windows change no result (the fixed point does not
+/// depend on the order it is reached in) and do not depend on the thread count, only on
+/// the roadmap and the batch's walks.
+fn window_end(start: usize, frozen: usize, batch_free: usize, len: usize) -> usize {
+    let size = ((frozen + batch_free) / WINDOW_DIVISOR).max(WINDOW_MIN);
+    (start + size).min(len)
+}
+
+const WINDOW_MIN: usize = 8;
+const WINDOW_DIVISOR: usize = 1;
+
+/// The origin refresh of `slots`, whose first `done` walks are final: those of the window
+/// not yet run are run from their origin against the earlier windows, then every walk of the
+/// window is refreshed to the fixed point.
+fn refresh_window(
+    cx: &WalkContext<'_>,
+    roadmap: &Roadmap,
+    slots: &mut [Slot],
+    done: usize,
     scratch: &mut RefreshScratch,
     meter: &mut SpanMeter,
 ) {
@@ -1304,7 +1371,7 @@ fn refresh_origins(
                         tasks.time(|| {
                             *r = None;
                             let slot = &slots[i];
-                            if matches!(slot.origin, Origin::None) {
+                            if i < done || matches!(slot.origin, Origin::None) {
                                 return;
                             }
                             let g = env.goals[slot.goal as usize];
@@ -1345,7 +1412,8 @@ fn refresh_origins(
                                     step: bp as u32,
                                 }
                             };
-                            if choice != slot.origin || stale(slots, i) {
+                            // A walk of the window not run yet has no steps (every run has one).
+                            if choice != slot.origin || stale(slots, i) || slot.steps.is_empty() {
                                 *r = Some(choice);
                             }
                         })

@@ -613,6 +613,7 @@ fn the_neighbour_shortcut_changes_nothing() {
                 cancel: None,
                 exhaustive_neighbours: exhaustive,
                 eager_batch_edges: false,
+                single_refresh_window: false,
                 measure_span: false,
             };
             let a = pool.install(|| run_arm(synthetic(n), &kin, &settings, &opts));
@@ -706,6 +707,7 @@ fn deferred_batch_edges_change_nothing_but_the_edge_count() {
                     cancel: None,
                     exhaustive_neighbours: false,
                     eager_batch_edges: eager,
+                    single_refresh_window: false,
                     measure_span: false,
                 };
                 let a = pool.install(|| run_arm(synthetic(n), &kin, &settings, &opts));
@@ -729,6 +731,94 @@ fn deferred_batch_edges_change_nothing_but_the_edge_count() {
             );
         }
     }
+}
+
+/// The origin refresh runs a batch's walks in windows that grow with the roadmap (the first
+/// batch, on a one-node roadmap, in windows of 8, then about as many samples as there are
+/// nodes), so that most walks first run from their final origin: the windows change nothing
+/// but the edge counters (every other field, witnesses and convergence included, equals that
+/// of one window per batch, for each strategy, several batch sizes and walk lengths, on both
+/// arms), and over these cases, small budgets where the first batch is most of the run,
+/// they check far fewer edge configurations (the walks run again less).
+#[test]
+fn refresh_windows_change_nothing_but_the_edge_count() {
+    use dexopt_worker::planner::{RunOptions, run_arm};
+    let cases = [
+        (0, Strategy::Combined, PlannerSettings::default(), 1_000),
+        (2, Strategy::Combined, PlannerSettings::default(), 3_000),
+        (4, Strategy::JacobianOnly, PlannerSettings::default(), 2_000),
+        (
+            1,
+            Strategy::Combined,
+            PlannerSettings {
+                batch_size: 2048,
+                ..PlannerSettings::default()
+            },
+            3_000,
+        ),
+        (
+            3,
+            Strategy::Combined,
+            PlannerSettings {
+                batch_size: 64,
+                walk_length: 4,
+                ..PlannerSettings::default()
+            },
+            2_000,
+        ),
+    ];
+    let pool = thread_pool(2).unwrap();
+    let (mut windowed, mut single) = (0u64, 0u64);
+    for (n, strategy, settings, budget) in cases {
+        let settings = PlannerSettings {
+            strategy,
+            ..settings
+        };
+        for arm in dexopt_common::robot::Arm::BOTH {
+            let kin = ArmKinematics::new(
+                &RobotModel::default(),
+                arm,
+                Design::new([20.0, 20.0, 30.0]).unwrap(),
+            );
+            let result = |single_window: bool| {
+                let opts = RunOptions {
+                    budget,
+                    seed: 3,
+                    checkpoints: vec![budget / 7, budget / 3, budget],
+                    witnesses: true,
+                    progress: None,
+                    cancel: None,
+                    exhaustive_neighbours: false,
+                    eager_batch_edges: false,
+                    single_refresh_window: single_window,
+                    measure_span: false,
+                };
+                let a = pool.install(|| run_arm(synthetic(n), &kin, &settings, &opts));
+                let mut v = serde_json::to_value(&a).unwrap();
+                v["timings"] = 0.into();
+                v["memory_bytes"] = 0.into();
+                v["edges_checked"] = 0.into();
+                v["edge_configurations_checked"] = 0.into();
+                (
+                    format!("{v}{:?}", a.witnesses),
+                    a.edge_configurations_checked,
+                )
+            };
+            let ((w, w_cfg), (s, s_cfg)) = (result(false), result(true));
+            assert_eq!(
+                w, s,
+                "synthetic-{n} {arm:?} {strategy:?} batch {} walk {}",
+                settings.batch_size, settings.walk_length
+            );
+            windowed += w_cfg;
+            single += s_cfg;
+        }
+    }
+    println!("edge configurations: windows {windowed}, one window {single}");
+    assert!(
+        windowed * 10 < single * 9,
+        "windows {windowed} vs one window {single}"
+    );
 }
 
 /// The last batch runs only the samples its budget can take: at a budget of one node, a
@@ -800,6 +890,7 @@ fn measuring_the_span_changes_no_result() {
                 cancel: None,
                 exhaustive_neighbours: false,
                 eager_batch_edges: false,
+                single_refresh_window: false,
                 measure_span,
             };
             pool.install(|| run_arm(synthetic(n), &kin, &settings, &opts))
