@@ -391,9 +391,20 @@ pub fn run_arm(
             tasks.report(build_span_ns);
             build_ns
         });
-        if refresh_on {
-            refresh_origins(&cx, &roadmap, slots, first_end, &mut refresh, &mut meter);
-        }
+        let run = if refresh_on {
+            let remaining = opts.budget - evaluated;
+            refresh_origins(
+                &cx,
+                &roadmap,
+                slots,
+                first_end,
+                remaining,
+                &mut refresh,
+                &mut meter,
+            )
+        } else {
+            active
+        };
         let phase1 = t1.elapsed().as_secs_f64();
         let (mut c_ns, mut e_ns, mut all_ns) = (0u64, 0u64, 0u64);
         for s in slots.iter() {
@@ -418,6 +429,14 @@ pub fn run_arm(
                 })
                 .map_or(slots.len(), |i| i + 1)
         };
+        // The refresh stops once its final walks reach the budget: the cut is among them.
+        debug_assert!(needed <= run);
+        debug_assert!(
+            slots[..needed]
+                .iter()
+                .all(|s| matches!(s.origin, Origin::None) || !s.steps.is_empty()),
+            "a walk before the cut was not run"
+        );
         let slots = &mut slots[..needed];
         // The phase's wall time, shared out in proportion to the busy time of each kind.
         let all = (all_ns + index_ns).max(1) as f64;
@@ -1274,20 +1293,25 @@ fn sample(
 /// earlier, final windows, and the window is then refreshed to its fixed point. On a small
 /// roadmap most walks start from an earlier walk of the batch, and refreshing the first batch
 /// of a run as one window ran every walk 3.6 times (synthetic-0, 1e3 nodes; docs/MODEL.md,
-/// "Session 36").
+/// "Session 36"). `first_end` is where the first window ends (its walks ran in phase 1).
+/// Once the final windows' steps reach `remaining`, the budget left, the later windows are
+/// not run: the apply stops before them, and no earlier sample reads them. Returns how many
+/// slots are final: the walks after them have no steps.
 fn refresh_origins(
     cx: &WalkContext<'_>,
     roadmap: &Roadmap,
     slots: &mut [Slot],
     first_end: usize,
+    remaining: u64,
     scratch: &mut RefreshScratch,
     meter: &mut SpanMeter,
-) {
+) -> usize {
     let (mut done, mut end) = (0, first_end);
     loop {
         refresh_window(cx, roadmap, &mut slots[..end], done, scratch, meter);
-        if end == slots.len() {
-            return;
+        let steps: u64 = slots[..end].iter().map(|s| s.steps.len() as u64).sum();
+        if end == slots.len() || steps >= remaining {
+            return end;
         }
         let free: usize = slots[..end]
             .iter()
@@ -1297,23 +1321,24 @@ fn refresh_origins(
     }
 }
 
-/// Walks sampled before the window ends are run together (their origins refreshed to the
-/// fixed point) before the next window's first run, whose origins then already see them.
-/// The window holds as many samples as there are roadmap nodes before it, divided by
-/// [`WINDOW_DIVISOR`], and at least [`WINDOW_MIN`]: a walk's origin lies in its own
-/// window (and the walk is run again) about as often as the window's nodes are a large share
-/// of all nodes, which in a batch on a small roadmap (the first one has one node) is almost
-/// always, and the re-runs chain. Once the frozen roadmap holds `WINDOW_DIVISOR` times the
-/// batch size, a batch is one window. The windows change no result (the fixed point does not
-/// depend on the order it is reached in) and do not depend on the thread count, only on
-/// the roadmap and the batch's walks.
+/// Where the window that starts at sample `start` of a batch of `len` ends. Its walks are
+/// run together (their origins refreshed to the fixed point) before the next window's first
+/// run, whose origins then already see them. A window holds as many samples as there are
+/// roadmap nodes before it (`frozen` plus the batch's `batch_free` earlier free steps), at
+/// least [`WINDOW_MIN`] and at least as many as the windows before it (so a batch has
+/// `log2(len / WINDOW_MIN) + 1` windows at most, even where nearly every sample collides): a
+/// walk's origin lies in its own window (and the walk is run again) about as often as the
+/// window's nodes are a large share of all nodes, which in a batch on a small roadmap (the
+/// first one has one node) is almost always, and the re-runs chain. Once the frozen roadmap
+/// holds as many nodes as the batch has samples, a batch is one window. The windows change no
+/// result (the fixed point does not depend on the order it is reached in) and do not depend
+/// on the thread count, only on the roadmap, the batch's walks and its length.
 fn window_end(start: usize, frozen: usize, batch_free: usize, len: usize) -> usize {
-    let size = ((frozen + batch_free) / WINDOW_DIVISOR).max(WINDOW_MIN);
+    let size = (frozen + batch_free).max(start).max(WINDOW_MIN);
     (start + size).min(len)
 }
 
 const WINDOW_MIN: usize = 8;
-const WINDOW_DIVISOR: usize = 1;
 
 /// The origin refresh of `slots`, whose first `done` walks are final: those of the window
 /// not yet run are run from their origin against the earlier windows, then every walk of the
