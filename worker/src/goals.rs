@@ -184,7 +184,11 @@ struct Subtree<'a> {
 fn box_off(node: &Node, tip: &[f64; 3]) -> f64 {
     let mut off = 0.0;
     for d in 0..3 {
-        let o = (node.lo[d] - tip[d]).max(tip[d] - node.hi[d]).max(0.0);
+        // Comparisons rather than `f64::max`, which also handles NaN (no coordinate is one):
+        // the same value, in fewer instructions on this hot path.
+        let (below, above) = (node.lo[d] - tip[d], tip[d] - node.hi[d]);
+        let o = if below > above { below } else { above };
+        let o = if o > 0.0 { o } else { 0.0 };
         off += o * o;
     }
     off
@@ -214,13 +218,15 @@ impl Subtree<'_> {
                 if Neighbours::better(cand, *b) {
                     *b = cand;
                 }
-                worst = worst.max(b.0);
+                if b.0 > worst {
+                    worst = b.0;
+                }
             }
             worst
         } else {
             let a = self.visit(n + 1, id, tip);
             let b = self.visit(node.right as usize, id, tip);
-            a.max(b)
+            if a > b { a } else { b }
         };
         self.nodes[n - self.node0].worst = worst;
         worst
