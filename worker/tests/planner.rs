@@ -632,6 +632,27 @@ fn the_neighbour_shortcut_changes_nothing() {
     }
 }
 
+/// A run with witnesses and the score recorded at a seventh, a third and all of the budget,
+/// for comparing a reference setting with the default.
+fn audited_options(budget: u64, seed: u64) -> dexopt_worker::planner::RunOptions<'static> {
+    dexopt_worker::planner::RunOptions {
+        checkpoints: vec![budget / 7, budget / 3, budget],
+        witnesses: true,
+        ..dexopt_worker::planner::RunOptions::new(budget, seed)
+    }
+}
+
+/// Every field of an arm's result, witnesses included, but timings, memory and the edge
+/// counters.
+fn without_edge_counters(a: &dexopt_worker::result::ArmResult) -> String {
+    let mut v = serde_json::to_value(a).unwrap();
+    v["timings"] = 0.into();
+    v["memory_bytes"] = 0.into();
+    v["edges_checked"] = 0.into();
+    v["edge_configurations_checked"] = 0.into();
+    format!("{v}{:?}", a.witnesses)
+}
+
 /// Deferring the edges to earlier nodes of the batch whose component the frozen roadmap
 /// cannot tell (phase 3b checks only those the apply may need) changes nothing but the edge
 /// counters: every other field of every arm's result, witnesses and convergence included,
@@ -699,25 +720,14 @@ fn deferred_batch_edges_change_nothing_but_the_edge_count() {
             );
             let result = |eager: bool| {
                 let opts = RunOptions {
-                    budget,
-                    seed: 5,
-                    checkpoints: vec![budget / 7, budget / 3, budget],
-                    witnesses: true,
-                    progress: None,
-                    cancel: None,
-                    exhaustive_neighbours: false,
                     eager_batch_edges: eager,
-                    single_refresh_window: false,
-                    measure_span: false,
+                    ..audited_options(budget, 5)
                 };
                 let a = pool.install(|| run_arm(synthetic(n), &kin, &settings, &opts));
-                let mut v = serde_json::to_value(&a).unwrap();
-                let edges = (a.edges_checked, a.edge_configurations_checked);
-                v["timings"] = 0.into();
-                v["memory_bytes"] = 0.into();
-                v["edges_checked"] = 0.into();
-                v["edge_configurations_checked"] = 0.into();
-                (format!("{v}{:?}", a.witnesses), edges)
+                (
+                    without_edge_counters(&a),
+                    (a.edges_checked, a.edge_configurations_checked),
+                )
             };
             let ((deferred, fewer), (eager, all)) = (result(false), result(true));
             let what = format!(
@@ -782,27 +792,11 @@ fn refresh_windows_change_nothing_but_the_edge_count() {
             );
             let result = |single_window: bool| {
                 let opts = RunOptions {
-                    budget,
-                    seed: 3,
-                    checkpoints: vec![budget / 7, budget / 3, budget],
-                    witnesses: true,
-                    progress: None,
-                    cancel: None,
-                    exhaustive_neighbours: false,
-                    eager_batch_edges: false,
                     single_refresh_window: single_window,
-                    measure_span: false,
+                    ..audited_options(budget, 3)
                 };
                 let a = pool.install(|| run_arm(synthetic(n), &kin, &settings, &opts));
-                let mut v = serde_json::to_value(&a).unwrap();
-                v["timings"] = 0.into();
-                v["memory_bytes"] = 0.into();
-                v["edges_checked"] = 0.into();
-                v["edge_configurations_checked"] = 0.into();
-                (
-                    format!("{v}{:?}", a.witnesses),
-                    a.edge_configurations_checked,
-                )
+                (without_edge_counters(&a), a.edge_configurations_checked)
             };
             let ((w, w_cfg), (s, s_cfg)) = (result(false), result(true));
             assert_eq!(
