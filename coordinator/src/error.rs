@@ -25,6 +25,10 @@ pub enum CoordinatorError {
         "the database's schema is at version {version}, newer than this dexopt knows (up to {known}): it was written by a newer dexopt; use that version or newer"
     )]
     NewerSchema { version: i64, known: i64 },
+    #[error(
+        "the database's schema is at version {version}, older than this dexopt's ({known}): a command that only reads does not upgrade it; run a command that writes on it once (`dexopt optimize --resume`, `dexopt coordinator`), or read it with the dexopt that wrote it"
+    )]
+    OlderSchema { version: i64, known: i64 },
     #[error("unsupported database URL '{0}' (expected sqlite://PATH or postgres://...)")]
     DatabaseUrl(String),
     #[error("stored data is corrupt: {0}")]
@@ -80,6 +84,7 @@ impl CoordinatorError {
             | Self::Sql(_)
             | Self::Migration(_)
             | Self::NewerSchema { .. }
+            | Self::OlderSchema { .. }
             | Self::DatabaseUrl(_)
             | Self::Transport(_)
             | Self::Io { .. }

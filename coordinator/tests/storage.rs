@@ -429,6 +429,114 @@ async fn postgres_newer_schema_is_named() {
 }
 
 /// Run locks: `a` and `b` are two handles on one database, as two coordinators would hold.
+/// Runs `sql` on the database at `url` (either dialect), returning the first column of the
+/// first row if `fetch` (a highest migration version), else nothing.
+async fn raw(url: &str, sql: &str, fetch: bool) -> Option<i64> {
+    let sql = sqlx::AssertSqlSafe(sql.to_string());
+    if url.starts_with("sqlite") {
+        let opts: sqlx::sqlite::SqliteConnectOptions = url.parse().unwrap();
+        let pool = sqlx::SqlitePool::connect_with(opts.create_if_missing(true))
+            .await
+            .unwrap();
+        let v = if fetch {
+            sqlx::query_scalar(sql).fetch_one(&pool).await.unwrap()
+        } else {
+            sqlx::query(sql).execute(&pool).await.unwrap();
+            None
+        };
+        pool.close().await;
+        v
+    } else {
+        let pool = sqlx::PgPool::connect(url).await.unwrap();
+        let v = if fetch {
+            sqlx::query_scalar(sql).fetch_one(&pool).await.unwrap()
+        } else {
+            sqlx::query(sql).execute(&pool).await.unwrap();
+            None
+        };
+        pool.close().await;
+        v
+    }
+}
+
+/// A command that only reads (`runs`, `report run`) does not migrate a database of an older
+/// schema, nor adopt one that holds no dexopt schema: either is refused with a message that
+/// says what to do, and left as it was (migrating would write, and the dexopt that wrote it
+/// could then no longer open it). Once a writing command has migrated it, it opens. On both.
+async fn read_only_open_leaves_an_older_schema(url: &str, dialect: &str) {
+    use dexopt_coordinator::CoordinatorError;
+    use dexopt_coordinator::storage::AnyStore;
+    let read_only = || async { AnyStore::connect_existing(url).await };
+    if dialect == "sqlite" {
+        // An empty file: no dexopt schema at all.
+        raw(url, "SELECT 1", false).await;
+    }
+    let err = read_only().await.expect_err("no schema");
+    assert!(
+        matches!(
+            err,
+            CoordinatorError::OlderSchema {
+                version: 0,
+                known: 2
+            }
+        ),
+        "{err}"
+    );
+    // The schema of the first release: its migration alone.
+    let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("../migrations")
+        .join(dialect);
+    let first: Vec<sqlx::migrate::Migration> = sqlx::migrate::resolve_blocking(&dir)
+        .unwrap()
+        .into_iter()
+        .map(|(m, _)| m)
+        .filter(|m| m.version == 1)
+        .collect();
+    let older = sqlx::migrate::Migrator::with_migrations(first);
+    if dialect == "sqlite" {
+        let pool = sqlx::SqlitePool::connect(url).await.unwrap();
+        older.run(&pool).await.unwrap();
+        pool.close().await;
+    } else {
+        let pool = sqlx::PgPool::connect(url).await.unwrap();
+        older.run(&pool).await.unwrap();
+        pool.close().await;
+    }
+    let version = "SELECT MAX(version) FROM _sqlx_migrations WHERE success";
+    let err = read_only().await.expect_err("an older schema");
+    assert!(
+        matches!(
+            err,
+            CoordinatorError::OlderSchema {
+                version: 1,
+                known: 2
+            }
+        ),
+        "{err}"
+    );
+    assert!(err.to_string().contains("only reads"), "{err}");
+    assert_eq!(raw(url, version, true).await, Some(1), "left as it was");
+    // A writing command migrates it; then reading works.
+    let s = AnyStore::connect(url).await.unwrap();
+    s.get_or_create_run("r", "{}").await.unwrap();
+    drop(s);
+    assert_eq!(raw(url, version, true).await, Some(2));
+    let s = read_only().await.unwrap();
+    assert_eq!(s.list_runs().await.unwrap().len(), 1);
+}
+
+#[tokio::test]
+async fn sqlite_read_only_open_leaves_an_older_schema() {
+    read_only_open_leaves_an_older_schema(&common::sqlite_path(), "sqlite").await;
+}
+
+#[tokio::test]
+async fn postgres_read_only_open_leaves_an_older_schema() {
+    if let Some(url) = common::postgres_empty().await {
+        read_only_open_leaves_an_older_schema(&url, "postgres").await;
+    }
+}
+
 async fn locks<S: Storage>(a: S, b: S) {
     let r1 = a.get_or_create_run("locked", "{}").await.unwrap();
     let r2 = a.get_or_create_run("other", "{}").await.unwrap();

@@ -18,15 +18,20 @@ impl AnyStore {
     }
 
     /// [`Self::connect`] for commands that only read (`runs`, `report run`): a SQLite file
-    /// that does not exist is an error instead of a new empty database. (A Postgres database
-    /// is never created by connecting.)
+    /// that does not exist is an error instead of a new empty database (a Postgres database
+    /// is never created by connecting), and the schema is checked, not migrated: a database
+    /// of an older schema is [`CoordinatorError::OlderSchema`], left as it is.
     pub async fn connect_existing(url: &str) -> Result<Self> {
         Self::open(url, false).await
     }
 
     async fn open(url: &str, create: bool) -> Result<Self> {
         if url.starts_with("postgres://") || url.starts_with("postgresql://") {
-            Ok(Self::Postgres(PgStore::connect(url).await?))
+            Ok(Self::Postgres(if create {
+                PgStore::connect(url).await?
+            } else {
+                PgStore::connect_existing(url).await?
+            }))
         } else if url.starts_with("sqlite:") {
             Ok(Self::Sqlite(SqliteStore::open(url, create).await?))
         } else if !url.contains("://") {

@@ -78,6 +78,23 @@ where
     })
 }
 
+/// For a command that only reads: the database must be at exactly this build's schema
+/// (`applied`, its highest applied version; `None` where it holds no migrations table, so no
+/// dexopt schema at all), since migrating it would write, and a dexopt of the version that
+/// wrote it could then no longer open it.
+pub(crate) fn check_current(migrator: &Migrator, applied: Option<i64>) -> Result<()> {
+    let known = migrator.iter().map(|m| m.version).max().unwrap_or(0);
+    let version = applied.unwrap_or(0);
+    match version.cmp(&known) {
+        std::cmp::Ordering::Less => Err(CoordinatorError::OlderSchema { version, known }),
+        std::cmp::Ordering::Greater => Err(CoordinatorError::NewerSchema { version, known }),
+        std::cmp::Ordering::Equal => Ok(()),
+    }
+}
+
+/// The highest migration applied, from sqlx's own table (`SELECT` only).
+pub(crate) const APPLIED_VERSION: &str = "SELECT MAX(version) FROM _sqlx_migrations WHERE success";
+
 /// The SQLite dialect's migrator.
 pub(crate) fn sqlite() -> Migrator {
     migrator(SQLITE)

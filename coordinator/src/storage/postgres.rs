@@ -18,6 +18,16 @@ pub struct PgStore {
 impl PgStore {
     /// Connects to and migrates a Postgres database (`postgres://user:pass@host/db`).
     pub async fn connect(url: &str) -> Result<Self> {
+        Self::open(url, true).await
+    }
+
+    /// Connects to a Postgres database for commands that only read: the schema is checked,
+    /// not migrated ([`CoordinatorError::OlderSchema`] for an older one).
+    pub async fn connect_existing(url: &str) -> Result<Self> {
+        Self::open(url, false).await
+    }
+
+    async fn open(url: &str, migrate: bool) -> Result<Self> {
         let pool = PgPoolOptions::new()
             .max_connections(4)
             .acquire_timeout(Duration::from_secs(30))
@@ -27,7 +37,22 @@ impl PgStore {
                 url: redact(url),
                 error,
             })?;
-        migrations::run(&migrations::postgres(), &pool).await?;
+        if migrate {
+            migrations::run(&migrations::postgres(), &pool).await?;
+        } else {
+            let has_table: bool =
+                sqlx::query_scalar("SELECT to_regclass('_sqlx_migrations') IS NOT NULL")
+                    .fetch_one(&pool)
+                    .await?;
+            let applied: Option<i64> = if has_table {
+                sqlx::query_scalar(migrations::APPLIED_VERSION)
+                    .fetch_one(&pool)
+                    .await?
+            } else {
+                None
+            };
+            migrations::check_current(&migrations::postgres(), applied)?;
+        }
         Ok(Self { pool })
     }
 

@@ -34,8 +34,9 @@ impl SqliteStore {
         Self::open(url, true).await
     }
 
-    /// Opens and migrates an existing SQLite database, for commands that only read: a path
-    /// where there is none is [`CoordinatorError::NoDatabase`], not a new empty database.
+    /// Opens an existing SQLite database, for commands that only read: a path where there is
+    /// none is [`CoordinatorError::NoDatabase`], not a new empty database, and the schema is
+    /// checked, not migrated ([`CoordinatorError::OlderSchema`] for an older one).
     pub async fn connect_existing(url: &str) -> Result<Self> {
         Self::open(url, false).await
     }
@@ -76,7 +77,24 @@ impl SqliteStore {
                 .min_connections(1);
         }
         let pool = pool.connect_with(opts).await.map_err(err)?;
-        migrations::run(&migrations::sqlite(), &pool).await?;
+        if create {
+            migrations::run(&migrations::sqlite(), &pool).await?;
+        } else {
+            let has_table: bool = sqlx::query_scalar(
+                "SELECT COUNT(*) > 0 FROM sqlite_master \
+                 WHERE type = 'table' AND name = '_sqlx_migrations'",
+            )
+            .fetch_one(&pool)
+            .await?;
+            let applied: Option<i64> = if has_table {
+                sqlx::query_scalar(migrations::APPLIED_VERSION)
+                    .fetch_one(&pool)
+                    .await?
+            } else {
+                None
+            };
+            migrations::check_current(&migrations::sqlite(), applied)?;
+        }
         // The run locks live beside the database's real path, so that two spellings of one
         // file (a symlink, `./x.db` and `x.db` from elsewhere) share them; it exists now.
         let file = file.map(|p| p.canonicalize().unwrap_or(p));

@@ -17,9 +17,7 @@ fn unique(prefix: &str) -> String {
 
 /// A fresh SQLite database file.
 pub async fn sqlite() -> (SqliteStore, String) {
-    let dir = std::env::temp_dir().join(unique("dexopt_sqlite"));
-    std::fs::create_dir_all(&dir).unwrap();
-    let url = format!("sqlite://{}", dir.join("test.db").display());
+    let url = sqlite_path();
     (SqliteStore::connect(&url).await.unwrap(), url)
 }
 
@@ -32,6 +30,12 @@ pub fn postgres_admin() -> Option<String> {
 
 /// A fresh Postgres database on the test server.
 pub async fn postgres() -> Option<(PgStore, String)> {
+    let url = postgres_empty().await?;
+    Some((PgStore::connect(&url).await.unwrap(), url))
+}
+
+/// The URL of a fresh, empty Postgres database on the test server (no schema).
+pub async fn postgres_empty() -> Option<String> {
     let Some(admin) = postgres_admin() else {
         eprintln!("DEXOPT_TEST_POSTGRES is not set: skipping the Postgres half (.ci/run sets it)");
         return None;
@@ -49,6 +53,12 @@ pub async fn postgres() -> Option<(PgStore, String)> {
         .rsplit_once('/')
         .map_or(admin.as_str(), |(b, _)| b)
         .to_string();
-    let url = format!("{base}/{db}");
-    Some((PgStore::connect(&url).await.unwrap(), url))
+    Some(format!("{base}/{db}"))
+}
+
+/// The URL of a fresh SQLite database file that does not exist yet.
+pub fn sqlite_path() -> String {
+    let dir = std::env::temp_dir().join(unique("dexopt_sqlite"));
+    std::fs::create_dir_all(&dir).unwrap();
+    format!("sqlite://{}", dir.join("test.db").display())
 }
