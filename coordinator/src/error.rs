@@ -26,9 +26,13 @@ pub enum CoordinatorError {
     )]
     NewerSchema { version: i64, known: i64 },
     #[error(
-        "the database's schema is at version {version}, older than this dexopt's ({known}): a command that only reads does not upgrade it; run a command that writes on it once (`dexopt optimize --resume`, `dexopt coordinator`), or read it with the dexopt that wrote it"
+        "the database's schema is at version {version}, older than this dexopt's ({known}): a command that only reads does not upgrade it; re-run the run's own `dexopt optimize` or `dexopt coordinator` command (same run name and settings) with this dexopt, which upgrades it and resumes the run, or read it with the dexopt that wrote it"
     )]
     OlderSchema { version: i64, known: i64 },
+    #[error(
+        "the database holds no dexopt schema (no migrations table): is it the database meant? A command that only reads does not create one"
+    )]
+    NoSchema,
     #[error("unsupported database URL '{0}' (expected sqlite://PATH or postgres://...)")]
     DatabaseUrl(String),
     #[error("stored data is corrupt: {0}")]
@@ -85,6 +89,7 @@ impl CoordinatorError {
             | Self::Migration(_)
             | Self::NewerSchema { .. }
             | Self::OlderSchema { .. }
+            | Self::NoSchema
             | Self::DatabaseUrl(_)
             | Self::Transport(_)
             | Self::Io { .. }

@@ -428,7 +428,6 @@ async fn postgres_newer_schema_is_named() {
     }
 }
 
-/// Run locks: `a` and `b` are two handles on one database, as two coordinators would hold.
 /// Runs `sql` on the database at `url` (either dialect), returning the first column of the
 /// first row if `fetch` (a highest migration version), else nothing.
 async fn raw(url: &str, sql: &str, fetch: bool) -> Option<i64> {
@@ -460,9 +459,10 @@ async fn raw(url: &str, sql: &str, fetch: bool) -> Option<i64> {
 }
 
 /// A command that only reads (`runs`, `report run`) does not migrate a database of an older
-/// schema, nor adopt one that holds no dexopt schema: either is refused with a message that
-/// says what to do, and left as it was (migrating would write, and the dexopt that wrote it
-/// could then no longer open it). Once a writing command has migrated it, it opens. On both.
+/// schema (migrating would write, and the dexopt that wrote it could then no longer open it),
+/// nor one that holds no dexopt schema (perhaps not the database meant): each is refused with
+/// a message that says so, and its schema is left as it was. Once a writing command has
+/// migrated it, it opens. On both.
 async fn read_only_open_leaves_an_older_schema(url: &str, dialect: &str) {
     use dexopt_coordinator::CoordinatorError;
     use dexopt_coordinator::storage::AnyStore;
@@ -472,26 +472,20 @@ async fn read_only_open_leaves_an_older_schema(url: &str, dialect: &str) {
         raw(url, "SELECT 1", false).await;
     }
     let err = read_only().await.expect_err("no schema");
-    assert!(
-        matches!(
-            err,
-            CoordinatorError::OlderSchema {
-                version: 0,
-                known: 2
-            }
-        ),
-        "{err}"
-    );
+    assert!(matches!(err, CoordinatorError::NoSchema), "{err}");
+    assert!(err.to_string().contains("no dexopt schema"), "{err}");
     // The schema of the first release: its migration alone.
     let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
         .join("../migrations")
         .join(dialect);
-    let first: Vec<sqlx::migrate::Migration> = sqlx::migrate::resolve_blocking(&dir)
+    let all: Vec<sqlx::migrate::Migration> = sqlx::migrate::resolve_blocking(&dir)
         .unwrap()
         .into_iter()
         .map(|(m, _)| m)
-        .filter(|m| m.version == 1)
         .collect();
+    let known = all.iter().map(|m| m.version).max().unwrap();
+    assert!(known >= 2, "the test needs a migration after the first");
+    let first: Vec<sqlx::migrate::Migration> = all.into_iter().filter(|m| m.version == 1).collect();
     let older = sqlx::migrate::Migrator::with_migrations(first);
     if dialect == "sqlite" {
         let pool = sqlx::SqlitePool::connect(url).await.unwrap();
@@ -505,13 +499,7 @@ async fn read_only_open_leaves_an_older_schema(url: &str, dialect: &str) {
     let version = "SELECT MAX(version) FROM _sqlx_migrations WHERE success";
     let err = read_only().await.expect_err("an older schema");
     assert!(
-        matches!(
-            err,
-            CoordinatorError::OlderSchema {
-                version: 1,
-                known: 2
-            }
-        ),
+        matches!(err, CoordinatorError::OlderSchema { version: 1, known: k } if k == known),
         "{err}"
     );
     assert!(err.to_string().contains("only reads"), "{err}");
@@ -520,7 +508,7 @@ async fn read_only_open_leaves_an_older_schema(url: &str, dialect: &str) {
     let s = AnyStore::connect(url).await.unwrap();
     s.get_or_create_run("r", "{}").await.unwrap();
     drop(s);
-    assert_eq!(raw(url, version, true).await, Some(2));
+    assert_eq!(raw(url, version, true).await, Some(known));
     let s = read_only().await.unwrap();
     assert_eq!(s.list_runs().await.unwrap().len(), 1);
 }
@@ -537,6 +525,7 @@ async fn postgres_read_only_open_leaves_an_older_schema() {
     }
 }
 
+/// Run locks: `a` and `b` are two handles on one database, as two coordinators would hold.
 async fn locks<S: Storage>(a: S, b: S) {
     let r1 = a.get_or_create_run("locked", "{}").await.unwrap();
     let r2 = a.get_or_create_run("other", "{}").await.unwrap();

@@ -20,7 +20,8 @@ impl AnyStore {
     /// [`Self::connect`] for commands that only read (`runs`, `report run`): a SQLite file
     /// that does not exist is an error instead of a new empty database (a Postgres database
     /// is never created by connecting), and the schema is checked, not migrated: a database
-    /// of an older schema is [`CoordinatorError::OlderSchema`], left as it is.
+    /// of an older schema is [`CoordinatorError::OlderSchema`] and one with none
+    /// [`CoordinatorError::NoSchema`], left as they are.
     pub async fn connect_existing(url: &str) -> Result<Self> {
         Self::open(url, false).await
     }

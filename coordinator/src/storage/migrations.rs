@@ -79,12 +79,13 @@ where
 }
 
 /// For a command that only reads: the database must be at exactly this build's schema
-/// (`applied`, its highest applied version; `None` where it holds no migrations table, so no
-/// dexopt schema at all), since migrating it would write, and a dexopt of the version that
+/// (`applied`, its highest applied version, `None` inside where none succeeded; `None` where
+/// it holds no migrations table, so no dexopt schema at all: [`CoordinatorError::NoSchema`]), since migrating it would write, and a dexopt of the version that
 /// wrote it could then no longer open it.
-pub(crate) fn check_current(migrator: &Migrator, applied: Option<i64>) -> Result<()> {
+pub(crate) fn check_current(migrator: &Migrator, applied: Option<Option<i64>>) -> Result<()> {
     let known = migrator.iter().map(|m| m.version).max().unwrap_or(0);
-    let version = applied.unwrap_or(0);
+    // A migrations table with no successful row: a first migration that failed.
+    let version = applied.ok_or(CoordinatorError::NoSchema)?.unwrap_or(0);
     match version.cmp(&known) {
         std::cmp::Ordering::Less => Err(CoordinatorError::OlderSchema { version, known }),
         std::cmp::Ordering::Greater => Err(CoordinatorError::NewerSchema { version, known }),

@@ -22,7 +22,8 @@ impl PgStore {
     }
 
     /// Connects to a Postgres database for commands that only read: the schema is checked,
-    /// not migrated ([`CoordinatorError::OlderSchema`] for an older one).
+    /// not migrated ([`CoordinatorError::OlderSchema`] for an older one,
+    /// [`CoordinatorError::NoSchema`] for none).
     pub async fn connect_existing(url: &str) -> Result<Self> {
         Self::open(url, false).await
     }
@@ -44,10 +45,12 @@ impl PgStore {
                 sqlx::query_scalar("SELECT to_regclass('_sqlx_migrations') IS NOT NULL")
                     .fetch_one(&pool)
                     .await?;
-            let applied: Option<i64> = if has_table {
-                sqlx::query_scalar(migrations::APPLIED_VERSION)
-                    .fetch_one(&pool)
-                    .await?
+            let applied: Option<Option<i64>> = if has_table {
+                Some(
+                    sqlx::query_scalar(migrations::APPLIED_VERSION)
+                        .fetch_one(&pool)
+                        .await?,
+                )
             } else {
                 None
             };

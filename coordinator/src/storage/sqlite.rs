@@ -36,7 +36,8 @@ impl SqliteStore {
 
     /// Opens an existing SQLite database, for commands that only read: a path where there is
     /// none is [`CoordinatorError::NoDatabase`], not a new empty database, and the schema is
-    /// checked, not migrated ([`CoordinatorError::OlderSchema`] for an older one).
+    /// checked, not migrated ([`CoordinatorError::OlderSchema`] for an older one,
+    /// [`CoordinatorError::NoSchema`] for none).
     pub async fn connect_existing(url: &str) -> Result<Self> {
         Self::open(url, false).await
     }
@@ -86,10 +87,12 @@ impl SqliteStore {
             )
             .fetch_one(&pool)
             .await?;
-            let applied: Option<i64> = if has_table {
-                sqlx::query_scalar(migrations::APPLIED_VERSION)
-                    .fetch_one(&pool)
-                    .await?
+            let applied: Option<Option<i64>> = if has_table {
+                Some(
+                    sqlx::query_scalar(migrations::APPLIED_VERSION)
+                        .fetch_one(&pool)
+                        .await?,
+                )
             } else {
                 None
             };
