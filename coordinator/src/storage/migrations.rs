@@ -78,10 +78,11 @@ where
     })
 }
 
-/// For a command that only reads: the database must be at exactly this build's schema
-/// (`applied`, its highest applied version, `None` inside where none succeeded; `None` where
-/// it holds no migrations table, so no dexopt schema at all: [`CoordinatorError::NoSchema`]), since migrating it would write, and a dexopt of the version that
-/// wrote it could then no longer open it.
+/// For a command that only reads: the database must be at exactly this build's schema,
+/// since migrating it would write, and a dexopt of the version that wrote it could then no
+/// longer open it. `applied` is its highest applied version (`Some(None)` where none
+/// succeeded), `None` where it holds no migrations table: no dexopt schema at all
+/// ([`CoordinatorError::NoSchema`]).
 pub(crate) fn check_current(migrator: &Migrator, applied: Option<Option<i64>>) -> Result<()> {
     let known = migrator.iter().map(|m| m.version).max().unwrap_or(0);
     // A migrations table with no successful row: a first migration that failed.
