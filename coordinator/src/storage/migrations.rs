@@ -97,6 +97,26 @@ pub(crate) fn check_current(migrator: &Migrator, applied: Option<Option<i64>>) -
 /// The highest migration applied, from sqlx's own table (`SELECT` only).
 pub(crate) const APPLIED_VERSION: &str = "SELECT MAX(version) FROM _sqlx_migrations WHERE success";
 
+/// [`check_current`] on `pool` with `migrator`, `table_exists` the dialect's query for whether
+/// sqlx's table exists: `SELECT`s only. (A macro: the two dialects' pools and row types differ,
+/// the steps do not.)
+macro_rules! check_schema {
+    ($pool:expr, $table_exists:expr, $migrator:expr) => {{
+        let has_table: bool = sqlx::query_scalar($table_exists).fetch_one($pool).await?;
+        let applied: Option<Option<i64>> = if has_table {
+            Some(
+                sqlx::query_scalar($crate::storage::migrations::APPLIED_VERSION)
+                    .fetch_one($pool)
+                    .await?,
+            )
+        } else {
+            None
+        };
+        $crate::storage::migrations::check_current(&$migrator, applied)
+    }};
+}
+pub(crate) use check_schema;
+
 /// The SQLite dialect's migrator.
 pub(crate) fn sqlite() -> Migrator {
     migrator(SQLITE)

@@ -41,20 +41,11 @@ impl PgStore {
         if migrate {
             migrations::run(&migrations::postgres(), &pool).await?;
         } else {
-            let has_table: bool =
-                sqlx::query_scalar("SELECT to_regclass('_sqlx_migrations') IS NOT NULL")
-                    .fetch_one(&pool)
-                    .await?;
-            let applied: Option<Option<i64>> = if has_table {
-                Some(
-                    sqlx::query_scalar(migrations::APPLIED_VERSION)
-                        .fetch_one(&pool)
-                        .await?,
-                )
-            } else {
-                None
-            };
-            migrations::check_current(&migrations::postgres(), applied)?;
+            migrations::check_schema!(
+                &pool,
+                "SELECT to_regclass('_sqlx_migrations') IS NOT NULL",
+                migrations::postgres()
+            )?;
         }
         Ok(Self { pool })
     }

@@ -81,22 +81,12 @@ impl SqliteStore {
         if create {
             migrations::run(&migrations::sqlite(), &pool).await?;
         } else {
-            let has_table: bool = sqlx::query_scalar(
+            migrations::check_schema!(
+                &pool,
                 "SELECT COUNT(*) > 0 FROM sqlite_master \
                  WHERE type = 'table' AND name = '_sqlx_migrations'",
-            )
-            .fetch_one(&pool)
-            .await?;
-            let applied: Option<Option<i64>> = if has_table {
-                Some(
-                    sqlx::query_scalar(migrations::APPLIED_VERSION)
-                        .fetch_one(&pool)
-                        .await?,
-                )
-            } else {
-                None
-            };
-            migrations::check_current(&migrations::sqlite(), applied)?;
+                migrations::sqlite()
+            )?;
         }
         // The run locks live beside the database's real path, so that two spellings of one
         // file (a symlink, `./x.db` and `x.db` from elsewhere) share them; it exists now.
