@@ -368,25 +368,32 @@ async fn sqlite_survives_reopening() {
     assert_eq!(s.evaluations(r.id).await.unwrap().len(), 1);
 }
 
+/// Evaluates `$body` with `$pool` a raw sqlx pool on the database at `$url` (either dialect;
+/// a missing SQLite file is created), then closes the pool.
+macro_rules! with_pool {
+    ($url:expr, |$pool:ident| $body:expr) => {
+        if $url.starts_with("sqlite") {
+            let opts: sqlx::sqlite::SqliteConnectOptions = $url.parse().unwrap();
+            let $pool = sqlx::SqlitePool::connect_with(opts.create_if_missing(true))
+                .await
+                .unwrap();
+            let v = $body;
+            $pool.close().await;
+            v
+        } else {
+            let $pool = sqlx::PgPool::connect($url).await.unwrap();
+            let v = $body;
+            $pool.close().await;
+            v
+        }
+    };
+}
+
 /// A database that a newer dexopt migrated further is refused with a message that says so
 /// (sqlx alone says "migration 999 was previously applied but is missing"), on both.
 async fn newer_schema_is_named(url: &str, insert: &str) {
     use dexopt_coordinator::CoordinatorError;
-    if url.starts_with("sqlite") {
-        let pool = sqlx::SqlitePool::connect(url).await.unwrap();
-        sqlx::query(sqlx::AssertSqlSafe(insert.to_string()))
-            .execute(&pool)
-            .await
-            .unwrap();
-        pool.close().await;
-    } else {
-        let pool = sqlx::PgPool::connect(url).await.unwrap();
-        sqlx::query(sqlx::AssertSqlSafe(insert.to_string()))
-            .execute(&pool)
-            .await
-            .unwrap();
-        pool.close().await;
-    }
+    raw(url, insert, false).await;
     let err = dexopt_coordinator::storage::AnyStore::connect(url)
         .await
         .expect_err("a newer schema");
@@ -432,30 +439,12 @@ async fn postgres_newer_schema_is_named() {
 /// first row if `fetch` (a highest migration version), else nothing.
 async fn raw(url: &str, sql: &str, fetch: bool) -> Option<i64> {
     let sql = sqlx::AssertSqlSafe(sql.to_string());
-    if url.starts_with("sqlite") {
-        let opts: sqlx::sqlite::SqliteConnectOptions = url.parse().unwrap();
-        let pool = sqlx::SqlitePool::connect_with(opts.create_if_missing(true))
-            .await
-            .unwrap();
-        let v = if fetch {
-            sqlx::query_scalar(sql).fetch_one(&pool).await.unwrap()
-        } else {
-            sqlx::query(sql).execute(&pool).await.unwrap();
-            None
-        };
-        pool.close().await;
-        v
+    with_pool!(url, |pool| if fetch {
+        sqlx::query_scalar(sql).fetch_one(&pool).await.unwrap()
     } else {
-        let pool = sqlx::PgPool::connect(url).await.unwrap();
-        let v = if fetch {
-            sqlx::query_scalar(sql).fetch_one(&pool).await.unwrap()
-        } else {
-            sqlx::query(sql).execute(&pool).await.unwrap();
-            None
-        };
-        pool.close().await;
-        v
-    }
+        sqlx::query(sql).execute(&pool).await.unwrap();
+        None
+    })
 }
 
 /// A command that only reads (`runs`, `report run`) does not migrate a database of an older
@@ -487,15 +476,7 @@ async fn read_only_open_leaves_an_older_schema(url: &str, dialect: &str) {
     assert!(known >= 2, "the test needs a migration after the first");
     let first: Vec<sqlx::migrate::Migration> = all.into_iter().filter(|m| m.version == 1).collect();
     let older = sqlx::migrate::Migrator::with_migrations(first);
-    if dialect == "sqlite" {
-        let pool = sqlx::SqlitePool::connect(url).await.unwrap();
-        older.run(&pool).await.unwrap();
-        pool.close().await;
-    } else {
-        let pool = sqlx::PgPool::connect(url).await.unwrap();
-        older.run(&pool).await.unwrap();
-        pool.close().await;
-    }
+    with_pool!(url, |pool| older.run(&pool).await.unwrap());
     let version = "SELECT MAX(version) FROM _sqlx_migrations WHERE success";
     let err = read_only().await.expect_err("an older schema");
     assert!(

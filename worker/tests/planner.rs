@@ -632,13 +632,46 @@ fn the_neighbour_shortcut_changes_nothing() {
     }
 }
 
-/// A run with witnesses and the score recorded at a seventh, a third and all of the budget,
-/// for comparing a reference setting with the default.
-fn audited_options(budget: u64, seed: u64) -> dexopt_worker::planner::RunOptions<'static> {
-    dexopt_worker::planner::RunOptions {
-        checkpoints: vec![budget / 7, budget / 3, budget],
-        witnesses: true,
-        ..dexopt_worker::planner::RunOptions::new(budget, seed)
+/// Runs each case `(anatomy, strategy, settings, budget)` on both arms of design (20, 20, 30),
+/// on two threads, with witnesses and the score recorded at a seventh, a third and all of the
+/// budget: once with the default run options and once with `reference` applied to them. Hands
+/// `check` the case's description and the two results.
+fn against_reference(
+    cases: Vec<(usize, Strategy, PlannerSettings, u64)>,
+    seed: u64,
+    reference: impl Fn(&mut dexopt_worker::planner::RunOptions<'static>),
+    mut check: impl FnMut(&str, &dexopt_worker::result::ArmResult, &dexopt_worker::result::ArmResult),
+) {
+    use dexopt_worker::planner::{RunOptions, run_arm};
+    let pool = thread_pool(2).unwrap();
+    for (n, strategy, settings, budget) in cases {
+        let settings = PlannerSettings {
+            strategy,
+            ..settings
+        };
+        for arm in dexopt_common::robot::Arm::BOTH {
+            let kin = ArmKinematics::new(
+                &RobotModel::default(),
+                arm,
+                Design::new([20.0, 20.0, 30.0]).unwrap(),
+            );
+            let result = |as_reference: bool| {
+                let mut opts = RunOptions {
+                    checkpoints: vec![budget / 7, budget / 3, budget],
+                    witnesses: true,
+                    ..RunOptions::new(budget, seed)
+                };
+                if as_reference {
+                    reference(&mut opts);
+                }
+                pool.install(|| run_arm(synthetic(n), &kin, &settings, &opts))
+            };
+            let what = format!(
+                "synthetic-{n} {arm:?} {strategy:?} k<={} batch {} walk {}",
+                settings.max_neighbours, settings.batch_size, settings.walk_length
+            );
+            check(&what, &result(false), &result(true));
+        }
     }
 }
 
@@ -662,7 +695,6 @@ fn without_edge_counters(a: &dexopt_worker::result::ArmResult) -> String {
 /// a deferred edge that matters without a verdict.)
 #[test]
 fn deferred_batch_edges_change_nothing_but_the_edge_count() {
-    use dexopt_worker::planner::{RunOptions, run_arm};
     let cases = [
         (0, Strategy::Combined, PlannerSettings::default(), 3_000),
         (2, Strategy::Combined, PlannerSettings::default(), 12_000),
@@ -706,41 +738,24 @@ fn deferred_batch_edges_change_nothing_but_the_edge_count() {
             6_000,
         ),
     ];
-    let pool = thread_pool(2).unwrap();
-    for (n, strategy, settings, budget) in cases {
-        let settings = PlannerSettings {
-            strategy,
-            ..settings
-        };
-        for arm in dexopt_common::robot::Arm::BOTH {
-            let kin = ArmKinematics::new(
-                &RobotModel::default(),
-                arm,
-                Design::new([20.0, 20.0, 30.0]).unwrap(),
+    against_reference(
+        cases.to_vec(),
+        5,
+        |o| o.eager_batch_edges = true,
+        |what, deferred, eager| {
+            assert_eq!(
+                without_edge_counters(deferred),
+                without_edge_counters(eager),
+                "{what}"
             );
-            let result = |eager: bool| {
-                let opts = RunOptions {
-                    eager_batch_edges: eager,
-                    ..audited_options(budget, 5)
-                };
-                let a = pool.install(|| run_arm(synthetic(n), &kin, &settings, &opts));
-                (
-                    without_edge_counters(&a),
-                    (a.edges_checked, a.edge_configurations_checked),
-                )
-            };
-            let ((deferred, fewer), (eager, all)) = (result(false), result(true));
-            let what = format!(
-                "synthetic-{n} {arm:?} {strategy:?} k<={} batch {}",
-                settings.max_neighbours, settings.batch_size
-            );
-            assert_eq!(deferred, eager, "{what}");
+            let fewer = (deferred.edges_checked, deferred.edge_configurations_checked);
+            let all = (eager.edges_checked, eager.edge_configurations_checked);
             assert!(
                 fewer.0 <= all.0 && fewer.1 <= all.1,
                 "{what}: {fewer:?} > {all:?}"
             );
-        }
-    }
+        },
+    );
 }
 
 /// The origin refresh runs a batch's walks in windows that grow with the roadmap (the first
@@ -752,7 +767,6 @@ fn deferred_batch_edges_change_nothing_but_the_edge_count() {
 /// they check far fewer edge configurations (the walks run again less).
 #[test]
 fn refresh_windows_change_nothing_but_the_edge_count() {
-    use dexopt_worker::planner::{RunOptions, run_arm};
     let cases = [
         (0, Strategy::Combined, PlannerSettings::default(), 1_000),
         (2, Strategy::Combined, PlannerSettings::default(), 3_000),
@@ -777,37 +791,17 @@ fn refresh_windows_change_nothing_but_the_edge_count() {
             2_000,
         ),
     ];
-    let pool = thread_pool(2).unwrap();
     let (mut windowed, mut single) = (0u64, 0u64);
-    for (n, strategy, settings, budget) in cases {
-        let settings = PlannerSettings {
-            strategy,
-            ..settings
-        };
-        for arm in dexopt_common::robot::Arm::BOTH {
-            let kin = ArmKinematics::new(
-                &RobotModel::default(),
-                arm,
-                Design::new([20.0, 20.0, 30.0]).unwrap(),
-            );
-            let result = |single_window: bool| {
-                let opts = RunOptions {
-                    single_refresh_window: single_window,
-                    ..audited_options(budget, 3)
-                };
-                let a = pool.install(|| run_arm(synthetic(n), &kin, &settings, &opts));
-                (without_edge_counters(&a), a.edge_configurations_checked)
-            };
-            let ((w, w_cfg), (s, s_cfg)) = (result(false), result(true));
-            assert_eq!(
-                w, s,
-                "synthetic-{n} {arm:?} {strategy:?} batch {} walk {}",
-                settings.batch_size, settings.walk_length
-            );
-            windowed += w_cfg;
-            single += s_cfg;
-        }
-    }
+    against_reference(
+        cases.to_vec(),
+        3,
+        |o| o.single_refresh_window = true,
+        |what, w, s| {
+            assert_eq!(without_edge_counters(w), without_edge_counters(s), "{what}");
+            windowed += w.edge_configurations_checked;
+            single += s.edge_configurations_checked;
+        },
+    );
     println!("edge configurations: windows {windowed}, one window {single}");
     assert!(
         windowed < single,
