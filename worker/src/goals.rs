@@ -20,7 +20,7 @@
 use rayon::prelude::*;
 
 use crate::forest::Neighbours;
-use crate::kdtree::sq_dist;
+use crate::kdtree::{KdTree, sq_dist};
 use crate::span::Tasks;
 
 /// Goals per leaf at most.
@@ -61,6 +61,8 @@ pub struct NearestToGoals {
     /// the nodes above them in descending pre-order (children before their parents).
     frontier: Vec<(std::ops::Range<usize>, std::ops::Range<usize>)>,
     ancestors: Vec<usize>,
+    /// Nodes recorded so far.
+    inserted: usize,
 }
 
 impl NearestToGoals {
@@ -89,6 +91,7 @@ impl NearestToGoals {
             position,
             frontier,
             ancestors,
+            inserted: 0,
         }
     }
 
@@ -111,6 +114,7 @@ impl NearestToGoals {
             };
             sub.visit(0, id, tip);
         }
+        self.inserted += 1;
     }
 
     /// Records the nodes `(id, tip)` in order, as [`Self::insert`] one after the other would
@@ -120,7 +124,21 @@ impl NearestToGoals {
     /// ancestor changes nothing (pruning is exact, and a node's largest stored distance is
     /// always the largest of its children's). The ancestors' distances are then taken from
     /// their children.
+    ///
+    /// A batch at least as large as everything recorded before it meets a loose table (in a
+    /// run's first batch every goal holds the start node), where nearly every tip passes the
+    /// box tests of nearly every leaf: such a batch is recorded the other way round, each goal
+    /// asking a kd-tree over the batch's tips for the nearest that beats its stored best
+    /// ([`Subtree::query_all`]; the same answers, since the best `(distance, id)` of a
+    /// set does not depend on the order it is taken in).
     pub(crate) fn insert_all(&mut self, items: &[(u32, [f64; 3])], tasks: &Tasks) {
+        let by_goal = items.len() >= self.inserted;
+        self.insert_all_by(items, tasks, by_goal);
+    }
+
+    /// [`Self::insert_all`], tip by tip into the goal tree or (`by_goal`) goal by goal.
+    fn insert_all_by(&mut self, items: &[(u32, [f64; 3])], tasks: &Tasks, by_goal: bool) {
+        self.inserted += items.len();
         if self.nodes.is_empty() || items.is_empty() {
             return;
         }
@@ -144,11 +162,15 @@ impl NearestToGoals {
                 points: &self.points,
             });
         }
+        let tree = by_goal.then(|| tasks.time(|| KdTree::<3>::build(items.to_vec())));
         subs.par_iter_mut().with_max_len(1).for_each(|sub| {
-            tasks.time(|| {
-                let root = sub.node0;
-                for (id, tip) in items {
-                    sub.visit(root, *id, tip);
+            tasks.time(|| match &tree {
+                Some(tree) => sub.query_all(tree),
+                None => {
+                    let root = sub.node0;
+                    for (id, tip) in items {
+                        sub.visit(root, *id, tip);
+                    }
                 }
             })
         });
@@ -205,6 +227,43 @@ impl Subtree<'_> {
             return node.worst;
         }
         self.visit_inside(n, id, tip)
+    }
+
+    /// Every goal of the subtree takes the nearest of the tips in `tree` that beats its
+    /// stored best, then the nodes' largest stored distances are recomputed, children first.
+    fn query_all(&mut self, tree: &KdTree<3>) {
+        for (i, b) in self.best.iter_mut().enumerate() {
+            let mut nb = Neighbours::default();
+            if b.1 != u32::MAX {
+                nb.items[0] = *b;
+                nb.len = 1;
+            }
+            tree.knn_into(&self.points[self.goal0 + i], 1, &mut nb);
+            if nb.len == 1 {
+                *b = nb.items[0];
+            }
+        }
+        for n in (0..self.nodes.len()).rev() {
+            let node = self.nodes[n];
+            let worst = if node.right == 0 {
+                let mut worst = 0.0f64;
+                for b in
+                    &self.best[node.start as usize - self.goal0..node.end as usize - self.goal0]
+                {
+                    if b.0 > worst {
+                        worst = b.0;
+                    }
+                }
+                worst
+            } else {
+                let (a, b) = (
+                    self.nodes[n + 1].worst,
+                    self.nodes[node.right as usize - self.node0].worst,
+                );
+                if a > b { a } else { b }
+            };
+            self.nodes[n].worst = worst;
+        }
     }
 
     /// [`Self::visit`] for a node whose box test passed.
@@ -357,71 +416,95 @@ mod tests {
         t.insert(0, &[0.0; 3]);
         assert!(t.best.is_empty() && t.nodes.is_empty());
         t.insert_all(&[(1, [0.0; 3])], &Tasks::off());
+        t.insert_all_by(&[(2, [0.0; 3])], &Tasks::off(), true);
         assert!(t.best.is_empty());
     }
 
     /// Batches of nodes recorded in parallel subtrees leave the table exactly as one insertion
     /// after another: every goal's best and every tree node's largest stored distance, on one
-    /// and on three threads, goal counts from a single leaf to many subtrees.
+    /// and on three threads, goal counts from a single leaf to many subtrees, whether the
+    /// batch goes tip by tip into the goal tree, goal by goal into a tree of its tips, or as
+    /// [`NearestToGoals::insert_all`] chooses. Lattice points and repeated tips make exact
+    /// ties, which the smaller id must win either way.
     #[test]
     fn inserting_a_batch_equals_inserting_one_by_one() {
-        for (seed, goals_n, threads) in [
-            (91u64, 1usize, 1usize),
-            (92, 9, 3),
-            (93, 700, 1),
-            (94, 1353, 3),
+        for (seed, goals_n, threads, lattice) in [
+            (91u64, 1usize, 1usize, false),
+            (92, 9, 3, false),
+            (93, 700, 1, false),
+            (94, 1353, 3, false),
+            (95, 500, 3, true),
         ] {
             let mut rng = Stream::new(&[seed]);
+            let coord = |rng: &mut Stream, half: f64| {
+                if lattice {
+                    rng.below(6) as f64
+                } else {
+                    rng.range(-half, half)
+                }
+            };
             let goals: Vec<[f64; 3]> = (0..goals_n)
                 .map(|_| {
                     [
-                        rng.range(-20.0, 20.0),
-                        rng.range(-20.0, 20.0),
-                        rng.range(-5.0, 5.0),
+                        coord(&mut rng, 20.0),
+                        coord(&mut rng, 20.0),
+                        coord(&mut rng, 5.0),
                     ]
                 })
                 .collect();
-            let (mut one, mut all) = (NearestToGoals::new(&goals), NearestToGoals::new(&goals));
-            assert!(all.frontier.len() <= 1 << FRONTIER_DEPTH);
-            let covered: usize = all.frontier.iter().map(|(_, g)| g.len()).sum();
+            let mut one = NearestToGoals::new(&goals);
+            // Tip by tip, goal by goal, and as `insert_all` chooses.
+            let mut batched = [one.clone(), one.clone(), one.clone()];
+            assert!(one.frontier.len() <= 1 << FRONTIER_DEPTH);
+            let covered: usize = one.frontier.iter().map(|(_, g)| g.len()).sum();
             assert_eq!(covered, goals_n, "the subtrees hold every goal once");
             let pool = crate::thread_pool(threads).unwrap();
             let mut next = 0u32;
             for batch in 0..40 {
-                let size = [1usize, 7, 64, 300][batch % 4];
-                let items: Vec<(u32, [f64; 3])> = (0..size)
-                    .map(|i| {
-                        next += 1;
-                        let id = if i % 3 == 0 { 1_000_000 - next } else { next };
-                        let t = if i % 5 == 0 {
-                            goals[rng.below(goals_n as u64) as usize]
-                        } else {
-                            [
-                                rng.range(-25.0, 25.0),
-                                rng.range(-25.0, 25.0),
-                                rng.range(-6.0, 6.0),
-                            ]
-                        };
-                        (id, t)
-                    })
-                    .collect();
+                // The first batch meets an empty table; later ones are both smaller and larger
+                // than what came before.
+                let size = [300usize, 1, 7, 64][batch % 4];
+                let mut items: Vec<(u32, [f64; 3])> = Vec::with_capacity(size);
+                for i in 0..size {
+                    next += 1;
+                    let id = if i % 3 == 0 { 1_000_000 - next } else { next };
+                    let t = if i % 5 == 0 {
+                        goals[rng.below(goals_n as u64) as usize]
+                    } else if i % 11 == 10 {
+                        items[i - 1].1
+                    } else {
+                        [
+                            coord(&mut rng, 25.0),
+                            coord(&mut rng, 25.0),
+                            coord(&mut rng, 6.0),
+                        ]
+                    };
+                    items.push((id, t));
+                }
                 for (id, t) in &items {
                     one.insert(*id, t);
                 }
-                pool.install(|| all.insert_all(&items, &Tasks::off()));
-                for g in 0..goals_n {
-                    assert_eq!(
-                        one.nearest(g),
-                        all.nearest(g),
-                        "seed {seed} batch {batch} goal {g}"
-                    );
-                }
-                for (a, b) in one.nodes.iter().zip(&all.nodes) {
-                    assert_eq!(
-                        a.worst.to_bits(),
-                        b.worst.to_bits(),
-                        "seed {seed} batch {batch}"
-                    );
+                pool.install(|| {
+                    let [by_tip, by_goal, chosen] = &mut batched;
+                    by_tip.insert_all_by(&items, &Tasks::off(), false);
+                    by_goal.insert_all_by(&items, &Tasks::off(), true);
+                    chosen.insert_all(&items, &Tasks::off());
+                });
+                for (way, all) in batched.iter().enumerate() {
+                    for g in 0..goals_n {
+                        assert_eq!(
+                            one.nearest(g),
+                            all.nearest(g),
+                            "seed {seed} batch {batch} way {way} goal {g}"
+                        );
+                    }
+                    for (a, b) in one.nodes.iter().zip(&all.nodes) {
+                        assert_eq!(
+                            a.worst.to_bits(),
+                            b.worst.to_bits(),
+                            "seed {seed} batch {batch} way {way}"
+                        );
+                    }
                 }
             }
         }

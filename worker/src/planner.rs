@@ -419,7 +419,8 @@ pub fn run_arm(
         // (neighbours, deferred edges and origins look only at earlier samples). Their
         // neighbours and edges are not computed (at 1e3 nodes a run is one batch, cut near
         // its end: a small saving, docs/MODEL.md "Session 34").
-        let needed = {
+        // A batch whose steps reach the budget is the run's last.
+        let (needed, last_batch) = {
             let (remaining, mut steps) = (opts.budget - evaluated, 0u64);
             slots
                 .iter()
@@ -427,7 +428,7 @@ pub fn run_arm(
                     steps += s.steps.len() as u64;
                     steps >= remaining
                 })
-                .map_or(slots.len(), |i| i + 1)
+                .map_or((slots.len(), false), |i| (i + 1, true))
         };
         // The refresh stops once its final walks reach the budget: the cut is among them.
         debug_assert!(needed <= run);
@@ -527,14 +528,14 @@ pub fn run_arm(
             // The goal table takes this batch's free nodes while the edges are checked: the
             // apply gives them the next ids in this order (checked there), the edges never
             // read the table, and the next batch's walks do. Nodes the apply cuts off at the
-            // budget end the run, after which the table is not read.
+            // budget end the run, after which the table is not read (nor updated).
             let base_id = roadmap.len() as u32;
             let nearest = &mut nearest;
             let goal_items = &mut goal_items;
             let longest_node = &longest_node;
             // Small leaves for the same reason: a few nodes query and check edges, most return
             // at once.
-            let edges = || {
+            let mut edges = || {
                 accepted[..free_index.len()]
                     .par_iter_mut()
                     .with_max_len(4)
@@ -714,7 +715,14 @@ pub fn run_arm(
                     nearest.insert_all(goal_items, tasks);
                     t.elapsed().as_nanos() as u64
                 };
-                let goals_ns = rayon::join(goal_update, edges).0;
+                // Only the next batch's walks read the table: the last batch leaves it as it
+                // is (at 1e3 nodes a run is one batch, and this update was a sixth of it).
+                let goals_ns = if last_batch {
+                    edges();
+                    0
+                } else {
+                    rayon::join(goal_update, edges).0
+                };
                 tasks.report(longest_node.load(Ordering::Relaxed));
                 goals_ns
             })
