@@ -20,8 +20,9 @@
 //!    (`precheck_deferred`);
 //! 4. *apply* (sequential, in sample order): nodes and unions, stopping at exactly the budget;
 //! 5. *index*: the new nodes enter the goal table (during phase 3, on a task of its own: the
-//!    apply's ids are known in advance) and the configuration index, a kd-tree grown in
-//!    place (during the next batch's phase 1, which does not read it).
+//!    apply's ids are known in advance; not in the run's last batch, as only the next
+//!    batch's walks read it) and the configuration index, a kd-tree grown in place (during
+//!    the next batch's phase 1, which does not read it).
 //!
 //! Nothing depends on the thread count, and a run with a larger budget applies the same events
 //! in the same order past a smaller one's end, so scores never drop as the budget grows.
