@@ -428,20 +428,25 @@ mod tests {
     /// ties, which the smaller id must win either way.
     #[test]
     fn inserting_a_batch_equals_inserting_one_by_one() {
-        for (seed, goals_n, threads, lattice) in [
-            (91u64, 1usize, 1usize, false),
-            (92, 9, 3, false),
-            (93, 700, 1, false),
-            (94, 1353, 3, false),
-            (95, 500, 3, true),
+        // Offsets of 5000 mm make the coordinates' rounding larger than the distances', where
+        // an inexact prune or `f32` screen would show.
+        for (seed, goals_n, threads, lattice, offset) in [
+            (91u64, 1usize, 1usize, false, 0.0),
+            (92, 9, 3, false, 0.0),
+            (93, 700, 1, false, 0.0),
+            (94, 1353, 3, false, 0.0),
+            (95, 500, 3, true, 0.0),
+            (96, 400, 3, false, 5000.0),
+            (97, 300, 1, true, -5000.0),
         ] {
             let mut rng = Stream::new(&[seed]);
             let coord = |rng: &mut Stream, half: f64| {
-                if lattice {
-                    rng.below(6) as f64
-                } else {
-                    rng.range(-half, half)
-                }
+                offset
+                    + if lattice {
+                        rng.below(6) as f64
+                    } else {
+                        rng.range(-half, half)
+                    }
             };
             let goals: Vec<[f64; 3]> = (0..goals_n)
                 .map(|_| {

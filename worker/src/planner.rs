@@ -418,9 +418,8 @@ pub fn run_arm(
         // The walks are final now, so the apply's cut is known: the samples past the one
         // whose steps reach the budget are never applied, and no earlier sample reads them
         // (neighbours, deferred edges and origins look only at earlier samples). Their
-        // neighbours and edges are not computed (at 1e3 nodes a run is one batch, cut near
-        // its end: a small saving, docs/MODEL.md "Session 34").
-        // A batch whose steps reach the budget is the run's last.
+        // neighbours and edges are not computed (a small saving, docs/MODEL.md "Session
+        // 34"). A batch whose steps reach the budget is the run's last.
         let (needed, last_batch) = {
             let (remaining, mut steps) = (opts.budget - evaluated, 0u64);
             slots
@@ -528,8 +527,8 @@ pub fn run_arm(
             let batch_out = &batch_out;
             // The goal table takes this batch's free nodes while the edges are checked: the
             // apply gives them the next ids in this order (checked there), the edges never
-            // read the table, and the next batch's walks do. Nodes the apply cuts off at the
-            // budget end the run, after which the table is not read (nor updated).
+            // read the table, and the next batch's walks do. So the run's last batch (the
+            // only one whose nodes the apply may cut off) does not update it.
             let base_id = roadmap.len() as u32;
             let nearest = &mut nearest;
             let goal_items = &mut goal_items;
@@ -717,7 +716,7 @@ pub fn run_arm(
                     t.elapsed().as_nanos() as u64
                 };
                 // Only the next batch's walks read the table: the last batch leaves it as it
-                // is (at 1e3 nodes a run is one batch, and this update was a sixth of it).
+                // is (a 1e3-node run is two batches, and this was half the table's work).
                 let goals_ns = if last_batch {
                     edges();
                     0
