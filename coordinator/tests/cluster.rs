@@ -914,3 +914,136 @@ async fn a_resume_refuses_decisions_with_a_gap_or_a_foreign_state() {
         assert!(err.contains(want), "{name}: {err}");
     }
 }
+
+/// The real service behind a front that refuses every result for good, as a coordinator
+/// whose checks a worker's results fail would (`invalid_argument`), and counts the refusals.
+struct RefuseResults {
+    inner: dexopt_coordinator::service::CoordinatorService<SqliteStore>,
+    refused: Arc<std::sync::atomic::AtomicU32>,
+}
+
+#[tonic::async_trait]
+impl dexopt_proto::v1::coordinator_server::Coordinator for RefuseResults {
+    async fn register(
+        &self,
+        req: tonic::Request<dexopt_proto::v1::RegisterRequest>,
+    ) -> Result<tonic::Response<dexopt_proto::v1::RegisterResponse>, tonic::Status> {
+        self.inner.register(req).await
+    }
+    async fn lease_jobs(
+        &self,
+        req: tonic::Request<dexopt_proto::v1::LeaseRequest>,
+    ) -> Result<tonic::Response<dexopt_proto::v1::LeaseResponse>, tonic::Status> {
+        self.inner.lease_jobs(req).await
+    }
+    async fn heartbeat(
+        &self,
+        req: tonic::Request<dexopt_proto::v1::HeartbeatRequest>,
+    ) -> Result<tonic::Response<dexopt_proto::v1::HeartbeatResponse>, tonic::Status> {
+        self.inner.heartbeat(req).await
+    }
+    async fn submit_result(
+        &self,
+        _req: tonic::Request<dexopt_proto::v1::SubmitRequest>,
+    ) -> Result<tonic::Response<dexopt_proto::v1::SubmitResponse>, tonic::Status> {
+        self.refused
+            .fetch_add(1, std::sync::atomic::Ordering::SeqCst);
+        Err(tonic::Status::invalid_argument(
+            "design: does not match the job",
+        ))
+    }
+    async fn report_failure(
+        &self,
+        req: tonic::Request<dexopt_proto::v1::FailureRequest>,
+    ) -> Result<tonic::Response<dexopt_proto::v1::FailureResponse>, tonic::Status> {
+        self.inner.report_failure(req).await
+    }
+    type FetchAnatomyStream = <dexopt_coordinator::service::CoordinatorService<SqliteStore> as dexopt_proto::v1::coordinator_server::Coordinator>::FetchAnatomyStream;
+    async fn fetch_anatomy(
+        &self,
+        req: tonic::Request<dexopt_proto::v1::FetchAnatomyRequest>,
+    ) -> Result<tonic::Response<Self::FetchAnatomyStream>, tonic::Status> {
+        self.inner.fetch_anatomy(req).await
+    }
+    async fn get_status(
+        &self,
+        req: tonic::Request<dexopt_proto::v1::StatusRequest>,
+    ) -> Result<tonic::Response<dexopt_proto::v1::StatusResponse>, tonic::Status> {
+        self.inner.get_status(req).await
+    }
+}
+
+/// A result the coordinator refuses for good is reported as the job's failure, not submitted
+/// again and again: the same inputs give the same result, so the job is given up after
+/// `max_failures` attempts and the run ends with the refusal as its reason, nothing stored.
+/// (A real coordinator cannot be made to refuse a real worker's result, hence the front.)
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_permanently_refused_result_ends_the_run_with_the_reason() {
+    use dexopt_proto::v1::coordinator_server::CoordinatorServer;
+    let (store, _) = common::sqlite().await;
+    let store = Arc::new(store);
+    let (s, blobs) = settings(1);
+    let timing = Timing {
+        max_failures: 2,
+        ..Timing::default()
+    };
+    let (hub, events) = open_run(&*store, "t", s, blobs, timing).await.unwrap();
+    let refused = Arc::new(std::sync::atomic::AtomicU32::new(0));
+    let front = RefuseResults {
+        inner: dexopt_coordinator::service::CoordinatorService {
+            hub: hub.clone(),
+            store: store.clone(),
+        },
+        refused: refused.clone(),
+    };
+    let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
+    let addr = listener.local_addr().unwrap();
+    let svc = tonic::codegen::InterceptedService::new(
+        CoordinatorServer::new(front),
+        dexopt_coordinator::service::TokenCheck::new(TOKEN),
+    );
+    let server = tokio::spawn(
+        tonic::transport::Server::builder()
+            .add_service(svc)
+            .serve_with_incoming(tokio_stream::wrappers::TcpListenerStream::new(listener)),
+    );
+    let (stop, rx) = watch::channel(false);
+    let worker = spawn_worker(addr, 0, rx);
+    let err = tokio::time::timeout(
+        Duration::from_secs(120),
+        drive(hub.clone(), store.clone(), events, None),
+    )
+    .await
+    .expect("the run ended")
+    .expect_err("the run failed");
+    match &err {
+        dexopt_coordinator::CoordinatorError::JobFailed {
+            attempts, error, ..
+        } => {
+            assert_eq!(*attempts, 2, "{err}");
+            assert!(
+                error.contains("result refused") && error.contains("does not match the job"),
+                "{err}"
+            );
+        }
+        other => panic!("expected JobFailed, got {other}"),
+    }
+    let e = export(&*store, "t", Results::Include).await.unwrap();
+    assert!(e.evaluations.is_empty(), "a refused result was stored");
+    let _ = stop.send(true);
+    let summary = tokio::time::timeout(Duration::from_secs(60), worker)
+        .await
+        .expect("the worker stopped")
+        .unwrap()
+        .unwrap();
+    // Each attempt (of either anatomy's job) was one evaluation and one refused submission,
+    // reported as a failure.
+    assert_eq!(summary.jobs_done, 0, "{summary:?}");
+    assert!(summary.jobs_failed >= 2, "{summary:?}");
+    assert_eq!(
+        u64::from(refused.load(std::sync::atomic::Ordering::SeqCst)),
+        summary.jobs_failed,
+        "{summary:?}"
+    );
+    server.abort();
+}
