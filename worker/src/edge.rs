@@ -529,14 +529,17 @@ impl EdgeChecker {
             grade,
         };
         if (n as usize) < 2 * ANCHORS {
-            return self.bisect(&path, 0, sa, n, sb, stats);
+            return self.bisect(&path, 0, &End::new(sa), n, &End::new(sb), stats);
         }
         // Long edges: first the whole-edge certificate (as the bisection would try it), then
         // a coarse pass over anchors spread along the edge, most informative first, so that a
         // colliding edge is usually rejected after a few checks instead of after the
         // depth-first bisection has exhausted the part before its collision. The anchors are
         // steps of the edge, so the verdict is unchanged: all steps free.
-        if self.certified(&path, 0, sa, n, sb) {
+        let (ea, eb) = (End::new(sa), End::new(sb));
+        if self.certified(&path, 0, &ea, n, &eb) {
+            #[cfg(test)]
+            log_certified(&path, 0, n);
             return true;
         }
         let mut anchors = [*sa; ANCHORS + 1];
@@ -550,13 +553,18 @@ impl EdgeChecker {
                 return false;
             }
         }
+        let ends: [End<'_>; ANCHORS + 1] = std::array::from_fn(|j| match j {
+            0 => ea.clone(),
+            ANCHORS => eb.clone(),
+            _ => End::new(&anchors[j]),
+        });
         (0..ANCHORS).all(|j| {
             self.bisect(
                 &path,
                 step_of(j),
-                &anchors[j],
+                &ends[j],
                 step_of(j + 1),
-                &anchors[j + 1],
+                &ends[j + 1],
                 stats,
             )
         })
@@ -608,31 +616,46 @@ impl EdgeChecker {
     }
 
     /// Whether every configuration strictly between steps `i0` and `i1` is certified free by
-    /// the clearance of the two ends.
+    /// the clearance of the two ends (an end that passed at a margin at least this one's is
+    /// not tested again: [`End`]).
     #[inline]
-    fn certified(&self, p: &Path<'_>, i0: u32, s0: &ArmShape, i1: u32, s1: &ArmShape) -> bool {
+    fn certified(&self, p: &Path<'_>, i0: u32, e0: &End<'_>, i1: u32, e1: &End<'_>) -> bool {
         let half = 0.5 * p.step * f64::from(i1 - i0);
-        let clear = |s: &ArmShape| {
-            p.grid
+        let clear = |e: &End<'_>| {
+            if half <= e.passed.get() {
+                return true;
+            }
+            let s = e.shape;
+            let clear = p
+                .grid
                 .clear_by_reach(s, f64::INFINITY, true, self.r_max, half)
-                .unwrap_or_else(|| p.grid.clear_with_radius(s, self.cert_radius + half))
+                .unwrap_or_else(|| p.grid.clear_with_radius(s, self.cert_radius + half));
+            if clear {
+                e.passed.set(half);
+            }
+            clear
         };
-        clear(s0) && clear(s1)
+        clear(e0) && clear(e1)
     }
 
-    /// Checks the configurations strictly between steps `i0` and `i1` (whose shapes are
-    /// `s0`, `s1`, both free): certified at once if both ends are clear by enough, otherwise
-    /// the midpoint is checked and both halves recurse (depth at most log2 n).
+    /// Checks the configurations strictly between steps `i0` and `i1` (ends `e0`, `e1`, both
+    /// free): certified at once if both ends are clear by enough, otherwise the midpoint is
+    /// checked and both halves recurse (depth at most log2 n).
     fn bisect(
         &self,
         p: &Path<'_>,
         i0: u32,
-        s0: &ArmShape,
+        e0: &End<'_>,
         i1: u32,
-        s1: &ArmShape,
+        e1: &End<'_>,
         stats: &mut EdgeStats,
     ) -> bool {
-        if i1 - i0 <= 1 || self.certified(p, i0, s0, i1, s1) {
+        if i1 - i0 <= 1 {
+            return true;
+        }
+        if self.certified(p, i0, e0, i1, e1) {
+            #[cfg(test)]
+            log_certified(p, i0, i1);
             return true;
         }
         let mid = i0 + (i1 - i0) / 2;
@@ -642,7 +665,51 @@ impl EdgeChecker {
         if p.grid.collides_from(&sm, p.rule, p.from) {
             return false;
         }
-        self.bisect(p, i0, s0, mid, &sm, stats) && self.bisect(p, mid, &sm, i1, s1, stats)
+        let em = End::new(&sm);
+        self.bisect(p, i0, e0, mid, &em, stats) && self.bisect(p, mid, &em, i1, e1, stats)
+    }
+}
+
+/// A certified gap: the piece's `qa` and `delta`, and the gap's path parameters.
+#[cfg(test)]
+type Gap = (Config, Config, f64, f64);
+
+#[cfg(test)]
+thread_local! {
+    /// The gaps certified on this thread while a test collects them.
+    static CERTIFIED: std::cell::RefCell<Option<Vec<Gap>>> =
+        const { std::cell::RefCell::new(None) };
+}
+
+#[cfg(test)]
+fn log_certified(p: &Path<'_>, i0: u32, i1: u32) {
+    CERTIFIED.with_borrow_mut(|log| {
+        if let Some(log) = log {
+            log.push((*p.qa, *p.delta, p.t(i0), p.t(i1)));
+        }
+    });
+}
+
+/// A checked configuration of a piece, with the largest margin at which its certificate test
+/// passed. The bisection tests an end again for each smaller gap it bounds, and what a passed
+/// test proves (every sample point and the tip farther than the margin from every failing
+/// voxel) holds at every smaller margin, so the test is not repeated there. (The computed
+/// test need not be monotone in the margin, as its skips differ, but what it proves is.) The
+/// verdict of an edge is that of checking all its steps either way
+/// (`bisection_equals_checking_every_step`), so only work changes: at 1e3 nodes per arm about
+/// 1% of the run's instructions (docs/MODEL.md, "Session 38").
+#[derive(Clone)]
+struct End<'s> {
+    shape: &'s ArmShape,
+    passed: std::cell::Cell<f64>,
+}
+
+impl<'s> End<'s> {
+    fn new(shape: &'s ArmShape) -> Self {
+        Self {
+            shape,
+            passed: std::cell::Cell::new(f64::NEG_INFINITY),
+        }
     }
 }
 
@@ -1037,6 +1104,64 @@ mod tests {
         );
         assert!(long[0] > 100 && long[1] > 100, "long edges {long:?}");
         assert!(split > 100, "{split} split edges");
+    }
+
+    /// Every gap the checker certifies (whole edges, and the bisection's gaps, where an end's
+    /// earlier pass at a larger margin stands in for its test) holds no colliding
+    /// configuration: 15 configurations inside each are checked with the full rule. The
+    /// verdict oracle above cannot see an unsound certificate next to an end that failed its
+    /// own (such an edge is usually rejected elsewhere); this one can: recording an end as
+    /// passed when its test failed makes it fail.
+    #[test]
+    fn certified_gaps_hold_no_collision() {
+        let model = RobotModel::default();
+        let mut rng = Stream::new(&[86]);
+        let rule = CollisionRule::default();
+        let (mut gaps, mut edges) = (0usize, 0usize);
+        for n in [0u64, 2, 4] {
+            let anatomy = dexopt_common::anatomy::synthetic::build(n).unwrap();
+            let grid = ClearanceGrid::new(&anatomy);
+            let mut trials = 0;
+            while trials < 1500 {
+                let d = Design::new([
+                    rng.range(0.0, 50.0),
+                    rng.range(0.0, 50.0),
+                    rng.range(0.0, 50.0),
+                ])
+                .unwrap();
+                let arm = if trials % 2 == 0 {
+                    Arm::Left
+                } else {
+                    Arm::Right
+                };
+                let kin = ArmKinematics::new(&model, arm, d);
+                let ec = EdgeChecker::new(&kin, &grid, 1.0);
+                let scale = [0.02, 0.1, 0.5][trials % 3];
+                let Some((qa, sa, qb, sb)) = random_short_edge(&kin, &grid, &rule, &mut rng, scale)
+                else {
+                    continue;
+                };
+                trials += 1;
+                CERTIFIED.with_borrow_mut(|log| *log = Some(Vec::new()));
+                let mut stats = EdgeStats::default();
+                ec.check(&kin, &grid, &rule, &qa, &sa, &qb, &sb, &mut stats);
+                let log = CERTIFIED.with_borrow_mut(|log| log.take()).unwrap();
+                edges += usize::from(!log.is_empty());
+                for (q0, delta, t0, t1) in log {
+                    gaps += 1;
+                    for k in 1..16 {
+                        let t = t0 + (t1 - t0) * f64::from(k) / 16.0;
+                        let q = EdgeChecker::at(&q0, &delta, t);
+                        assert!(
+                            !grid.collides(&kin.shape(&q), &rule),
+                            "seed 86 anatomy {n} trial {trials}: gap {t0}..{t1} collides at \
+                             {t}, qa={qa:?} qb={qb:?}"
+                        );
+                    }
+                }
+            }
+        }
+        assert!(edges > 1000 && gaps > 5000, "{edges} edges, {gaps} gaps");
     }
 
     /// The guarantee of an accepted edge, measured: between consecutive configurations of
