@@ -56,6 +56,8 @@ const MAX_SPLIT_DEPTH: u32 = 6;
 enum Piece {
     /// Its bound is within one resolution step: nothing between the ends to check.
     Trivial,
+    /// Its bound is not finite (never for finite configurations): rejected.
+    Unbounded,
     /// Checked at its middle configuration, then as two pieces.
     Split,
     /// `n` steps of at most `d / n <= resolution` of motion each: equal steps in `t`, or
@@ -410,6 +412,11 @@ impl EdgeChecker {
             _ => (d, None),
         };
         let n = (d / self.resolution).ceil();
+        if !n.is_finite() {
+            // NaN would make every certificate pass (its comparisons all fail), and an
+            // unbounded motion cannot be covered: the piece is not accepted.
+            return Piece::Unbounded;
+        }
         if n <= 1.0 {
             return Piece::Trivial;
         }
@@ -445,6 +452,7 @@ impl EdgeChecker {
     ) -> bool {
         let (d, n, grade) = match self.piece(qa, sa, qb, sb, delta, depth) {
             Piece::Trivial => return true,
+            Piece::Unbounded => return false,
             Piece::Split => {
                 let qm = Self::at(qa, delta, 0.5);
                 let sm = kin.shape(&qm);
@@ -600,7 +608,7 @@ impl EdgeChecker {
         out: &mut Vec<Config>,
     ) {
         match self.piece(qa, sa, qb, sb, delta, depth) {
-            Piece::Trivial => {}
+            Piece::Trivial | Piece::Unbounded => {}
             Piece::Split => {
                 let qm = Self::at(qa, delta, 0.5);
                 let sm = kin.shape(&qm);
@@ -692,11 +700,14 @@ fn log_certified(p: &Path<'_>, i0: u32, i1: u32) {
 
 /// A checked configuration of a piece, with the largest margin at which its certificate test
 /// passed. The bisection tests an end again for each smaller gap it bounds, and what a passed
-/// test proves (every sample point and the tip farther than the margin from every failing
-/// voxel) holds at every smaller margin, so the test is not repeated there. (The computed
-/// test need not be monotone in the margin, as its skips differ, but what it proves is.) The
-/// verdict of an edge is that of checking all its steps either way
-/// (`bisection_equals_checking_every_step`), so only work changes: at 1e3 nodes per arm about
+/// test proves holds at every smaller margin, so the test is not repeated there: by skip
+/// field, every sample point and the tip farther than the margin from every voxel failing
+/// the largest tube radius; by the fallback, every sample point and the tip with clearance
+/// at least the certification radius plus the margin. (The computed tests need not be
+/// monotone in the margin, as their skips differ, but what they prove is.) A certificate
+/// only spares checks: the verdict of an edge is that of checking all its steps either way
+/// (`bisection_equals_checking_every_step`), while which configurations are checked may
+/// differ (on the synthetic anatomies they did not). At 1e3 nodes per arm this saves about
 /// 1% of the run's instructions (docs/MODEL.md, "Session 38").
 #[derive(Clone)]
 struct End<'s> {
@@ -1104,6 +1115,38 @@ mod tests {
         );
         assert!(long[0] > 100 && long[1] > 100, "long edges {long:?}");
         assert!(split > 100, "{split} split edges");
+    }
+
+    /// A piece whose motion bound is not finite is rejected, never certified: with a NaN bound
+    /// every certificate's comparisons would fail and so pass it.
+    #[test]
+    fn a_piece_without_a_finite_bound_is_rejected() {
+        let model = RobotModel::default();
+        let anatomy = dexopt_common::anatomy::synthetic::build(0).unwrap();
+        let grid = ClearanceGrid::new(&anatomy);
+        let rule = CollisionRule::default();
+        let kin = ArmKinematics::new(&model, Arm::Left, Design::new([20.0, 20.0, 30.0]).unwrap());
+        let ec = EdgeChecker::new(&kin, &grid, 1.0);
+        let qa = [0.0; 6];
+        let sa = kin.shape(&qa);
+        let mut qb = qa;
+        qb[0] = 5.0;
+        let sb = kin.shape(&qb);
+        for bad in [f64::NAN, f64::INFINITY] {
+            let mut delta = EdgeChecker::delta(&qa, &qb);
+            delta[2] = bad;
+            assert_eq!(
+                ec.piece(&qa, &sa, &qb, &sb, &delta, 0),
+                Piece::Unbounded,
+                "{bad}"
+            );
+            let mut stats = EdgeStats::default();
+            let ok = ec.check_piece(
+                &kin, &grid, &rule, &qa, &sa, &qb, &sb, &delta, 0, &mut stats,
+            );
+            assert!(!ok, "{bad}");
+            assert_eq!(stats.configurations, 0);
+        }
     }
 
     /// Every gap the checker certifies (whole edges, and the bisection's gaps, where an end's
