@@ -1053,13 +1053,59 @@ mod tests {
     /// `n - 1` interior resolution steps passes the full collision rule.
     #[test]
     fn bisection_equals_checking_every_step() {
-        let model = RobotModel::default();
-        let mut rng = Stream::new(&[82]);
-        let rule = CollisionRule::default();
         let (mut accepted, mut rejected) = (0, 0);
         // Rejected and accepted edges long enough for the coarse pass over anchors.
         let mut long = [0usize; 2];
         let mut split = 0usize;
+        for_each_anatomy_edge(82, |e| {
+            let (kin, grid, rule, ec) = (e.kin, e.grid, e.rule, e.ec);
+            let (qa, sa, qb, sb) = (&e.qa, &e.sa, &e.qb, &e.sb);
+            let plan = ec.plan(kin, qa, sa, qb, sb);
+            let delta = EdgeChecker::delta(qa, qb);
+            if ec.piece(qa, sa, qb, sb, &delta, 0) == Piece::Split {
+                split += 1;
+            }
+            let brute = plan.iter().all(|q| !grid.collides(&kin.shape(q), rule));
+            let mut stats = EdgeStats::default();
+            let got = ec.check(kin, grid, rule, qa, sa, qb, sb, &mut stats);
+            assert_eq!(got, brute, "seed 82 {}: qa={qa:?} qb={qb:?}", e.at);
+            if got {
+                accepted += 1
+            } else {
+                rejected += 1
+            }
+            if plan.len() >= 2 * ANCHORS {
+                long[usize::from(got)] += 1;
+            }
+        });
+        assert!(
+            accepted > 500 && rejected > 100,
+            "{accepted} accepted, {rejected} rejected"
+        );
+        assert!(long[0] > 100 && long[1] > 100, "long edges {long:?}");
+        assert!(split > 100, "{split} split edges");
+    }
+
+    /// One edge of [`for_each_anatomy_edge`].
+    struct AnatomyEdge<'a> {
+        kin: &'a ArmKinematics,
+        grid: &'a ClearanceGrid,
+        rule: &'a CollisionRule,
+        ec: &'a EdgeChecker,
+        qa: Config,
+        sa: ArmShape,
+        qb: Config,
+        sb: ArmShape,
+        /// "anatomy N trial T", for failure messages.
+        at: String,
+    }
+
+    /// 1,500 random short edges with free ends (and random designs, both arms, three scales)
+    /// in each of synthetic-0, -2 and -4, from one seeded stream.
+    fn for_each_anatomy_edge(seed: u64, mut visit: impl FnMut(&AnatomyEdge<'_>)) {
+        let model = RobotModel::default();
+        let mut rng = Stream::new(&[seed]);
+        let rule = CollisionRule::default();
         for n in [0u64, 2, 4] {
             let anatomy = dexopt_common::anatomy::synthetic::build(n).unwrap();
             let grid = ClearanceGrid::new(&anatomy);
@@ -1071,15 +1117,12 @@ mod tests {
                     rng.range(0.0, 50.0),
                 ])
                 .unwrap();
-                let kin = ArmKinematics::new(
-                    &model,
-                    if trials % 2 == 0 {
-                        Arm::Left
-                    } else {
-                        Arm::Right
-                    },
-                    d,
-                );
+                let arm = if trials % 2 == 0 {
+                    Arm::Left
+                } else {
+                    Arm::Right
+                };
+                let kin = ArmKinematics::new(&model, arm, d);
                 let ec = EdgeChecker::new(&kin, &grid, 1.0);
                 let scale = [0.02, 0.1, 0.5][trials % 3];
                 let Some((qa, sa, qb, sb)) = random_short_edge(&kin, &grid, &rule, &mut rng, scale)
@@ -1087,34 +1130,19 @@ mod tests {
                     continue;
                 };
                 trials += 1;
-                let plan = ec.plan(&kin, &qa, &sa, &qb, &sb);
-                let delta = EdgeChecker::delta(&qa, &qb);
-                if ec.piece(&qa, &sa, &qb, &sb, &delta, 0) == Piece::Split {
-                    split += 1;
-                }
-                let brute = plan.iter().all(|q| !grid.collides(&kin.shape(q), &rule));
-                let mut stats = EdgeStats::default();
-                let got = ec.check(&kin, &grid, &rule, &qa, &sa, &qb, &sb, &mut stats);
-                assert_eq!(
-                    got, brute,
-                    "seed 82 anatomy {n} trial {trials}: qa={qa:?} qb={qb:?}"
-                );
-                if got {
-                    accepted += 1
-                } else {
-                    rejected += 1
-                }
-                if plan.len() >= 2 * ANCHORS {
-                    long[usize::from(got)] += 1;
-                }
+                visit(&AnatomyEdge {
+                    kin: &kin,
+                    grid: &grid,
+                    rule: &rule,
+                    ec: &ec,
+                    qa,
+                    sa,
+                    qb,
+                    sb,
+                    at: format!("anatomy {n} trial {trials}"),
+                });
             }
         }
-        assert!(
-            accepted > 500 && rejected > 100,
-            "{accepted} accepted, {rejected} rejected"
-        );
-        assert!(long[0] > 100 && long[1] > 100, "long edges {long:?}");
-        assert!(split > 100, "{split} split edges");
     }
 
     /// A piece whose motion bound is not finite is rejected, never certified: with a NaN bound
@@ -1157,53 +1185,30 @@ mod tests {
     /// passed when its test failed makes it fail.
     #[test]
     fn certified_gaps_hold_no_collision() {
-        let model = RobotModel::default();
-        let mut rng = Stream::new(&[86]);
-        let rule = CollisionRule::default();
         let (mut gaps, mut edges) = (0usize, 0usize);
-        for n in [0u64, 2, 4] {
-            let anatomy = dexopt_common::anatomy::synthetic::build(n).unwrap();
-            let grid = ClearanceGrid::new(&anatomy);
-            let mut trials = 0;
-            while trials < 1500 {
-                let d = Design::new([
-                    rng.range(0.0, 50.0),
-                    rng.range(0.0, 50.0),
-                    rng.range(0.0, 50.0),
-                ])
-                .unwrap();
-                let arm = if trials % 2 == 0 {
-                    Arm::Left
-                } else {
-                    Arm::Right
-                };
-                let kin = ArmKinematics::new(&model, arm, d);
-                let ec = EdgeChecker::new(&kin, &grid, 1.0);
-                let scale = [0.02, 0.1, 0.5][trials % 3];
-                let Some((qa, sa, qb, sb)) = random_short_edge(&kin, &grid, &rule, &mut rng, scale)
-                else {
-                    continue;
-                };
-                trials += 1;
-                CERTIFIED.with_borrow_mut(|log| *log = Some(Vec::new()));
-                let mut stats = EdgeStats::default();
-                ec.check(&kin, &grid, &rule, &qa, &sa, &qb, &sb, &mut stats);
-                let log = CERTIFIED.with_borrow_mut(|log| log.take()).unwrap();
-                edges += usize::from(!log.is_empty());
-                for (q0, delta, t0, t1) in log {
-                    gaps += 1;
-                    for k in 1..16 {
-                        let t = t0 + (t1 - t0) * f64::from(k) / 16.0;
-                        let q = EdgeChecker::at(&q0, &delta, t);
-                        assert!(
-                            !grid.collides(&kin.shape(&q), &rule),
-                            "seed 86 anatomy {n} trial {trials}: gap {t0}..{t1} collides at \
-                             {t}, qa={qa:?} qb={qb:?}"
-                        );
-                    }
+        for_each_anatomy_edge(86, |e| {
+            CERTIFIED.with_borrow_mut(|log| *log = Some(Vec::new()));
+            let mut stats = EdgeStats::default();
+            e.ec.check(
+                e.kin, e.grid, e.rule, &e.qa, &e.sa, &e.qb, &e.sb, &mut stats,
+            );
+            let log = CERTIFIED.with_borrow_mut(|log| log.take()).unwrap();
+            edges += usize::from(!log.is_empty());
+            for (q0, delta, t0, t1) in log {
+                gaps += 1;
+                for k in 1..16 {
+                    let t = t0 + (t1 - t0) * f64::from(k) / 16.0;
+                    let q = EdgeChecker::at(&q0, &delta, t);
+                    assert!(
+                        !e.grid.collides(&e.kin.shape(&q), e.rule),
+                        "seed 86 {}: gap {t0}..{t1} collides at {t}, qa={:?} qb={:?}",
+                        e.at,
+                        e.qa,
+                        e.qb
+                    );
                 }
             }
-        }
+        });
         assert!(edges > 1000 && gaps > 5000, "{edges} edges, {gaps} gaps");
     }
 
