@@ -608,6 +608,8 @@ impl EdgeChecker {
         out: &mut Vec<Config>,
     ) {
         match self.piece(qa, sa, qb, sb, delta, depth) {
+            // An unbounded piece is rejected whatever its plan (never met with finite
+            // configurations, so the oracles that compare with the plan never see one).
             Piece::Trivial | Piece::Unbounded => {}
             Piece::Split => {
                 let qm = Self::at(qa, delta, 0.5);
