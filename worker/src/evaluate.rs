@@ -175,6 +175,7 @@ pub fn evaluate(
             exhaustive_neighbours: false,
             eager_batch_edges: false,
             single_refresh_window: false,
+            fixed_batches: false,
             measure_span: opts.measure_span,
         };
         run_arm(env, &kin, &req.planner, &run)

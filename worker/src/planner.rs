@@ -1,8 +1,9 @@
 //! The batch-parallel, deterministic PRM of SPEC section 5 for one arm.
 //!
-//! Each batch of `batch_size` samples runs in five phases:
+//! Each batch of samples (`batch_size` of them once the roadmap holds [`RAMP_NODES`] nodes,
+//! in proportion to the roadmap before: [`batch_len`]) runs in five phases:
 //! 1. *sample* (parallel): each sample draws from its own stream keyed by `(seed, arm, s)`,
-//!    `s = batch * batch_size + index` its global sample number,
+//!    `s` its global sample number (the samples of the earlier batches plus its index),
 //!    and is either a uniformly random configuration or a goal-directed walk of up to
 //!    `walk_length` damped-least-squares / self-motion steps from the roadmap node whose end
 //!    effector is nearest the goal; every step is collision-checked, and joined to the previous
@@ -184,6 +185,32 @@ fn embed_with(
     ]
 }
 
+/// Roadmap nodes at which a batch reaches its full `batch_size` ([`batch_len`]).
+pub const RAMP_NODES: u64 = 1 << 14;
+
+/// The fewest samples of a batch (unless `batch_size` is smaller).
+pub const BATCH_MIN: usize = 4;
+
+/// The samples of a batch that starts on a roadmap of `nodes` nodes, for the `batch_size`
+/// setting `cap`: in proportion to the roadmap until it holds [`RAMP_NODES`] nodes (`cap *
+/// nodes / RAMP_NODES`, rounded up), at least [`BATCH_MIN`], then `cap`.
+///
+/// The batched planner is the sequential one (`batches_reproduce_the_sequential_planner`),
+/// so the schedule moves no result but the work counters (edges, edge configurations and
+/// neighbour queries); what it changes is the work. (Not so without the origin refresh,
+/// whose walks see only the frozen roadmap: such runs keep full batches throughout.) A
+/// batch checks the edges of its new nodes against the roadmap frozen at its start, and the
+/// sequential planner skips those whose ends an earlier node of the batch has already joined:
+/// the larger the batch against the roadmap, the more such spare edges (and walks run again,
+/// and deferred edges prechecked). A run of 1e3 nodes per arm, a single batch of 256 samples
+/// on a one-node roadmap, checked 2.7 times the sequential planner's edge configurations
+/// (docs/MODEL.md, "Session 39"). The schedule depends on the roadmap and the setting alone,
+/// never on the thread count.
+pub fn batch_len(cap: usize, nodes: usize) -> usize {
+    let grown = (cap as u64 * nodes as u64).div_ceil(RAMP_NODES);
+    (grown.min(cap as u64) as usize).max(BATCH_MIN.min(cap))
+}
+
 /// PRM* neighbour count `ceil(e (1 + 1/6) ln(n + 1))`.
 pub fn prm_star_k(n: usize, cap: usize) -> usize {
     let k = (std::f64::consts::E * (1.0 + 1.0 / 6.0) * libm::log(n as f64 + 1.0)).ceil() as usize;
@@ -213,6 +240,10 @@ pub struct RunOptions<'a> {
     /// the reference that tests hold the windows to (the same results, with more walks run
     /// again).
     pub single_refresh_window: bool,
+    /// Every batch holds `batch_size` samples, however small the roadmap, instead of
+    /// [`batch_len`]'s schedule: the reference that tests hold the schedule to (the same
+    /// results, with more edges checked).
+    pub fixed_batches: bool,
     /// Measure the run's work and span ([`crate::span`], reported in
     /// [`PhaseTimes::span`](crate::result::PhaseTimes)): a few more clock reads per task,
     /// meaningful on one thread. Changes no result.
@@ -232,6 +263,7 @@ impl RunOptions<'_> {
             exhaustive_neighbours: false,
             eager_batch_edges: false,
             single_refresh_window: false,
+            fixed_batches: false,
             measure_span: false,
         }
     }
@@ -331,7 +363,8 @@ pub fn run_arm(
     let mut edge_stats = EdgeStats::default();
     let mut evaluated: u64 = 0;
     let mut neighbour_queries: u64 = 0;
-    let mut b: u64 = 0;
+    // Samples of the batches before this one (all applied: only the last batch is cut).
+    let mut samples_before: u64 = 0;
 
     while evaluated < opts.budget {
         if opts
@@ -344,9 +377,16 @@ pub fn run_arm(
         // depends on the earlier samples of its batch alone (its origin, its batch
         // neighbours), so the first ones come out as in the full batch, and the work (and
         // the work counters) of samples the apply would cut off is not spent.
-        let active = (batch as u64).min(opts.budget - evaluated) as usize;
+        // Without the origin refresh a walk starts from a node of the frozen roadmap only, so
+        // where the batches end moves results: those runs keep their full batches.
+        let this_batch = if opts.fixed_batches || !settings.refresh_origins {
+            batch
+        } else {
+            batch_len(batch, roadmap.len())
+        };
+        let active = (this_batch as u64).min(opts.budget - evaluated) as usize;
         let slots = &mut slot_store[..active];
-        let refresh_on = settings.refresh_origins && batch > 1;
+        let refresh_on = settings.refresh_origins && this_batch > 1;
         let first_end = if refresh_on && !opts.single_refresh_window {
             window_end(0, roadmap.len(), 0, active)
         } else {
@@ -379,9 +419,9 @@ pub fn run_arm(
                         .with_max_len(1)
                         .enumerate()
                         .for_each(|(i, slot)| {
-                            // Keyed by the global sample number `batch * batch_size + index`,
-                            // so runs with different batch sizes draw the same samples.
-                            let key = b * batch as u64 + i as u64;
+                            // Keyed by the global sample number, so runs with different batch
+                            // sizes (or schedules) draw the same samples.
+                            let key = samples_before + i as u64;
                             let rng = Stream::new(&[opts.seed, arm.index(), key]);
                             sample(cx, roadmap, nearest, rng, slot, i < first_end);
                             tasks.report(slot.total_ns);
@@ -856,7 +896,7 @@ pub fn run_arm(
         }
         times.bookkeeping_s += t4.elapsed().as_secs_f64();
         meter.batch();
-        b += 1;
+        samples_before += active as u64;
         if let Some(p) = opts.progress {
             p(evaluated, opts.budget);
         }

@@ -119,7 +119,12 @@ pub struct PlannerSettings {
     pub strategy: Strategy,
     /// Probability of a uniformly random sample under `combined` (the paper: 1/2).
     pub random_fraction: f64,
-    /// Samples per batch (a random configuration or a walk each). Part of the identity.
+    /// Samples per batch (a random configuration or a walk each) once the roadmap holds
+    /// [`RAMP_NODES`](crate::planner::RAMP_NODES) nodes, and in proportion to the roadmap
+    /// before ([`batch_len`](crate::planner::batch_len); throughout without the origin
+    /// refresh, where the batches move results). Part of the identity, although no
+    /// score depends on it (the batched planner is the sequential one): it sets how many
+    /// threads a batch keeps busy, and the work that batching adds.
     pub batch_size: u32,
     /// Steps per goal-directed walk (1 is the paper's single step).
     pub walk_length: u32,

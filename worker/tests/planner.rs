@@ -614,6 +614,7 @@ fn the_neighbour_shortcut_changes_nothing() {
                 exhaustive_neighbours: exhaustive,
                 eager_batch_edges: false,
                 single_refresh_window: false,
+                fixed_batches: false,
                 measure_span: false,
             };
             let a = pool.install(|| run_arm(synthetic(n), &kin, &settings, &opts));
@@ -634,11 +635,12 @@ fn the_neighbour_shortcut_changes_nothing() {
 
 /// Runs each case `(anatomy, strategy, settings, budget)` on both arms of design (20, 20, 30),
 /// on two threads, with witnesses and the score recorded at a seventh, a third and all of the
-/// budget: once with the default run options and once with `reference` applied to them. Hands
-/// `check` the case's description and the two results.
+/// budget: once with the default run options (`base` applied) and once with `base` and then
+/// `reference` applied to them. Hands `check` the case's description and the two results.
 fn against_reference(
     cases: Vec<(usize, Strategy, PlannerSettings, u64)>,
     seed: u64,
+    base: impl Fn(&mut dexopt_worker::planner::RunOptions<'static>),
     reference: impl Fn(&mut dexopt_worker::planner::RunOptions<'static>),
     mut check: impl FnMut(&str, &dexopt_worker::result::ArmResult, &dexopt_worker::result::ArmResult),
 ) {
@@ -661,14 +663,27 @@ fn against_reference(
                     witnesses: true,
                     ..RunOptions::new(budget, seed)
                 };
+                base(&mut opts);
                 if as_reference {
                     reference(&mut opts);
                 }
                 pool.install(|| run_arm(synthetic(n), &kin, &settings, &opts))
             };
             let what = format!(
-                "synthetic-{n} {arm:?} {strategy:?} k<={} batch {} walk {}",
-                settings.max_neighbours, settings.batch_size, settings.walk_length
+                "synthetic-{n} {arm:?} {strategy:?} k<={} batch {} walk {}{}{}",
+                settings.max_neighbours,
+                settings.batch_size,
+                settings.walk_length,
+                if settings.connect_linked_walks {
+                    " linked queried"
+                } else {
+                    ""
+                },
+                if settings.refresh_origins {
+                    ""
+                } else {
+                    " no refresh"
+                }
             );
             check(&what, &result(false), &result(true));
         }
@@ -684,6 +699,13 @@ fn without_edge_counters(a: &dexopt_worker::result::ArmResult) -> String {
     v["edges_checked"] = 0.into();
     v["edge_configurations_checked"] = 0.into();
     format!("{v}{:?}", a.witnesses)
+}
+
+/// [`without_edge_counters`], the neighbour-query count left out too.
+fn without_work_counters(a: &dexopt_worker::result::ArmResult) -> String {
+    let mut a = a.clone();
+    a.neighbour_queries = 0;
+    without_edge_counters(&a)
 }
 
 /// Deferring the edges to earlier nodes of the batch whose component the frozen roadmap
@@ -741,6 +763,7 @@ fn deferred_batch_edges_change_nothing_but_the_edge_count() {
     against_reference(
         cases.to_vec(),
         5,
+        |o| o.fixed_batches = true,
         |o| o.eager_batch_edges = true,
         |what, deferred, eager| {
             assert_eq!(
@@ -795,6 +818,7 @@ fn refresh_windows_change_nothing_but_the_edge_count() {
     against_reference(
         cases.to_vec(),
         3,
+        |o| o.fixed_batches = true,
         |o| o.single_refresh_window = true,
         |what, w, s| {
             assert_eq!(without_edge_counters(w), without_edge_counters(s), "{what}");
@@ -807,6 +831,98 @@ fn refresh_windows_change_nothing_but_the_edge_count() {
         windowed < single,
         "windows {windowed} vs one window {single}"
     );
+}
+
+/// The batch schedule (`planner::batch_len`: batches in proportion to the roadmap until it
+/// holds `RAMP_NODES` nodes) changes nothing but the work counters (edges, edge
+/// configurations and neighbour queries, which count the batches' spare work): every other field of
+/// every arm's result, witnesses and convergence included, equals that of batches of the full
+/// `batch_size` from the start, for each strategy, batches of 2, 7, 256 and 2048, walks of 1
+/// and 16, and with linked walk steps queried (without the origin refresh, where the batches
+/// move results, the run keeps full batches: equal counters included). And over these cases,
+/// small budgets where the full batches are large against the roadmap, it checks far fewer
+/// edge configurations.
+#[test]
+fn the_batch_schedule_changes_nothing_but_the_work_counters() {
+    let with = |batch_size, walk_length| PlannerSettings {
+        batch_size,
+        walk_length,
+        ..PlannerSettings::default()
+    };
+    let cases = [
+        (0, Strategy::Combined, PlannerSettings::default(), 1_000),
+        (2, Strategy::Combined, PlannerSettings::default(), 6_000),
+        (4, Strategy::JacobianOnly, PlannerSettings::default(), 2_000),
+        (1, Strategy::RandomOnly, PlannerSettings::default(), 2_000),
+        (3, Strategy::Combined, with(2048, 16), 5_000),
+        (1, Strategy::Combined, with(7, 16), 2_000),
+        (0, Strategy::Combined, with(2, 1), 1_000),
+        (4, Strategy::Combined, with(256, 1), 3_000),
+        (
+            2,
+            Strategy::Combined,
+            PlannerSettings {
+                connect_linked_walks: true,
+                refresh_origins: false,
+                ..PlannerSettings::default()
+            },
+            3_000,
+        ),
+    ];
+    let (mut ramped, mut fixed) = (0u64, 0u64);
+    against_reference(
+        cases.to_vec(),
+        11,
+        |_| {},
+        |o| o.fixed_batches = true,
+        |what, r, f| {
+            assert_eq!(without_work_counters(r), without_work_counters(f), "{what}");
+            if what.ends_with("no refresh") {
+                assert_eq!(
+                    (r.edge_configurations_checked, r.neighbour_queries),
+                    (f.edge_configurations_checked, f.neighbour_queries),
+                    "{what}"
+                );
+            }
+            ramped += r.edge_configurations_checked;
+            fixed += f.edge_configurations_checked;
+        },
+    );
+    println!("edge configurations: schedule {ramped}, full batches {fixed}");
+    assert!(
+        10 * ramped < 8 * fixed,
+        "schedule {ramped} vs full batches {fixed}"
+    );
+}
+
+/// The schedule itself: in proportion to the roadmap (rounded up), at least `BATCH_MIN`, at
+/// most the setting, and the setting from `RAMP_NODES` nodes on.
+#[test]
+fn batches_grow_with_the_roadmap_up_to_the_setting() {
+    use dexopt_worker::planner::{BATCH_MIN, RAMP_NODES, batch_len};
+    let ramp = RAMP_NODES as usize;
+    assert_eq!(batch_len(256, 1), BATCH_MIN);
+    assert_eq!(batch_len(256, 1000), 16);
+    assert_eq!(batch_len(256, ramp / 2), 128);
+    assert_eq!(batch_len(256, ramp / 2 + 1), 129);
+    assert_eq!(batch_len(2048, ramp / 2), 1024);
+    for cap in [1, 2, 3, 4, 7, 256, 2048, 65_536] {
+        assert_eq!(batch_len(cap, 1), BATCH_MIN.min(cap), "cap {cap}");
+        assert_eq!(batch_len(cap, ramp), cap, "cap {cap}");
+        assert_eq!(batch_len(cap, 100 * ramp), cap, "cap {cap}");
+        let mut last = 0;
+        for nodes in (1..3 * ramp).step_by(97) {
+            let len = batch_len(cap, nodes);
+            let exact = (cap * nodes).div_ceil(ramp);
+            assert_eq!(
+                len,
+                exact.clamp(BATCH_MIN.min(cap), cap),
+                "cap {cap} nodes {nodes}"
+            );
+            assert!(len >= last, "cap {cap} nodes {nodes}: not monotone");
+            last = len;
+        }
+    }
 }
 
 /// The last batch runs only the samples its budget can take: at a budget of one node, a
@@ -879,6 +995,7 @@ fn measuring_the_span_changes_no_result() {
                 exhaustive_neighbours: false,
                 eager_batch_edges: false,
                 single_refresh_window: false,
+                fixed_batches: false,
                 measure_span,
             };
             pool.install(|| run_arm(synthetic(n), &kin, &settings, &opts))
@@ -902,8 +1019,10 @@ fn measuring_the_span_changes_no_result() {
                 .contains("span")
         );
         let s = measured.timings.span;
-        // Walks make several nodes per sample, so there are at most this many batches.
-        let batches = 6_000u64.div_ceil(u64::from(batch));
+        // Every batch holds at least `BATCH_MIN` samples of one node or more (the schedule
+        // starts there), so there are at most this many batches.
+        let fewest = dexopt_worker::planner::BATCH_MIN.min(batch as usize) as u64;
+        let batches = 6_000u64.div_ceil(fewest);
         assert_eq!(s.work_s, measured.timings.total_s);
         assert!(s.span_s > 0.0 && s.span_s <= s.work_s, "{s:?}");
         assert!(s.serial_s > 0.0 && s.serial_s < s.span_s, "{s:?}");
