@@ -202,10 +202,10 @@ pub const BATCH_MIN: usize = 4;
 /// batch checks the edges of its new nodes against the roadmap frozen at its start, and the
 /// sequential planner skips those whose ends an earlier node of the batch has already joined:
 /// the larger the batch against the roadmap, the more such spare edges (and walks run again,
-/// and deferred edges prechecked). A run of 1e3 nodes per arm, a single batch of 256 samples
-/// on a one-node roadmap, checked 2.7 times the sequential planner's edge configurations
-/// (docs/MODEL.md, "Session 39"). The schedule depends on the roadmap and the setting alone,
-/// never on the thread count.
+/// and deferred edges prechecked). A run of 1e3 nodes per arm, one or two batches of 256
+/// samples from a one-node roadmap, checked 2.3-2.7 times the sequential planner's edge
+/// configurations (synthetic-0, -1 and -4; docs/MODEL.md, "Session 39"). The schedule
+/// depends on the roadmap and the setting alone, never on the thread count.
 pub fn batch_len(cap: usize, nodes: usize) -> usize {
     let grown = (cap as u64 * nodes as u64).div_ceil(RAMP_NODES);
     (grown.min(cap as u64) as usize).max(BATCH_MIN.min(cap))
