@@ -30,6 +30,15 @@ const LEAF: usize = 8;
 /// `2^FRONTIER_DEPTH` of them).
 const FRONTIER_DEPTH: u32 = 4;
 
+/// [`NearestToGoals::insert_all`] folds the pending tips into the table once the scans of
+/// them since the last fold have cost this share of the fold's estimated work (measured on
+/// synthetic-0..4: 0.25 and 1 were slower at 1e3 or 1e4 nodes per arm; docs/MODEL.md,
+/// "Session 39").
+const FOLD_SHARE: f64 = 0.5;
+
+/// The most tips pending: a bound on every walk's scan.
+const PENDING_MAX: usize = 4096;
+
 #[derive(Clone, Copy, Debug)]
 struct Node {
     /// The bounding box of the node's goals.
@@ -61,8 +70,14 @@ pub struct NearestToGoals {
     /// the nodes above them in descending pre-order (children before their parents).
     frontier: Vec<(std::ops::Range<usize>, std::ops::Range<usize>)>,
     ancestors: Vec<usize>,
-    /// Nodes recorded so far.
+    /// Nodes recorded in the table so far (not counting `pending`).
     inserted: usize,
+    /// Nodes recorded after those, not yet in the table: [`Self::nearest`] scans them.
+    pending: Vec<(u32, [f64; 3])>,
+    /// Tips scanned since the last fold (estimated: pending tips times new nodes per batch).
+    scan_work: u64,
+    /// Goal distances the last fold computed per tip (all goals before the first).
+    fold_evals_per_tip: f64,
 }
 
 impl NearestToGoals {
@@ -92,13 +107,23 @@ impl NearestToGoals {
             frontier,
             ancestors,
             inserted: 0,
+            pending: Vec::new(),
+            scan_work: 0,
+            fold_evals_per_tip: goals.len() as f64,
         }
     }
 
     /// The node nearest goal `goal`, as `(squared distance, id)`; `None` before any insertion.
     #[inline]
     pub fn nearest(&self, goal: usize) -> Option<(f64, u32)> {
-        let b = self.best[self.position[goal] as usize];
+        let at = self.position[goal] as usize;
+        let mut b = self.best[at];
+        for (id, tip) in &self.pending {
+            let cand = (sq_dist(&self.points[at], tip), *id);
+            if Neighbours::better(cand, b) {
+                b = cand;
+            }
+        }
         (b.1 != u32::MAX).then_some(b)
     }
 
@@ -111,13 +136,24 @@ impl NearestToGoals {
                 best: &mut self.best,
                 goal0: 0,
                 points: &self.points,
+                evals: 0,
             };
             sub.visit(0, id, tip);
         }
         self.inserted += 1;
     }
 
-    /// Records the nodes `(id, tip)` in order, as [`Self::insert`] one after the other would
+    /// Records the nodes `(id, tip)`: they join the pending tips, which [`Self::nearest`]
+    /// scans, and the pending tips are folded into the table once the scans since the last
+    /// fold have cost [`FOLD_SHARE`] of what folding them is estimated to cost (the goal
+    /// distances the last fold computed per tip, times the pending tips), or once
+    /// [`PENDING_MAX`] are pending. On a small roadmap the table is loose (every goal's
+    /// nearest node is far), a tip updates most goals, and the few walks per batch scan a
+    /// short list for less: at 1e3 nodes per arm folding every batch was a quarter of the
+    /// run (docs/MODEL.md, "Session 39"). Which tips are pending changes no answer (the best
+    /// `(distance, id)` of a set does not depend on the order it is taken in).
+    ///
+    /// A fold records the pending tips in order, as [`Self::insert`] one after the other would
     /// (the same table, bit for bit), with the subtrees below [`FRONTIER_DEPTH`] updated in
     /// parallel, each a task of `tasks`: every goal lives in one subtree and sees the nodes in
     /// the same order, and visiting a subtree that the sequential walk would have pruned at an
@@ -132,8 +168,20 @@ impl NearestToGoals {
     /// ([`Subtree::query_all`]; the same answers, since the best `(distance, id)` of a
     /// set does not depend on the order it is taken in).
     pub(crate) fn insert_all(&mut self, items: &[(u32, [f64; 3])], tasks: &Tasks) {
-        let by_goal = items.len() >= self.inserted;
-        self.insert_all_by(items, tasks, by_goal);
+        self.pending.extend_from_slice(items);
+        // Each of the next batch's walks scans the pending tips; the batch's new nodes stand
+        // in for its walks (about proportional to them).
+        self.scan_work += (self.pending.len() * items.len()) as u64;
+        let fold_work = self.fold_evals_per_tip * self.pending.len() as f64;
+        if (self.scan_work as f64) < FOLD_SHARE * fold_work && self.pending.len() < PENDING_MAX {
+            return;
+        }
+        self.scan_work = 0;
+        let pending = std::mem::take(&mut self.pending);
+        let by_goal = pending.len() >= self.inserted;
+        self.insert_all_by(&pending, tasks, by_goal);
+        self.pending = pending;
+        self.pending.clear();
     }
 
     /// [`Self::insert_all`], tip by tip into the goal tree or (`by_goal`) goal by goal.
@@ -160,6 +208,7 @@ impl NearestToGoals {
                 best: mine_b,
                 goal0: gr.start,
                 points: &self.points,
+                evals: 0,
             });
         }
         let tree = by_goal.then(|| tasks.time(|| KdTree::<3>::build(items.to_vec())));
@@ -174,6 +223,8 @@ impl NearestToGoals {
                 }
             })
         });
+        let evals: u64 = subs.iter().map(|s| s.evals).sum();
+        self.fold_evals_per_tip = evals as f64 / items.len() as f64;
         for &a in &self.ancestors {
             let node = self.nodes[a];
             self.nodes[a].worst = self.nodes[a + 1]
@@ -188,6 +239,7 @@ impl NearestToGoals {
             + self.position.capacity() * 4
             + self.nodes.capacity() * std::mem::size_of::<Node>()
             + self.best.capacity() * std::mem::size_of::<(f64, u32)>()
+            + self.pending.capacity() * std::mem::size_of::<(u32, [f64; 3])>()
     }
 }
 
@@ -199,6 +251,8 @@ struct Subtree<'a> {
     best: &'a mut [(f64, u32)],
     goal0: usize,
     points: &'a [[f64; 3]],
+    /// Goal distances computed (the work of an insertion).
+    evals: u64,
 }
 
 /// The squared distance from `tip` to a node's box, summed like [`sq_dist`].
@@ -232,6 +286,7 @@ impl Subtree<'_> {
     /// Every goal of the subtree takes the nearest of the tips in `tree` that beats its
     /// stored best, then the nodes' largest stored distances are recomputed, children first.
     fn query_all(&mut self, tree: &KdTree<3>) {
+        self.evals += 16 * self.best.len() as u64;
         for (i, b) in self.best.iter_mut().enumerate() {
             let mut nb = Neighbours::default();
             if b.1 != u32::MAX {
@@ -270,6 +325,7 @@ impl Subtree<'_> {
     fn visit_inside(&mut self, n: usize, id: u32, tip: &[f64; 3]) -> f64 {
         let node = self.nodes[n - self.node0];
         let worst = if node.right == 0 {
+            self.evals += u64::from(node.end - node.start);
             let mut worst = 0.0f64;
             for i in node.start as usize..node.end as usize {
                 let b = &mut self.best[i - self.goal0];
@@ -465,6 +521,7 @@ mod tests {
             assert_eq!(covered, goals_n, "the subtrees hold every goal once");
             let pool = crate::thread_pool(threads).unwrap();
             let mut next = 0u32;
+            let mut folds = 0;
             for batch in 0..40 {
                 // The first batch meets an empty table; later ones are both smaller and larger
                 // than what came before.
@@ -503,6 +560,10 @@ mod tests {
                             "seed {seed} batch {batch} way {way} goal {g}"
                         );
                     }
+                    // (Tips pending are not in the tree yet.)
+                    if !all.pending.is_empty() {
+                        continue;
+                    }
                     for (a, b) in one.nodes.iter().zip(&all.nodes) {
                         assert_eq!(
                             a.worst.to_bits(),
@@ -511,7 +572,55 @@ mod tests {
                         );
                     }
                 }
+                folds += usize::from(batched[2].pending.is_empty());
             }
+            assert!(
+                folds > 1,
+                "seed {seed}: the pending tips were folded {folds} times"
+            );
         }
+    }
+
+    /// The pending tips are scanned until scanning them has cost half of folding them: on a
+    /// loose table (tips far from every goal, so each updates most of them) a few small
+    /// batches stay pending, and once the table holds nearby tips it is folded every batch.
+    #[test]
+    fn pending_tips_wait_while_the_table_is_loose() {
+        let goals: Vec<[f64; 3]> = (0..500)
+            .map(|i| {
+                [
+                    f64::from(i % 10),
+                    f64::from(i / 10 % 10),
+                    f64::from(i / 100),
+                ]
+            })
+            .collect();
+        let mut table = NearestToGoals::new(&goals);
+        table.insert(0, &[1000.0, 0.0, 0.0]);
+        let far = |k: u32| (k, [900.0 - f64::from(k), 0.0, 0.0]);
+        // The first fold's estimate is every goal per tip: ten tips per batch wait.
+        table.insert_all(&(1..=10).map(far).collect::<Vec<_>>(), &Tasks::off());
+        assert_eq!(table.pending.len(), 10);
+        for g in [0, 250, 499] {
+            assert_eq!(table.nearest(g).unwrap().1, 10, "goal {g}");
+        }
+        let mut batches = 1;
+        while !table.pending.is_empty() {
+            let k = 10 * batches;
+            table.insert_all(
+                &(k + 1..=k + 10).map(far).collect::<Vec<_>>(),
+                &Tasks::off(),
+            );
+            batches += 1;
+            assert!(batches < 100, "never folded");
+        }
+        assert!(batches > 2, "folded after {batches} batches");
+        // Tips among the goals: each improves a few goals only, so folds follow at once.
+        let near = |k: u32| (k, [f64::from(k % 10), 4.5, 2.0]);
+        for b in 0..5u32 {
+            let k = 10_000 + 10 * b;
+            table.insert_all(&(k..k + 10).map(near).collect::<Vec<_>>(), &Tasks::off());
+        }
+        assert!(table.pending.len() < 50, "{} pending", table.pending.len());
     }
 }
