@@ -38,7 +38,8 @@ fn workload(n: usize, seed: u64) -> Vec<(ArmKinematics, Config)> {
 
 /// A batch with 16 samples per thread at 128 threads, compared with the sequential planner in
 /// section D alongside the default (section A2 shows that one job still cannot use 128
-/// threads: its critical path is about 1/35-1/40 of its work at this batch size).
+/// threads: its critical path was about 1/35-1/40 of its work at this batch size, measured
+/// with full batches before the schedule of `planner::batch_len`).
 const MANY_CORE_BATCH: u32 = 2048;
 
 fn ns_per(start: Instant, n: usize) -> f64 {

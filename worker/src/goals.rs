@@ -146,7 +146,8 @@ impl NearestToGoals {
     /// Records the nodes `(id, tip)`: they join the pending tips, which [`Self::nearest`]
     /// scans, and the pending tips are folded into the table once the scans since the last
     /// fold have cost [`FOLD_SHARE`] of what folding them is estimated to cost (the goal
-    /// distances the last fold computed per tip, times the pending tips), or once
+    /// distances the last fold computed in the leaves per tip, times the pending tips; the
+    /// estimates steer only the speed), or once
     /// [`PENDING_MAX`] are pending. On a small roadmap the table is loose (every goal's
     /// nearest node is far), a tip updates most goals, and the few walks per batch scan a
     /// short list for less: at 1e3 nodes per arm folding every batch was a quarter of the

@@ -186,7 +186,7 @@ fn embed_with(
 }
 
 /// Roadmap nodes at which a batch reaches its full `batch_size` ([`batch_len`]).
-pub const RAMP_NODES: u64 = 1 << 14;
+pub const RAMP_NODES: u64 = 1 << 13;
 
 /// The fewest samples of a batch (unless `batch_size` is smaller).
 pub const BATCH_MIN: usize = 4;

@@ -835,13 +835,13 @@ fn refresh_windows_change_nothing_but_the_edge_count() {
 
 /// The batch schedule (`planner::batch_len`: batches in proportion to the roadmap until it
 /// holds `RAMP_NODES` nodes) changes nothing but the work counters (edges, edge
-/// configurations and neighbour queries, which count the batches' spare work): every other field of
-/// every arm's result, witnesses and convergence included, equals that of batches of the full
-/// `batch_size` from the start, for each strategy, batches of 2, 7, 256 and 2048, walks of 1
-/// and 16, and with linked walk steps queried (without the origin refresh, where the batches
-/// move results, the run keeps full batches: equal counters included). And over these cases,
-/// small budgets where the full batches are large against the roadmap, it checks far fewer
-/// edge configurations.
+/// configurations and neighbour queries, which count the batches' spare work): every other
+/// field of every arm's result, witnesses and convergence included, equals that of batches
+/// of the full `batch_size` from the start, for each strategy, batches of 7, 16, 256 and
+/// 2048, walks of 1 and 16, and with linked walk steps queried, with and without the origin
+/// refresh (without it, where the batches move results, the run keeps full batches: equal
+/// counters included). And over these cases, small budgets where the full batches are large
+/// against the roadmap, it checks far fewer edge configurations.
 #[test]
 fn the_batch_schedule_changes_nothing_but_the_work_counters() {
     let with = |batch_size, walk_length| PlannerSettings {
@@ -856,8 +856,17 @@ fn the_batch_schedule_changes_nothing_but_the_work_counters() {
         (1, Strategy::RandomOnly, PlannerSettings::default(), 2_000),
         (3, Strategy::Combined, with(2048, 16), 5_000),
         (1, Strategy::Combined, with(7, 16), 2_000),
-        (0, Strategy::Combined, with(2, 1), 1_000),
+        (0, Strategy::Combined, with(16, 1), 1_000),
         (4, Strategy::Combined, with(256, 1), 3_000),
+        (
+            0,
+            Strategy::Combined,
+            PlannerSettings {
+                connect_linked_walks: true,
+                ..PlannerSettings::default()
+            },
+            3_000,
+        ),
         (
             2,
             Strategy::Combined,
@@ -902,12 +911,13 @@ fn batches_grow_with_the_roadmap_up_to_the_setting() {
     use dexopt_worker::planner::{BATCH_MIN, RAMP_NODES, batch_len};
     let ramp = RAMP_NODES as usize;
     assert_eq!(batch_len(256, 1), BATCH_MIN);
-    assert_eq!(batch_len(256, 1000), 16);
+    assert_eq!(batch_len(256, 1000), 32);
     assert_eq!(batch_len(256, ramp / 2), 128);
     assert_eq!(batch_len(256, ramp / 2 + 1), 129);
     assert_eq!(batch_len(2048, ramp / 2), 1024);
-    for cap in [1, 2, 3, 4, 7, 256, 2048, 65_536] {
-        assert_eq!(batch_len(cap, 1), BATCH_MIN.min(cap), "cap {cap}");
+    for cap in [1usize, 2, 3, 4, 7, 256, 2048, 65_536] {
+        let first = cap.div_ceil(ramp).max(BATCH_MIN).min(cap);
+        assert_eq!(batch_len(cap, 1), first, "cap {cap}");
         assert_eq!(batch_len(cap, ramp), cap, "cap {cap}");
         assert_eq!(batch_len(cap, 100 * ramp), cap, "cap {cap}");
         let mut last = 0;

@@ -18,7 +18,7 @@ pub struct PlannerArgs {
     /// combined | random-only | jacobian-only
     #[arg(long, env = "DEXOPT_STRATEGY", default_value = "combined")]
     pub strategy: Strategy,
-    /// Samples per batch once the roadmap holds 16,384 nodes, in proportion to the roadmap
+    /// Samples per batch once the roadmap holds 8,192 nodes, in proportion to the roadmap
     /// before (part of the evaluation's identity; no score depends on it, only the work and
     /// how many threads a batch keeps busy).
     #[arg(long, env = "DEXOPT_BATCH_SIZE")]
