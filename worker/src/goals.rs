@@ -32,8 +32,8 @@ const FRONTIER_DEPTH: u32 = 4;
 
 /// [`NearestToGoals::insert_all`] folds the pending tips into the table once the scans of
 /// them since the last fold have cost this share of the fold's estimated work (measured on
-/// synthetic-0..4: 0.25 and 1 were slower at 1e3 or 1e4 nodes per arm; docs/MODEL.md,
-/// "Session 39").
+/// synthetic-0: 0.25 was slower at 1e3 nodes per arm, 1 at 1e4; docs/MODEL.md, "Session
+/// 39").
 const FOLD_SHARE: f64 = 0.5;
 
 /// The most tips pending: a bound on every walk's scan.
