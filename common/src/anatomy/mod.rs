@@ -4,6 +4,7 @@
 //! Everywhere an anatomy is named, [`load`] accepts `synthetic-N`, a manifest (`.toml`) or a
 //! preprocessed blob (`.dxa`, as shipped to workers).
 
+mod frontier;
 pub mod import;
 pub mod manifest;
 pub mod preprocess;

@@ -1,14 +1,12 @@
 //! Anatomy preprocessing (SPEC section 2): goal voxels with the resection margin, the lumen
 //! centerline, the automatic scope pose, and the region-of-interest crop.
 
-use std::cmp::Reverse;
-use std::collections::BinaryHeap;
-
 use nalgebra::{Matrix4, Vector3, Vector4};
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
 use super::Anatomy;
+use super::frontier::Frontier;
 use super::scope::{ScopeOverride, ScopePose};
 use crate::edt::squared_edt;
 use crate::error::{ModelError, Result};
@@ -188,22 +186,14 @@ pub fn preprocess(
         voxel: entry,
         dims: grid.dims,
     })?;
-    let is_goal = {
-        let mut v = vec![false; n];
-        for &g in &goal_idx {
-            v[g] = true;
-        }
-        v
-    };
     let path = centerline(
         &grid,
         cls,
         &d2,
         entry_idx,
-        &is_goal,
+        &goal_idx,
         settings.centerline_power,
     );
-    drop(is_goal);
     let centerline_world: Vec<[f64; 3]> = path.iter().map(|&i| grid.centre(i)).collect();
 
     let (scope, scope_auto) = match scope_override {
@@ -298,6 +288,11 @@ pub fn preprocess(
     Ok(anatomy)
 }
 
+/// A voxel of the centerline search that is lumen and not yet settled.
+const OPEN: u8 = 1;
+/// A goal voxel (the search ends at the first it settles).
+const GOAL: u8 = 2;
+
 /// Minimum-cost 26-connected lumen path from the entry to the nearest goal voxel, with cost per
 /// mm `(EDT_max / EDT)^p` so the path keeps to the middle of the lumen (Wan et al. 2002).
 fn centerline(
@@ -305,7 +300,7 @@ fn centerline(
     cls: &[u8],
     d2: &[f64],
     entry: usize,
-    is_goal: &[bool],
+    goals: &[usize],
     power: f64,
 ) -> Vec<usize> {
     let n = grid.len();
@@ -318,18 +313,29 @@ fn centerline(
         .sqrt();
     // Each voxel's weight once (a `pow` per neighbour visit was most of the preprocessing:
     // every settled voxel looks at 26 neighbours); the values are the same function of the
-    // voxel, so the path is too.
-    let weights: Vec<f64> = (0..n)
+    // voxel, so the path is too. A voxel's cost so far sits beside its weight, and whether it
+    // is open (lumen not yet settled) and a goal share a byte: a neighbour visit then touches
+    // two cache lines, not four (measured in docs/MODEL.md, "Session 40").
+    let mut node: Vec<[f64; 2]> = (0..n)
         .into_par_iter()
         .map(|i| {
-            if cls[i] == LUMEN {
+            let w = if cls[i] == LUMEN {
                 libm::pow(edt_max / d2[i].sqrt(), power)
             } else {
                 0.0
-            }
+            };
+            [f64::INFINITY, w]
         })
         .collect();
-    let weight = |i: usize| weights[i];
+    let mut state: Vec<u8> = cls
+        .par_iter()
+        .map(|&c| if c == LUMEN { OPEN } else { 0 })
+        .collect();
+    for &g in goals {
+        state[g] |= GOAL;
+    }
+    // (The entry is settled first whatever its class, as before.)
+    state[entry] |= OPEN;
     let offsets: Vec<([i64; 3], f64)> = neighbours26()
         .map(|d| {
             let l = ((d[0] as f64 * grid.spacing[0]).powi(2)
@@ -339,39 +345,61 @@ fn centerline(
             (d, l)
         })
         .collect();
-    let mut dist = vec![f64::INFINITY; n];
+    // The same neighbours as index offsets, for voxels off the volume's faces.
+    let stride = [
+        1i64,
+        grid.dims[0] as i64,
+        (grid.dims[0] * grid.dims[1]) as i64,
+    ];
+    let steps: Vec<(isize, f64)> = offsets
+        .iter()
+        .map(|(d, l)| {
+            (
+                (d[0] * stride[0] + d[1] * stride[1] + d[2] * stride[2]) as isize,
+                *l,
+            )
+        })
+        .collect();
     let mut parent = vec![u32::MAX; n];
-    let mut done = vec![false; n];
-    let mut heap = BinaryHeap::new();
-    dist[entry] = 0.0;
-    heap.push(Reverse((0u64, entry)));
+    let mut heap = Frontier::new();
+    node[entry][0] = 0.0;
+    heap.push(0.0, entry as u32);
     let mut reached = entry;
-    while let Some(Reverse((bits, i))) = heap.pop() {
-        if done[i] {
+    while let Some((cost, i)) = heap.pop() {
+        let i = i as usize;
+        if state[i] & OPEN == 0 {
             continue;
         }
-        done[i] = true;
-        if is_goal[i] {
+        state[i] &= !OPEN;
+        if state[i] & GOAL != 0 {
             reached = i;
             break;
         }
-        let cost = f64::from_bits(bits);
-        let wi = weight(i);
+        let wi = node[i][1];
         let c = grid.coords(i);
-        for (d, l) in &offsets {
-            let Some(j) =
-                grid.checked_index([c[0] as i64 + d[0], c[1] as i64 + d[1], c[2] as i64 + d[2]])
-            else {
-                continue;
+        let interior = (0..3).all(|a| c[a] >= 1 && c[a] + 1 < grid.dims[a]);
+        for (k, (d, l)) in offsets.iter().enumerate() {
+            let j = if interior {
+                i.wrapping_add_signed(steps[k].0)
+            } else {
+                match grid.checked_index([
+                    c[0] as i64 + d[0],
+                    c[1] as i64 + d[1],
+                    c[2] as i64 + d[2],
+                ]) {
+                    Some(j) => j,
+                    None => continue,
+                }
             };
-            if cls[j] != LUMEN || done[j] {
+            if state[j] & OPEN == 0 {
                 continue;
             }
-            let nc = cost + l * 0.5 * (wi + weight(j));
-            if nc < dist[j] {
-                dist[j] = nc;
+            let nj = &mut node[j];
+            let nc = cost + l * 0.5 * (wi + nj[1]);
+            if nc < nj[0] {
+                nj[0] = nc;
                 parent[j] = i as u32;
-                heap.push(Reverse((nc.to_bits(), j)));
+                heap.push(nc, j as u32);
             }
         }
     }
@@ -489,4 +517,133 @@ pub(crate) fn line_of_sight(
         }
     }
     true
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::rng::Stream;
+    use std::cmp::Reverse;
+    use std::collections::BinaryHeap;
+
+    /// The search as it was written before session 40 (a binary heap with an entry per
+    /// improvement, bounds checked at every neighbour): the oracle for the path.
+    fn reference(
+        grid: &Grid,
+        cls: &[u8],
+        d2: &[f64],
+        entry: usize,
+        goals: &[usize],
+        power: f64,
+    ) -> Vec<usize> {
+        let n = grid.len();
+        let edt_max = (0..n)
+            .filter(|&i| cls[i] == LUMEN)
+            .map(|i| d2[i])
+            .fold(0.0f64, f64::max)
+            .sqrt();
+        let weight = |i: usize| {
+            if cls[i] == LUMEN {
+                libm::pow(edt_max / d2[i].sqrt(), power)
+            } else {
+                0.0
+            }
+        };
+        let mut is_goal = vec![false; n];
+        for &g in goals {
+            is_goal[g] = true;
+        }
+        let mut dist = vec![f64::INFINITY; n];
+        let mut parent = vec![u32::MAX; n];
+        let mut done = vec![false; n];
+        let mut heap = BinaryHeap::new();
+        dist[entry] = 0.0;
+        heap.push(Reverse((0u64, entry)));
+        let mut reached = entry;
+        while let Some(Reverse((bits, i))) = heap.pop() {
+            if done[i] {
+                continue;
+            }
+            done[i] = true;
+            if is_goal[i] {
+                reached = i;
+                break;
+            }
+            let c = grid.coords(i);
+            for d in neighbours26() {
+                let l = ((d[0] as f64 * grid.spacing[0]).powi(2)
+                    + (d[1] as f64 * grid.spacing[1]).powi(2)
+                    + (d[2] as f64 * grid.spacing[2]).powi(2))
+                .sqrt();
+                let Some(j) = grid.checked_index([
+                    c[0] as i64 + d[0],
+                    c[1] as i64 + d[1],
+                    c[2] as i64 + d[2],
+                ]) else {
+                    continue;
+                };
+                if cls[j] != LUMEN || done[j] {
+                    continue;
+                }
+                let nc = f64::from_bits(bits) + l * 0.5 * (weight(i) + weight(j));
+                if nc < dist[j] {
+                    dist[j] = nc;
+                    parent[j] = i as u32;
+                    heap.push(Reverse((nc.to_bits(), j)));
+                }
+            }
+        }
+        let mut path = vec![reached];
+        while parent[*path.last().unwrap()] != u32::MAX {
+            path.push(parent[*path.last().unwrap()] as usize);
+        }
+        path.reverse();
+        path
+    }
+
+    #[test]
+    fn the_centerline_is_the_reference_searchs_path() {
+        for seed in 0..60u64 {
+            let mut rng = Stream::new(&[seed, 40]);
+            let dims = [
+                1 + rng.below(9) as usize,
+                1 + rng.below(9) as usize,
+                1 + rng.below(12) as usize,
+            ];
+            // Equal spacings tie many paths exactly (the voxel index decides); unequal ones
+            // weigh the axes differently.
+            let spacing = if seed % 2 == 0 {
+                [1.0; 3]
+            } else {
+                [
+                    0.5 + rng.uniform(),
+                    0.5 + rng.uniform(),
+                    0.5 + rng.uniform(),
+                ]
+            };
+            let grid = Grid {
+                dims,
+                spacing,
+                affine: Matrix4::new_nonuniform_scaling(&Vector3::from(spacing)),
+            };
+            let n = grid.len();
+            // Mostly lumen, touching every face, with random walls; the entry may be a wall.
+            let cls: Vec<u8> = (0..n)
+                .map(|_| if rng.below(4) == 0 { WALL } else { LUMEN })
+                .collect();
+            let tissue: Vec<bool> = cls.iter().map(|&c| c != LUMEN).collect();
+            let d2 = squared_edt(dims, spacing, &tissue, true);
+            let entry = rng.below(n as u64) as usize;
+            let goals: Vec<usize> = (0..n)
+                .filter(|&i| cls[i] == LUMEN && rng.below(n as u64 / 4 + 1) == 0)
+                .collect();
+            for power in [0.0, 2.0] {
+                assert_eq!(
+                    centerline(&grid, &cls, &d2, entry, &goals, power),
+                    reference(&grid, &cls, &d2, entry, &goals, power),
+                    "seed {seed}, dims {dims:?}, power {power}"
+                );
+            }
+        }
+    }
 }

@@ -1,0 +1,186 @@
+//! The centerline search's priority queue: a radix heap (Ahuja, Mehlhorn, Orlin and Tarjan
+//! 1990) over the keys `(cost bits, voxel)`.
+//!
+//! Dijkstra's search pops keys in increasing order and pushes only keys above the last one
+//! popped (a step adds a positive cost), which is what a radix heap needs: a key sits in the
+//! bucket of the highest bit where it differs from the last key popped, so a push is an
+//! append and a pop redistributes one bucket into lower ones, all sequential memory. The
+//! binary heap it replaces (`BinaryHeap` with a new entry per improvement) missed the cache
+//! at every level of every sift-down on large volumes, and was most of the preprocessing
+//! (docs/MODEL.md, "Session 40").
+//!
+//! The order is the binary heap's exactly: both pop the least key first, and keys are distinct
+//! (a voxel's entries differ in cost), so the settled voxels, and the path, are the same
+//! [`pops_in_the_order_of_a_binary_heap`].
+
+/// Keys are `cost.to_bits() << 32 | voxel`: a non-negative cost's bits order as the cost, and
+/// ties go to the smaller voxel, as the tuples `(bits, voxel)` of the binary heap did.
+#[inline]
+fn key(cost: f64, voxel: u32) -> u128 {
+    (u128::from(cost.to_bits()) << 32) | u128::from(voxel)
+}
+
+/// Bucket `0` holds keys equal to the last popped, bucket `b` those whose highest bit that
+/// differs from it is bit `b - 1`.
+const BUCKETS: usize = 129;
+
+#[derive(Debug)]
+pub(crate) struct Frontier {
+    last: u128,
+    buckets: Vec<Vec<u128>>,
+    len: usize,
+}
+
+impl Frontier {
+    pub(crate) fn new() -> Self {
+        Self {
+            last: 0,
+            buckets: vec![Vec::new(); BUCKETS],
+            len: 0,
+        }
+    }
+
+    #[inline]
+    fn bucket(&self, k: u128) -> usize {
+        (u128::BITS - (k ^ self.last).leading_zeros()) as usize
+    }
+
+    /// Adds `voxel` at `cost` (non-negative, and at least the cost last popped: the search
+    /// only ever adds to it; a key below the last popped would break the order, so it panics).
+    #[inline]
+    pub(crate) fn push(&mut self, cost: f64, voxel: u32) {
+        let k = key(cost, voxel);
+        assert!(
+            cost >= 0.0 && k >= self.last,
+            "the frontier's keys must grow: {cost} after {}",
+            f64::from_bits((self.last >> 32) as u64)
+        );
+        let b = self.bucket(k);
+        self.buckets[b].push(k);
+        self.len += 1;
+    }
+
+    /// The least key, removed, as `(cost, voxel)`.
+    #[inline]
+    pub(crate) fn pop(&mut self) -> Option<(f64, u32)> {
+        if self.len == 0 {
+            return None;
+        }
+        if self.buckets[0].is_empty() {
+            let b = (1..BUCKETS)
+                .find(|&b| !self.buckets[b].is_empty())
+                .expect("a non-empty bucket");
+            let mut moving = std::mem::take(&mut self.buckets[b]);
+            self.last = *moving.iter().min().expect("non-empty");
+            // Every key of bucket `b` shares the bits above `b - 1` with the new minimum and
+            // differs from it below: each lands in a lower bucket.
+            for k in moving.drain(..) {
+                let to = self.bucket(k);
+                self.buckets[to].push(k);
+            }
+            // (Dropped: a bucket emptied this way fills again only after many pops, and keeping
+            // every bucket's largest capacity cost more memory than the binary heap.)
+            drop(moving);
+        }
+        let k = self.buckets[0].pop().expect("the minimum is in bucket 0");
+        self.len -= 1;
+        Some((f64::from_bits((k >> 32) as u64), k as u32))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::rng::Stream;
+    use std::cmp::Reverse;
+    use std::collections::BinaryHeap;
+
+    /// A Dijkstra search over a random graph, run with each queue: the settled voxels in order.
+    fn settle_order(seed: u64, n: usize, degree: usize, binary: bool) -> Vec<u32> {
+        let mut rng = Stream::new(&[seed, 0]);
+        // Costs on a coarse lattice, so that many paths tie exactly and the voxel index
+        // decides.
+        let edges: Vec<Vec<(u32, f64)>> = (0..n)
+            .map(|_| {
+                (0..degree)
+                    .map(|_| (rng.below(n as u64) as u32, (1 + rng.below(4)) as f64 * 0.25))
+                    .collect()
+            })
+            .collect();
+        let mut cost = vec![f64::INFINITY; n];
+        let mut done = vec![false; n];
+        let mut order = Vec::new();
+        cost[0] = 0.0;
+        let mut binary_heap = BinaryHeap::new();
+        let mut radix = Frontier::new();
+        binary_heap.push(Reverse((0u64, 0u32)));
+        radix.push(0.0, 0);
+        loop {
+            let next = if binary {
+                binary_heap
+                    .pop()
+                    .map(|Reverse((b, v))| (f64::from_bits(b), v))
+            } else {
+                radix.pop()
+            };
+            let Some((c, i)) = next else { break };
+            if done[i as usize] {
+                continue;
+            }
+            assert_eq!(c.to_bits(), cost[i as usize].to_bits(), "seed {seed}");
+            done[i as usize] = true;
+            order.push(i);
+            for &(j, w) in &edges[i as usize] {
+                let nc = c + w;
+                if !done[j as usize] && nc < cost[j as usize] {
+                    cost[j as usize] = nc;
+                    if binary {
+                        binary_heap.push(Reverse((nc.to_bits(), j)));
+                    } else {
+                        radix.push(nc, j);
+                    }
+                }
+            }
+        }
+        order
+    }
+
+    #[test]
+    fn pops_in_the_order_of_a_binary_heap() {
+        for seed in 1..40u64 {
+            let n = 1 + (seed as usize * 37) % 900;
+            for degree in [1, 3, 8, 26] {
+                let binary = settle_order(seed, n, degree, true);
+                let radix = settle_order(seed, n, degree, false);
+                assert_eq!(binary, radix, "seed {seed}, n {n}, degree {degree}");
+            }
+        }
+    }
+
+    #[test]
+    fn pops_every_key_once_in_order() {
+        let mut rng = Stream::new(&[7, 1]);
+        let keys: Vec<(f64, u32)> = (0..2000).map(|v| (rng.below(50) as f64 * 0.5, v)).collect();
+        let mut f = Frontier::new();
+        for &(c, v) in keys.iter().rev() {
+            f.push(c, v);
+        }
+        let mut got = Vec::new();
+        while let Some(k) = f.pop() {
+            got.push(k);
+        }
+        let mut want = keys;
+        want.sort_by_key(|&(c, v)| (c.to_bits(), v));
+        assert_eq!(got, want);
+        assert!(f.pop().is_none());
+    }
+
+    #[test]
+    #[should_panic(expected = "must grow")]
+    fn a_key_below_the_last_popped_is_refused() {
+        let mut f = Frontier::new();
+        f.push(2.0, 0);
+        f.pop();
+        f.push(1.0, 1);
+    }
+}
