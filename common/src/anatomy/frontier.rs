@@ -7,7 +7,7 @@
 //! append and a pop redistributes one bucket into lower ones, all sequential memory. The
 //! binary heap it replaces (`BinaryHeap` with a new entry per improvement) missed the cache
 //! at every level of every sift-down on large volumes, and was most of the preprocessing
-//! (docs/MODEL.md, "Session 40").
+//! (docs/MODEL.md, "Centerline").
 //!
 //! The order is the binary heap's exactly: both pop the least key first, and keys are distinct
 //! (a voxel's entries differ in cost), so the settled voxels, and the path, are the same
@@ -24,8 +24,11 @@ fn key(cost: f64, voxel: u32) -> u128 {
 /// differs from it is bit `b - 1`.
 const BUCKETS: usize = 129;
 
+/// Voxels by cost, popped least first (lazily: a voxel pushed again at a lower cost keeps
+/// its old entry, which the search skips once the voxel is settled).
 #[derive(Debug)]
 pub(crate) struct Frontier {
+    /// The last key popped (0 before any).
     last: u128,
     buckets: Vec<Vec<u128>>,
     len: usize,

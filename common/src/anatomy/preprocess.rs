@@ -315,7 +315,7 @@ fn centerline(
     // every settled voxel looks at 26 neighbours); the values are the same function of the
     // voxel, so the path is too. A voxel's cost so far sits beside its weight, and whether it
     // is open (lumen not yet settled) and a goal share a byte: a neighbour visit then touches
-    // two cache lines, not four (measured in docs/MODEL.md, "Session 40").
+    // two cache lines, not four (measured in docs/MODEL.md, "Centerline").
     let mut node: Vec<[f64; 2]> = (0..n)
         .into_par_iter()
         .map(|i| {
