@@ -351,14 +351,9 @@ fn centerline(
         grid.dims[0] as i64,
         (grid.dims[0] * grid.dims[1]) as i64,
     ];
-    let steps: Vec<(isize, f64)> = offsets
+    let steps: Vec<isize> = offsets
         .iter()
-        .map(|(d, l)| {
-            (
-                (d[0] * stride[0] + d[1] * stride[1] + d[2] * stride[2]) as isize,
-                *l,
-            )
-        })
+        .map(|(d, _)| (d[0] * stride[0] + d[1] * stride[1] + d[2] * stride[2]) as isize)
         .collect();
     let mut parent = vec![u32::MAX; n];
     let mut heap = Frontier::new();
@@ -380,7 +375,7 @@ fn centerline(
         let interior = (0..3).all(|a| c[a] >= 1 && c[a] + 1 < grid.dims[a]);
         for (k, (d, l)) in offsets.iter().enumerate() {
             let j = if interior {
-                i.wrapping_add_signed(steps[k].0)
+                i.wrapping_add_signed(steps[k])
             } else {
                 match grid.checked_index([
                     c[0] as i64 + d[0],
