@@ -1,17 +1,25 @@
 //! The centerline search's priority queue: a radix heap (Ahuja, Mehlhorn, Orlin and Tarjan
 //! 1990) over the keys `(cost bits, voxel)`.
 //!
-//! Dijkstra's search pops keys in increasing order and pushes only keys above the last one
-//! popped (a step adds a positive cost), which is what a radix heap needs: a key sits in the
-//! bucket of the highest bit where it differs from the last key popped, so a push is an
-//! append and a pop redistributes one bucket into lower ones, all sequential memory. The
-//! binary heap it replaces (`BinaryHeap` with a new entry per improvement) missed the cache
-//! at every level of every sift-down on large volumes, and was most of the preprocessing
+//! Dijkstra's search pops keys in increasing order and, a step adding a non-negative cost,
+//! pushes almost only keys above the last one popped, which is what a radix heap needs: a key
+//! sits in the bucket of the highest bit where it differs from the last key popped, so a push
+//! is an append and a pop redistributes one bucket into lower ones, all sequential memory.
+//! The binary heap it replaces (`BinaryHeap` with a new entry per improvement) missed the
+//! cache at every level of every sift-down on large volumes, and was most of the preprocessing
 //! (docs/MODEL.md, "Centerline").
 //!
-//! The order is the binary heap's exactly: both pop the least key first, and keys are distinct
-//! (a voxel's entries differ in cost), so the settled voxels, and the path, are the same
-//! [`pops_in_the_order_of_a_binary_heap`].
+//! "Almost": where a path's cost is so large that a step rounds to nothing (weights reach
+//! `16^16` at the largest power), a neighbour is pushed at the cost just popped, and a
+//! smaller voxel index makes its key the smaller. Such keys wait in a small binary heap that
+//! pops before the buckets (every bucket key is at least the last popped, so above them).
+//! The queue is therefore a min-queue for any keys, and pops them in the binary heap's order
+//! exactly: keys are distinct (a voxel's entries differ in cost), so the settled voxels, and
+//! the path, are the same (`pops_in_the_order_of_a_binary_heap`,
+//! `any_keys_pop_as_from_a_binary_heap`).
+
+use std::cmp::Reverse;
+use std::collections::BinaryHeap;
 
 /// Keys are `cost.to_bits() << 32 | voxel`: a non-negative cost's bits order as the cost, and
 /// ties go to the smaller voxel, as the tuples `(bits, voxel)` of the binary heap did.
@@ -28,10 +36,13 @@ const BUCKETS: usize = 129;
 /// its old entry, which the search skips once the voxel is settled).
 #[derive(Debug)]
 pub(crate) struct Frontier {
-    /// The last key popped (0 before any).
+    /// The last key popped from the buckets (0 before any): every bucket key is at least this.
     last: u128,
     buckets: Vec<Vec<u128>>,
+    /// Keys in the buckets.
     len: usize,
+    /// Keys pushed below `last`.
+    below: BinaryHeap<Reverse<u128>>,
 }
 
 impl Frontier {
@@ -40,6 +51,7 @@ impl Frontier {
             last: 0,
             buckets: vec![Vec::new(); BUCKETS],
             len: 0,
+            below: BinaryHeap::new(),
         }
     }
 
@@ -48,16 +60,15 @@ impl Frontier {
         (u128::BITS - (k ^ self.last).leading_zeros()) as usize
     }
 
-    /// Adds `voxel` at `cost` (non-negative, and at least the cost last popped: the search
-    /// only ever adds to it; a key below the last popped would break the order, so it panics).
+    /// Adds `voxel` at `cost` (non-negative).
     #[inline]
     pub(crate) fn push(&mut self, cost: f64, voxel: u32) {
+        debug_assert!(cost >= 0.0, "negative cost {cost}");
         let k = key(cost, voxel);
-        assert!(
-            cost >= 0.0 && k >= self.last,
-            "the frontier's keys must grow: {cost} after {}",
-            f64::from_bits((self.last >> 32) as u64)
-        );
+        if k < self.last {
+            self.below.push(Reverse(k));
+            return;
+        }
         let b = self.bucket(k);
         self.buckets[b].push(k);
         self.len += 1;
@@ -66,6 +77,14 @@ impl Frontier {
     /// The least key, removed, as `(cost, voxel)`.
     #[inline]
     pub(crate) fn pop(&mut self) -> Option<(f64, u32)> {
+        let k = match self.below.pop() {
+            Some(Reverse(k)) => k,
+            None => self.pop_bucket()?,
+        };
+        Some((f64::from_bits((k >> 32) as u64), k as u32))
+    }
+
+    fn pop_bucket(&mut self) -> Option<u128> {
         if self.len == 0 {
             return None;
         }
@@ -85,9 +104,8 @@ impl Frontier {
             // every bucket's largest capacity cost more memory than the binary heap.)
             drop(moving);
         }
-        let k = self.buckets[0].pop().expect("the minimum is in bucket 0");
         self.len -= 1;
-        Some((f64::from_bits((k >> 32) as u64), k as u32))
+        Some(self.buckets[0].pop().expect("the minimum is in bucket 0"))
     }
 }
 
@@ -178,12 +196,36 @@ mod tests {
         assert!(f.pop().is_none());
     }
 
+    /// Pushes and pops interleaved at random, keys below the last popped included: the
+    /// binary heap's order.
     #[test]
-    #[should_panic(expected = "must grow")]
-    fn a_key_below_the_last_popped_is_refused() {
-        let mut f = Frontier::new();
-        f.push(2.0, 0);
-        f.pop();
-        f.push(1.0, 1);
+    fn any_keys_pop_as_from_a_binary_heap() {
+        for seed in 0..50u64 {
+            let mut rng = Stream::new(&[seed, 3]);
+            let (mut f, mut oracle) = (Frontier::new(), BinaryHeap::new());
+            let mut next_voxel = 0u32;
+            for _ in 0..3000 {
+                if rng.below(3) == 0 {
+                    let got = f.pop();
+                    let want = oracle.pop().map(|Reverse((b, v))| (f64::from_bits(b), v));
+                    assert_eq!(got, want, "seed {seed}");
+                } else {
+                    // Few distinct costs, so many keys tie on cost below the last popped.
+                    let c = rng.below(8) as f64 * 0.5;
+                    let v = if rng.below(2) == 0 {
+                        next_voxel
+                    } else {
+                        rng.below(u64::from(next_voxel) + 1) as u32 + 1_000_000
+                    };
+                    next_voxel += 1;
+                    f.push(c, v);
+                    oracle.push(Reverse((c.to_bits(), v)));
+                }
+            }
+            while let Some(Reverse((b, v))) = oracle.pop() {
+                assert_eq!(f.pop(), Some((f64::from_bits(b), v)), "seed {seed}");
+            }
+            assert_eq!(f.pop(), None, "seed {seed}");
+        }
     }
 }

@@ -596,6 +596,37 @@ mod tests {
         path
     }
 
+    /// At the largest power a path that starts at the wall costs so much (`16^16` per mm at the
+    /// entry) that a step in the middle of the lumen no longer changes the sum: a neighbour is
+    /// then pushed at the very cost just popped, and may have the smaller index (found by a
+    /// review of session 40's queue, which refused such keys).
+    #[test]
+    fn steps_lost_to_rounding_keep_the_reference_path() {
+        let all_lumen = |dims: [usize; 3], spacing: [f64; 3]| {
+            let grid = Grid {
+                dims,
+                spacing,
+                affine: Matrix4::new_nonuniform_scaling(&Vector3::from(spacing)),
+            };
+            let cls = vec![LUMEN; grid.len()];
+            let d2 = squared_edt(dims, spacing, &vec![false; grid.len()], true);
+            (grid, cls, d2)
+        };
+        let (grid, cls, d2) = all_lumen([40, 1, 1], [1.0, 16.0, 16.0]);
+        let want = reference(&grid, &cls, &d2, 39, &[0], 16.0);
+        assert_eq!(want, (0..40).rev().collect::<Vec<_>>());
+        assert_eq!(centerline(&grid, &cls, &d2, 39, &[0], 16.0), want);
+        let (grid, cls, d2) = all_lumen([24, 24, 24], [1.0; 3]);
+        let far = grid.len() - 1;
+        for power in [8.0, 12.0, 16.0] {
+            assert_eq!(
+                centerline(&grid, &cls, &d2, 0, &[far], power),
+                reference(&grid, &cls, &d2, 0, &[far], power),
+                "power {power}"
+            );
+        }
+    }
+
     #[test]
     fn the_centerline_is_the_reference_searchs_path() {
         for seed in 0..60u64 {
